@@ -1,0 +1,41 @@
+"""Entry point of `python -m lanechange.bench`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+SUBCOMMANDS = {
+    "env": ("lanechange.bench.env", "policy steps per second of every scenario, with highway-fast-v0 as reference"),
+    "planner": ("lanechange.bench.planner", "wall time of the optimizer: inference b1, training b32, scipy reference"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m lanechange.bench", description="Benchmarks; medians measured in one run.")
+    sub = parser.add_subparsers(dest="which", required=True, metavar="{" + ",".join(SUBCOMMANDS) + "}")
+    modules = {}
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("--json", action="store_true", help="print one JSON object only")
+        try:
+            modules[name] = importlib.import_module(module_name)
+        except ImportError:  # a benchmark whose module is not there yet
+            continue
+        modules[name].add_arguments(p)
+    args = parser.parse_args(argv)
+    if args.which not in modules:
+        parser.error(f"benchmark '{args.which}' is not available in this build")
+    result = modules[args.which].run(args)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k:>28}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

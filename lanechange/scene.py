@@ -299,3 +299,18 @@ def constant_velocity_prediction(scene: Scene, steps: int = FUTURE_STEPS, dt: fl
     y = now[..., None, 1] + now[..., None, 4] * t
     heading = now[..., None, 2].expand_as(x)
     return torch.stack((x, y, heading), dim=-1)
+
+
+# ---------------------------------------------------------------------- frames
+def world_to_ego(xy: np.ndarray, origin: np.ndarray, origin_heading: float) -> np.ndarray:
+    """Right-handed world points (..., 2) into the frame at ``origin`` with heading ``origin_heading``."""
+    c, s = np.cos(origin_heading), np.sin(origin_heading)
+    d = np.asarray(xy, dtype=np.float64) - origin
+    return np.stack((c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]), axis=-1)
+
+
+def ego_to_world(xy: np.ndarray, origin: np.ndarray, origin_heading: float) -> np.ndarray:
+    """The inverse of :func:`world_to_ego`."""
+    c, s = np.cos(origin_heading), np.sin(origin_heading)
+    p = np.asarray(xy, dtype=np.float64)
+    return np.stack((c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]), axis=-1) + origin

@@ -1,0 +1,194 @@
+"""The scenario families: what each places around the ego, with its parameters drawn from the seed.
+
+A family has user-settable defaults (ranges are ``[low, high]`` lists, drawn uniformly per seed),
+a ``draw`` that turns config + seed into the episode's parameters, and a ``populate`` that puts its
+key vehicles on the road. Background traffic is added afterwards by the env, outside the family's
+exclusion zones ``(lane, x_from, x_to)`` relative to the ego.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from envs.config import ConfigError, validate_config, COMMON_DEFAULTS
+
+Rng = np.random.Generator
+
+
+def _u(rng: Rng, r) -> float:
+    return float(rng.uniform(r[0], r[1])) if r[1] > r[0] else float(r[0])
+
+
+def _ego_lane(cfg: dict, rng: Rng, need_left: bool = False) -> int:
+    n = cfg["lanes_count"]
+    if cfg["ego_lane"] is not None:
+        return cfg["ego_lane"]
+    return int(rng.integers(1 if need_left else 0, n))
+
+
+def _adjacent(cfg: dict, lane: int) -> list[int]:
+    return [k for k in (lane - 1, lane + 1) if 0 <= k < cfg["lanes_count"]]
+
+
+@dataclass
+class Family:
+    name: str
+    defaults: dict[str, Any]
+    draw_fn: Callable[[dict, Rng], dict]
+    populate_fn: Callable[[Any, dict, Rng], None]
+    choices: dict[str, list] = field(default_factory=dict)
+
+    def draw(self, cfg: dict, rng: Rng) -> tuple[str, dict]:
+        for key, allowed in self.choices.items():
+            if cfg[key] not in allowed:
+                raise ConfigError(f"scenario config key '{key}' must be one of {allowed} (got {cfg[key]!r})")
+        params = self.draw_fn(cfg, rng)
+        params.setdefault("config", cfg)
+        return self.name, params
+
+    def populate(self, env, rng: Rng) -> None:
+        self.populate_fn(env, env.params, rng)
+
+
+# ---------------------------------------------------------------------- slow leader
+def _draw_slow_leader(cfg: dict, rng: Rng) -> dict:
+    lane = _ego_lane(cfg, rng)
+    gap = _u(rng, cfg["leader_gap"])
+    mode = cfg["adjacent"] if cfg["adjacent"] != "random" else str(rng.choice(["free", "partly", "blocked"]))
+    excl = [(lane, -40.0, gap + 40.0)] + [(k, -50.0, gap + 80.0) for k in _adjacent(cfg, lane)]
+    return {"ego_lane": lane, "leader_gap": gap, "leader_factor": _u(rng, cfg["leader_speed_factor"]), "adjacent": mode, "exclusions": excl}
+
+
+def _place_leader(env, lane: int, gap: float, factor: float) -> None:
+    env.add_traffic(lane, gap + 5.0, factor, lane_change=False, key=True)
+
+
+def _populate_slow_leader(env, p: dict, rng: Rng) -> None:
+    lane, gap = p["ego_lane"], p["leader_gap"]
+    _place_leader(env, lane, gap, p["leader_factor"])
+    cfg = p["config"]
+    for k in _adjacent(cfg, lane):
+        if p["adjacent"] == "partly":
+            env.add_traffic(k, gap + _u(rng, [20.0, 50.0]), _u(rng, [0.6, 0.8]), lane_change=False)
+        elif p["adjacent"] == "blocked":
+            factor = p["leader_factor"] * cfg["speed_limits"][lane] / cfg["speed_limits"][k]
+            x = _u(rng, [-12.0, -4.0])
+            while x < gap + 20.0:
+                env.add_traffic(k, x, factor, lane_change=False)
+                x += _u(rng, [11.0, 14.0])
+
+
+SLOW_LEADER = Family(
+    "slow_leader",
+    {"leader_gap": [30.0, 60.0], "leader_speed_factor": [0.35, 0.6], "adjacent": "random", "traffic_density": 0.6},
+    _draw_slow_leader,
+    _populate_slow_leader,
+    choices={"adjacent": ["random", "free", "partly", "blocked"]},
+)
+
+
+# ---------------------------------------------------------------------- fast approach
+def _draw_fast_approach(cfg: dict, rng: Rng) -> dict:
+    n = cfg["lanes_count"]
+    lane = _ego_lane(cfg, rng)
+    adj = _adjacent(cfg, lane)
+    limits = cfg["speed_limits"]
+    faster = [k for k in adj if limits[k] > limits[lane]]
+    tempting = max(faster, key=lambda k: limits[k]) if faster else (lane - 1 if lane > 0 else min(lane + 1, n - 1))
+    gap = _u(rng, cfg["leader_gap"])
+    excl = [(lane, -40.0, gap + 40.0), (tempting, -80.0, gap + 100.0)] + [(k, -50.0, gap + 80.0) for k in adj if k != tempting]
+    return {
+        "ego_lane": lane,
+        "tempting_lane": tempting,
+        "leader_gap": gap,
+        "leader_factor": _u(rng, cfg["leader_speed_factor"]),
+        "approach_gap": _u(rng, cfg["approach_gap"]),
+        "approach_factor": _u(rng, cfg["approach_speed_factor"]),
+        "exclusions": excl,
+    }
+
+
+def _populate_fast_approach(env, p: dict, rng: Rng) -> None:
+    _place_leader(env, p["ego_lane"], p["leader_gap"], p["leader_factor"])
+    env.add_traffic(p["tempting_lane"], -p["approach_gap"], p["approach_factor"], lane_change=False, key=True)
+
+
+FAST_APPROACH = Family(
+    "fast_approach",
+    {"leader_gap": [35.0, 60.0], "leader_speed_factor": [0.4, 0.6], "approach_gap": [15.0, 40.0], "approach_speed_factor": [1.0, 1.0], "traffic_density": 0.5},
+    _draw_fast_approach,
+    _populate_fast_approach,
+)
+
+
+# ---------------------------------------------------------------------- dense
+def _draw_dense(cfg: dict, rng: Rng) -> dict:
+    return {"ego_lane": _ego_lane(cfg, rng), "exclusions": []}
+
+
+DENSE = Family("dense", {"traffic_density": 3.0}, _draw_dense, lambda env, p, rng: None)
+
+
+# ---------------------------------------------------------------------- stalled
+def _draw_stalled(cfg: dict, rng: Rng) -> dict:
+    lane = _ego_lane(cfg, rng)
+    d = _u(rng, cfg["stalled_distance"])
+    return {"ego_lane": lane, "stalled_distance": d, "exclusions": [(lane, -40.0, d + 30.0)]}
+
+
+def _populate_stalled(env, p: dict, rng: Rng) -> None:
+    env.add_traffic(p["ego_lane"], p["stalled_distance"], 0.0, speed=0.0, lane_change=False, key=True)
+
+
+STALLED = Family("stalled", {"stalled_distance": [70.0, 140.0], "traffic_density": 0.6}, _draw_stalled, _populate_stalled)
+
+
+# ---------------------------------------------------------------------- signal
+def _draw_signal(cfg: dict, rng: Rng) -> dict:
+    cfg = dict(cfg)
+    if cfg["signal"] is None:
+        red, green = _u(rng, cfg["signal_red"]), _u(rng, cfg["signal_green"])
+        cfg["signal"] = {"position": _u(rng, cfg["signal_position"]), "red": red, "green": green, "offset": float(rng.uniform(0, red + green))}
+    return {"ego_lane": _ego_lane(cfg, rng), "exclusions": [], "config": cfg}
+
+
+SIGNAL = Family(
+    "signal",
+    {"signal_position": [120.0, 220.0], "signal_red": [8.0, 15.0], "signal_green": [8.0, 15.0], "traffic_density": 0.8},
+    _draw_signal,
+    lambda env, p, rng: None,
+)
+
+
+# ---------------------------------------------------------------------- mixed
+MIXABLE = ("slow_leader", "fast_approach", "dense", "stalled", "signal")
+
+
+def _draw_mixed(cfg: dict, rng: Rng) -> dict:
+    name = MIXABLE[int(rng.integers(len(MIXABLE)))]
+    fam = FAMILIES[name]
+    n = cfg["lanes_count"]
+    sub = {**copy.deepcopy(fam.defaults), **{k: v for k, v in cfg.items() if k in COMMON_DEFAULTS}}
+    top, step = _u(rng, [26.0, 32.0]), _u(rng, [2.0, 5.0])
+    sub["speed_limits"] = [round(top - step * i, 1) for i in range(n)]
+    if name == "dense":
+        sub["traffic_density"] = _u(rng, [2.5, 3.5])
+    else:
+        sub["traffic_density"] = _u(rng, [0.4, 1.0])
+    sub = validate_config(sub, {**COMMON_DEFAULTS, **fam.defaults})
+    _, params = fam.draw(sub, rng)
+    params["family"] = name
+    return params
+
+
+def _populate_mixed(env, p: dict, rng: Rng) -> None:
+    FAMILIES[p["family"]].populate_fn(env, p, rng)
+
+
+MIXED = Family("mixed", {}, _draw_mixed, _populate_mixed)
+
+FAMILIES: dict[str, Family] = {f.name: f for f in (SLOW_LEADER, FAST_APPROACH, DENSE, STALLED, SIGNAL, MIXED)}

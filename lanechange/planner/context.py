@@ -1,0 +1,213 @@
+"""What the planner needs to know about a scene: :class:`PlannerContext`.
+
+:meth:`PlannerContext.from_scene` turns a :class:`~lanechange.scene.Scene` and the predicted
+neighbour trajectories (B, N, T, 3) into the tensors the objective reads:
+
+* for every candidate lane (slot 0/1/2 = alpha -1/0/+1): its centreline, availability and speed
+  limit;
+* the **leading vehicle** (LV) of each lane: the nearest neighbour in that lane whose centre is
+  ahead of the ego's centre (x >= 0) at the current time;
+* the **vehicle approaching from behind** (NV) in each adjacent lane (slots 0 and 2): the nearest
+  neighbour in that lane with x < 0;
+* their future positions, taken from the predictions (this is where prediction meets planning),
+  and their longitudinal velocities, by finite differences of the predicted positions (the first
+  difference starts from the neighbour's current position in the scene);
+* every neighbour's predicted position and size, for the collision hinge;
+* the stop line, active only where the signal is red and the line lies ahead.
+
+A neighbour belongs to lane k when its lateral distance to the lane's centreline is at most half
+the lane width (nearest lane wins). Selection is done once, at the current time, and is not
+differentiated; the selected vehicles' futures are gathered from the predictions differentiably,
+so gradients of the plan reach the predictor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+from lanechange.dynamics import DT
+from lanechange.scene import LANE_SLOTS, Scene
+
+
+class PlannerInputError(ValueError):
+    """A planner input has the wrong shape, dtype or content; the message names the tensor."""
+
+
+def check_tensor(name: str, t, shape: tuple, dtype: torch.dtype | None = None, float_ok: bool = True) -> None:
+    """Raise :class:`PlannerInputError` naming ``name`` unless ``t`` is a tensor of ``shape``.
+
+    ``shape`` entries of ``None`` match any size. ``dtype`` (if given) must match exactly.
+    """
+    if not isinstance(t, torch.Tensor):
+        raise PlannerInputError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape)):
+        want = "x".join("?" if s is None else str(s) for s in shape)
+        raise PlannerInputError(f"{name} has shape {tuple(t.shape)}, expected ({want})")
+    if float_ok and not t.is_floating_point():
+        raise PlannerInputError(f"{name} must be a float tensor, got {t.dtype}")
+    if dtype is not None and t.dtype != dtype:
+        raise PlannerInputError(f"{name} is {t.dtype} but the scene is {dtype}")
+    if float_ok and not torch.isfinite(t).all():
+        raise PlannerInputError(f"{name} contains NaN or infinite values")
+
+
+def lateral_offsets(points: torch.Tensor, lanes: torch.Tensor) -> torch.Tensor:
+    """Signed lateral offset (left positive) of ``points`` (B, Q, 2) to each lane (B, 3, P, 3).
+
+    Uses the nearest polyline segment (distance to the clamped segment), measured along that
+    segment's left normal. Returns (B, 3, Q).
+    """
+    a = lanes[:, :, :-1, None, :2]  # (B,3,S,1,2)
+    d = lanes[:, :, 1:, None, :2] - a
+    p = points[:, None, None]  # (B,1,1,Q,2)
+    seg2 = (d * d).sum(-1).clamp_min(1e-9)
+    rel = p - a
+    tt = ((rel * d).sum(-1) / seg2).clamp(0.0, 1.0)
+    dist2 = ((rel - tt[..., None] * d) ** 2).sum(-1)  # (B,3,S,Q)
+    idx = dist2.argmin(dim=2, keepdim=True)  # (B,3,1,Q)
+    seg = torch.gather(d.expand(-1, -1, -1, points.shape[1], -1), 2, idx[..., None].expand(-1, -1, -1, -1, 2)).squeeze(2)
+    rel_s = torch.gather(rel, 2, idx[..., None].expand(-1, -1, -1, -1, 2)).squeeze(2)  # (B,3,Q,2)
+    n = torch.stack((-seg[..., 1], seg[..., 0]), -1)
+    n = n / torch.linalg.vector_norm(n, dim=-1, keepdim=True).clamp_min(1e-9)
+    return (rel_s * n).sum(-1)
+
+
+@dataclass
+class PlannerContext:
+    """Everything the objective reads, batched. Shapes: B batch, T horizon, N neighbours, P points.
+
+    x0              (B, 4)       ego state (x, y, heading, speed)
+    ego_length      (B,)         m
+    ego_width       (B,)         m
+    lanes           (B, 3, P, 3) centrelines (x, y, heading); slot 0/1/2 = alpha -1/0/+1
+    lane_mask       (B, 3)       bool, the lane exists
+    speed_limit     (B, 3)       m/s
+    lv_pos          (B, 3, T, 2) predicted position of each lane's leading vehicle
+    lv_vel          (B, 3, T)    its longitudinal velocity (finite differences)
+    lv_mask         (B, 3)       bool, the lane has a leading vehicle
+    lv_length       (B, 3)       m
+    nv_pos, nv_vel, nv_mask, nv_length: the same for the vehicle approaching from behind
+                                 (slot 1 is always masked: only adjacent lanes have one)
+    obs_pos         (B, N, T, 2) every neighbour's predicted position (collision hinge)
+    obs_size        (B, N, 2)    length, width
+    obs_mask        (B, N)       bool
+    stop_x          (B,)         x of the stop line
+    stop_active     (B,)         bool: red signal and the line ahead of the ego
+    """
+
+    x0: torch.Tensor
+    ego_length: torch.Tensor
+    ego_width: torch.Tensor
+    lanes: torch.Tensor
+    lane_mask: torch.Tensor
+    speed_limit: torch.Tensor
+    lv_pos: torch.Tensor
+    lv_vel: torch.Tensor
+    lv_mask: torch.Tensor
+    lv_length: torch.Tensor
+    nv_pos: torch.Tensor
+    nv_vel: torch.Tensor
+    nv_mask: torch.Tensor
+    nv_length: torch.Tensor
+    obs_pos: torch.Tensor
+    obs_size: torch.Tensor
+    obs_mask: torch.Tensor
+    stop_x: torch.Tensor
+    stop_active: torch.Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return self.x0.shape[0]
+
+    @property
+    def horizon(self) -> int:
+        return self.lv_pos.shape[2]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.x0.dtype
+
+    def __getitem__(self, index) -> "PlannerContext":
+        if isinstance(index, int):
+            index = slice(index, index + 1) if index != -1 else slice(-1, None)
+        return PlannerContext(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+    @staticmethod
+    def from_scene(scene: Scene, predictions: torch.Tensor, dt: float = DT) -> "PlannerContext":
+        """Pick each lane's LV and NV from ``scene`` and take their futures from ``predictions``.
+
+        ``predictions`` (B, N, T, 3) = predicted (x, y, heading) of the scene's neighbours in the
+        ego frame, T steps of ``dt`` after the current time (e.g. the predictor's output, or
+        :func:`lanechange.scene.constant_velocity_prediction`). Raises
+        :class:`PlannerInputError` (a ValueError) naming any bad tensor.
+        """
+        if not isinstance(scene, Scene):
+            raise PlannerInputError(f"scene must be a lanechange.scene.Scene, got {type(scene).__name__}")
+        scene.validate()
+        B, N = scene.neighbor_history.shape[:2]
+        dtype = scene.ego_history.dtype
+        check_tensor("predictions", predictions, (B, N, None, 3), dtype)
+        T = predictions.shape[2]
+        if T < 1:
+            raise PlannerInputError("predictions has shape with T=0 steps; need at least one")
+
+        now = scene.neighbor_history[:, :, -1]  # (B,N,5)
+        present = scene.neighbor_mask  # (B,N)
+        lanes = scene.lanes
+        lane_mask = scene.lane_mask
+        with torch.no_grad():
+            off = lateral_offsets(now[..., :2], lanes).abs()  # (B,3,N)
+            inside = (off <= scene.lane_width[:, :, None] / 2) & lane_mask[:, :, None] & present[:, None, :]
+            off = torch.where(inside, off, torch.full_like(off, float("inf")))
+            best_lane = off.argmin(dim=1)  # (B,N)
+            in_lane = inside.any(dim=1)
+            member = (best_lane[:, None, :] == torch.arange(LANE_SLOTS, device=best_lane.device)[None, :, None]) & in_lane[:, None, :]
+            x = now[..., 0][:, None, :].expand(-1, LANE_SLOTS, -1)  # (B,3,N)
+            big = torch.full_like(x, float("inf"))
+            ahead = member & (x >= 0)
+            behind = member & (x < 0)
+            lv_key = torch.where(ahead, x, big)
+            nv_key = torch.where(behind, -x, big)
+            lv_idx = lv_key.argmin(dim=-1)  # (B,3)
+            nv_idx = nv_key.argmin(dim=-1)
+            lv_mask = ahead.any(dim=-1)
+            nv_mask = behind.any(dim=-1)
+            nv_mask[:, 1] = False
+
+        # finite-difference velocities of every neighbour, from its current position
+        prev = torch.cat((now[:, :, None, :2], predictions[:, :, :-1, :2]), dim=2)
+        vel_x = (predictions[..., 0] - prev[..., 0]) / dt  # (B,N,T)
+
+        def gather(idx):
+            pos = torch.gather(predictions[..., :2], 1, idx[:, :, None, None].expand(-1, -1, T, 2))
+            vel = torch.gather(vel_x, 1, idx[:, :, None].expand(-1, -1, T))
+            length = torch.gather(scene.neighbor_size[..., 0], 1, idx)
+            return pos, vel, length
+
+        lv_pos, lv_vel, lv_len = gather(lv_idx)
+        nv_pos, nv_vel, nv_len = gather(nv_idx)
+        ego = scene.ego_state
+        stop_active = scene.stop_line_mask & scene.signal_red & (scene.stop_line[:, 0] > 0)
+        return PlannerContext(
+            x0=ego,
+            ego_length=scene.ego_size[:, 0],
+            ego_width=scene.ego_size[:, 1],
+            lanes=lanes,
+            lane_mask=lane_mask,
+            speed_limit=scene.lane_speed_limit,
+            lv_pos=lv_pos,
+            lv_vel=lv_vel,
+            lv_mask=lv_mask,
+            lv_length=lv_len,
+            nv_pos=nv_pos,
+            nv_vel=nv_vel,
+            nv_mask=nv_mask,
+            nv_length=nv_len,
+            obs_pos=predictions[..., :2],
+            obs_size=scene.neighbor_size,
+            obs_mask=present,
+            stop_x=scene.stop_line[:, 0],
+            stop_active=stop_active,
+        )

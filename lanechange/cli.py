@@ -1,0 +1,81 @@
+"""Small helpers shared by the command-line tools: clean errors, path checks, JSON arguments."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+
+class UsageError(ValueError):
+    """Bad input from the user; printed as one line, no traceback."""
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """Exception types that are the user's input, not our bug: reported without a traceback."""
+    from agents import UnknownAgentError
+    from envs.config import ConfigError
+    from lanechange.scene import SceneError
+
+    return (UsageError, ConfigError, UnknownAgentError, SceneError, FileNotFoundError)
+
+
+def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> None:
+    """Run ``main``; turn user errors into 'error: ...' on stderr with exit code 2."""
+    try:
+        code = main(argv)
+    except user_errors() as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("interrupted; completed work is kept", file=sys.stderr)
+        sys.exit(130)
+    sys.exit(code or 0)
+
+
+def parse_json_object(text: str | None, what: str) -> dict[str, Any]:
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise UsageError(f"{what} is not valid JSON ({exc.msg} at character {exc.pos}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise UsageError(f"{what} must be a JSON object like '{{\"lanes_count\": 4}}', got {text!r}")
+    return value
+
+
+def ensure_writable_dir(path: str | os.PathLike) -> Path:
+    """Create ``path`` as a directory if needed and check that files can be written in it."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise UsageError(f"cannot write to output directory '{p}': {exc.strerror or exc}") from None
+    return p
+
+
+def ensure_writable_file(path: str | os.PathLike) -> Path:
+    """Check that ``path`` can be created (its folder is made if needed) before any work starts."""
+    p = Path(path)
+    ensure_writable_dir(p.parent if str(p.parent) else ".")
+    if p.exists() and (p.is_dir() or not os.access(p, os.W_OK)):
+        raise UsageError(f"cannot write to '{p}': it is a directory or read-only")
+    return p
+
+
+def git_commit() -> str | None:
+    """The commit of the working tree, or None outside a git checkout."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).resolve().parent)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.CalledProcessError):
+        return None

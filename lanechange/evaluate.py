@@ -1,0 +1,184 @@
+"""Closed-loop evaluation: every agent on the same scenario seeds, with intervals.
+
+    python -m lanechange.evaluate --agents idm --scenario mixed --episodes 50 --seed 1000 \
+        --out results/x [--workers 2] [--scenario-config '{"lanes_count": 4}']
+
+Writes ``OUT/results.json`` (schema below), ``OUT/report.md`` and ``OUT/episodes.jsonl`` (one line
+per finished episode; an interrupted run with the same arguments continues from it).
+
+results.json schema (version 1):
+    {"schema": 1, "scenario", "scenario_config", "seed", "episodes", "agents": [names],
+     "lanechange_version", "git_commit", "command",
+     "results": {agent: {"episodes": [{"seed", "family", <metric>: value, ...}],
+                         "aggregate": {<key>: {"mean", "ci95": [lo, hi], "n"}}}},
+     "errors": [{"agent", "seed", "error"}]}
+Aggregate keys: see lanechange.metrics.AGGREGATE_KEYS (later issues add keys; agents may add
+per-episode keys, which are aggregated too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import traceback
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+import lanechange
+from lanechange.cli import UsageError, ensure_writable_dir, git_commit, parse_json_object, run_cli
+from lanechange.metrics import AGGREGATE_KEYS, aggregate, format_cell
+
+SCHEMA_VERSION = 1
+REPORT_KEYS = list(AGGREGATE_KEYS)
+
+_CACHE: dict[tuple, tuple] = {}
+
+
+def _task(args: tuple[str, str, str, int]) -> dict[str, Any]:
+    """Worker: one (agent, seed) episode. Errors are returned, not raised, with their seed."""
+    agent_name, scenario, config_json, seed = args
+    from lanechange.harness import make_agent_env, run_episode
+
+    try:
+        key = (agent_name, scenario, config_json)
+        if key not in _CACHE:
+            _CACHE[key] = make_agent_env(agent_name, scenario, json.loads(config_json))
+        agent, env = _CACHE[key]
+        record, _ = run_episode(agent, env, seed)
+        return {"agent": agent_name, **record}
+    except Exception as exc:  # noqa: BLE001 - reported with its seed; the other results are kept
+        return {"agent": agent_name, "seed": seed, "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=4)}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from agents import AGENTS
+    from envs import SCENARIOS
+
+    p = argparse.ArgumentParser(prog="python -m lanechange.evaluate", description="Run agents on the same scenario seeds; write results.json and report.md.")
+    p.add_argument("--agents", default="idm", help=f"comma-separated agent names ({', '.join(AGENTS)}); default idm")
+    p.add_argument("--scenario", default="mixed", help=f"scenario name ({', '.join(SCENARIOS)}) or gymnasium id; default mixed")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per agent (seeds SEED .. SEED+EPISODES-1); default 50")
+    p.add_argument("--seed", type=int, default=1000, help="first episode seed; default 1000")
+    p.add_argument("--out", default="results/eval", help="output directory; default results/eval")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes; default 1")
+    p.add_argument("--scenario-config", default=None, help="JSON object overriding scenario config keys, e.g. '{\"lanes_count\": 4}'")
+    return p
+
+
+def validate_inputs(agents: list[str], scenario: str, config: dict) -> None:
+    """Fail fast, before any simulation: unknown names or config keys give a clear error."""
+    from agents import make_agent
+    from envs import make_env, scenario_id
+
+    scenario_id(scenario)
+    for name in agents:
+        make_agent(name)
+    make_env(scenario, config).close()
+
+
+def write_outputs(out: Path, meta: dict[str, Any], records: list[dict[str, Any]], agents: list[str]) -> dict[str, Any]:
+    results: dict[str, Any] = {}
+    errors = []
+    for name in agents:
+        eps = sorted((r for r in records if r["agent"] == name and "error" not in r), key=lambda r: r["seed"])
+        errors += [{k: r[k] for k in ("agent", "seed", "error")} for r in records if r["agent"] == name and "error" in r]
+        eps = [{k: v for k, v in r.items() if k != "agent"} for r in eps]
+        results[name] = {"episodes": eps, "aggregate": aggregate(eps)}
+    doc = {**meta, "results": results, "errors": sorted(errors, key=lambda e: (e["agent"], e["seed"]))}
+    (out / "results.json").write_text(json.dumps(doc, indent=1))
+    (out / "report.md").write_text(render_report(doc))
+    return doc
+
+
+def render_report(doc: dict[str, Any]) -> str:
+    lines = [
+        f"# Evaluation: {doc['scenario']}, {doc['episodes']} episodes from seed {doc['seed']}",
+        "",
+        f"Command: `{doc['command']}`  ",
+        f"Commit: `{doc['git_commit']}`, lanechange {doc['lanechange_version']}",
+        "",
+        "Each cell: mean [95% bootstrap interval].",
+        "",
+    ]
+    keys = [k for k in REPORT_KEYS if any(k in r["aggregate"] for r in doc["results"].values())]
+    lines.append("| agent | " + " | ".join(keys) + " |")
+    lines.append("|---" * (len(keys) + 1) + "|")
+    for name, r in doc["results"].items():
+        lines.append(f"| {name} | " + " | ".join(format_cell(r["aggregate"].get(k)) for k in keys) + " |")
+    lines += ["", "Metrics: " + "; ".join(f"`{k}` {AGGREGATE_KEYS[k][1]}" for k in keys) + "."]
+    if doc["errors"]:
+        lines += ["", "## Failed episodes", ""] + [f"- {e['agent']} seed {e['seed']}: {e['error']}" for e in doc["errors"]]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    agents = [a.strip() for a in args.agents.split(",") if a.strip()]
+    if not agents:
+        raise UsageError("--agents needs at least one agent name")
+    if args.episodes < 1:
+        raise UsageError("--episodes must be at least 1")
+    if args.workers < 1:
+        raise UsageError("--workers must be at least 1")
+    config = parse_json_object(args.scenario_config, "--scenario-config")
+    validate_inputs(agents, args.scenario, config)
+    out = ensure_writable_dir(args.out)
+
+    meta = {
+        "schema": SCHEMA_VERSION,
+        "scenario": args.scenario,
+        "scenario_config": config,
+        "seed": args.seed,
+        "episodes": args.episodes,
+        "agents": agents,
+        "lanechange_version": lanechange.__version__,
+        "git_commit": git_commit(),
+        "command": "python -m lanechange.evaluate " + " ".join(sys.argv[1:] if argv is None else argv),
+    }
+    run_key = {k: meta[k] for k in ("scenario", "scenario_config", "seed", "episodes", "agents")}
+    journal = out / "episodes.jsonl"
+    key_file = out / "run.json"
+    records: list[dict[str, Any]] = []
+    if journal.exists() and key_file.exists() and json.loads(key_file.read_text()) == run_key:
+        records = [json.loads(line) for line in journal.read_text().splitlines() if line.strip()]
+        records = [r for r in records if "error" not in r]
+        if records:
+            print(f"resuming: {len(records)} episodes already done in {journal}", file=sys.stderr)
+    else:
+        journal.write_text("")
+    key_file.write_text(json.dumps(run_key))
+    journal.write_text("".join(json.dumps(r) + "\n" for r in records))
+
+    done = {(r["agent"], r["seed"]) for r in records}
+    config_json = json.dumps(config, sort_keys=True)
+    tasks = [(a, args.scenario, config_json, s) for a in agents for s in range(args.seed, args.seed + args.episodes) if (a, s) not in done]
+    with open(journal, "a") as fh, tqdm(total=len(tasks), desc="episodes", unit="ep", disable=None) as bar:
+        def collect(rec: dict[str, Any]) -> None:
+            records.append(rec)
+            fh.write(json.dumps(rec) + "\n")
+            fh.flush()
+            bar.update(1)
+            if "error" in rec:
+                tqdm.write(f"episode failed: agent {rec['agent']} seed {rec['seed']}: {rec['error']}", file=sys.stderr)
+
+        if args.workers == 1:
+            for t in tasks:
+                collect(_task(t))
+        else:
+            with mp.get_context("spawn").Pool(args.workers) as pool:
+                for rec in pool.imap_unordered(_task, tasks):
+                    collect(rec)
+    doc = write_outputs(out, meta, records, agents)
+    print((out / "report.md").read_text())
+    if doc["errors"]:
+        print(f"{len(doc['errors'])} episode(s) failed; see {out / 'results.json'}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    run_cli(main)

@@ -1,0 +1,42 @@
+"""Running one agent for one episode of one scenario seed: the loop every tool shares."""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from agents import make_agent
+from envs import make_env
+
+
+def make_agent_env(agent_name: str, scenario: str, scenario_config: dict | None = None, render_mode: str | None = None, **agent_kwargs):
+    """The agent, and its env built with the action type the agent needs."""
+    agent = make_agent(agent_name, **agent_kwargs)
+    config = {**(scenario_config or {}), "action_type": agent.action_type}
+    return agent, make_env(scenario, config, render_mode=render_mode)
+
+
+def run_episode(agent, env, seed: int, on_step: Callable[[Any, Any, dict], None] | None = None) -> tuple[dict[str, Any], list[dict]]:
+    """Run one episode; returns the episode record (metrics, seed, family) and the per-step infos.
+
+    ``on_step(env, agent, info)`` is called after reset and after every step (for rendering).
+    """
+    from lanechange.metrics import episode_metrics
+
+    obs, info = env.reset(seed=seed)
+    agent.reset(env)
+    infos = [info]
+    if on_step:
+        on_step(env, agent, info)
+    done = False
+    while not done:
+        action = agent.act(env, obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        infos.append(info)
+        if on_step:
+            on_step(env, agent, info)
+        done = terminated or truncated
+    extra = agent.episode_metrics() if hasattr(agent, "episode_metrics") else {}
+    record = {"seed": int(seed), "family": env.unwrapped.family}
+    record.update(episode_metrics(infos, solver_failures=int(extra.get("solver_failures", 0))))
+    record.update(extra)
+    return record, infos

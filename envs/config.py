@@ -34,7 +34,7 @@ COMMON_DEFAULTS: dict[str, Any] = {
     "collision_penalty": -1.0,  # reward terms (used by RL agents)
     "speeding_penalty": -0.5,
     "screen_width": 900,
-    "screen_height": 220,
+    "screen_height": 160,
     "scaling": 5.0,
 }
 
@@ -90,7 +90,11 @@ def validate_config(config: dict[str, Any], defaults: dict[str, Any]) -> dict[st
         need(isinstance(r, (list, tuple)) and len(r) == 2 and r[0] < r[1], key, "must be [low, high] with low < high")
     need(out["acceleration_range"][0] < 0 < out["acceleration_range"][1], "acceleration_range", "must include 0")
     need(isinstance(out["traffic_density"], (int, float)) and 0 <= out["traffic_density"] <= 5, "traffic_density", "must be in [0, 5]")
-    need(out["ego_lane"] is None or (isinstance(out["ego_lane"], int) and 0 <= out["ego_lane"] < n), "ego_lane", f"must be None or 0..{n - 1}")
+    need(
+        out["ego_lane"] is None or (isinstance(out["ego_lane"], int) and 0 <= out["ego_lane"] < n),
+        "ego_lane",
+        f"must be None or 0..{n - 1}",
+    )
     for key in ("idm", "ego_idm"):
         params = out[key]
         if key == "ego_idm" and params is None:
@@ -102,7 +106,11 @@ def validate_config(config: dict[str, Any], defaults: dict[str, Any]) -> dict[st
     for key, default in defaults.items():  # family ranges: [low, high]
         if key not in COMMON_DEFAULTS and isinstance(default, list) and len(default) == 2:
             r = out[key]
-            need(isinstance(r, (list, tuple)) and len(r) == 2 and all(isinstance(v, (int, float)) for v in r) and r[0] <= r[1], key, "must be [low, high] with low <= high")
+            need(
+                isinstance(r, (list, tuple)) and len(r) == 2 and all(isinstance(v, (int, float)) for v in r) and r[0] <= r[1],
+                key,
+                "must be [low, high] with low <= high",
+            )
     sig = out["signal"]
     if sig is not None:
         need(isinstance(sig, dict), "signal", "must be None or a dict with position, red, green, offset")

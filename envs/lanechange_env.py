@@ -25,7 +25,14 @@ from lanechange.scene import HISTORY_STEPS
 
 DISCRETE_TARGET_SPEEDS = [0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0]
 # highway-env keys that pass through unvalidated (rendering and manual control)
-PASSTHROUGH_KEYS = ("offscreen_rendering", "real_time_rendering", "manual_control", "centering_position", "render_agent", "show_trajectories")
+PASSTHROUGH_KEYS = (
+    "offscreen_rendering",
+    "real_time_rendering",
+    "manual_control",
+    "centering_position",
+    "render_agent",
+    "show_trajectories",
+)
 SPEEDING_MARGIN = 1.0  # m/s over the limit that counts as speeding
 MIN_SPAWN_GAP = 25.0  # m between vehicles of one lane when traffic is placed
 
@@ -53,12 +60,26 @@ class LaneObservation(ObservationType):
         net: StraightNetwork = env.road.network
         w = net.lane_width
         lane = ego.lane_index[2]
-        obs[0] = (1.0, lane / max(net.lanes_count - 1, 1), -(ego.position[1] - lane * w) / w, ego.speed / 40.0, -ego.heading, ego.lane.speed_limit / 40.0)
+        obs[0] = (
+            1.0,
+            lane / max(net.lanes_count - 1, 1),
+            -(ego.position[1] - lane * w) / w,
+            ego.speed / 40.0,
+            -ego.heading,
+            ego.lane.speed_limit / 40.0,
+        )
         others = [v for v in env.road.vehicles if v is not ego]
         others.sort(key=lambda v: abs(v.position[0] - ego.position[0]))
         for i, v in enumerate(others[: self.vehicles]):
             vel = v.velocity - ego.velocity
-            obs[i + 1] = (1.0, (v.position[0] - ego.position[0]) / 100.0, -(v.position[1] - ego.position[1]) / w, vel[0] / 40.0, -vel[1] / 40.0, v.lane.speed_limit / 40.0)
+            obs[i + 1] = (
+                1.0,
+                (v.position[0] - ego.position[0]) / 100.0,
+                -(v.position[1] - ego.position[1]) / w,
+                vel[0] / 40.0,
+                -vel[1] / 40.0,
+                v.lane.speed_limit / 40.0,
+            )
         return np.clip(obs, -5.0, 5.0)
 
 
@@ -97,7 +118,11 @@ class LaneChangeEnv(AbstractEnv):
             }
         else:
             action = {"type": "DiscreteMetaAction", "target_speeds": DISCRETE_TARGET_SPEEDS}
-        return {"action": action, "observation": {"type": "LaneObservation", "vehicles": config["observation_vehicles"]}, "offscreen_rendering": True}
+        return {
+            "action": action,
+            "observation": {"type": "LaneObservation", "vehicles": config["observation_vehicles"]},
+            "offscreen_rendering": True,
+        }
 
     def configure(self, config: dict | None) -> None:
         """Validate ``config`` (only the keys of :meth:`user_defaults` plus rendering keys) and apply it."""
@@ -132,7 +157,11 @@ class LaneChangeEnv(AbstractEnv):
         cfg = self.params["config"]  # the effective config (Mixed randomizes it)
         self.effective_config = cfg
         sig = cfg["signal"]
-        signal = TrafficSignal(x=float(sig["position"]), red=float(sig["red"]), green=float(sig["green"]), offset=float(sig["offset"])) if sig else None
+        signal = (
+            TrafficSignal(x=float(sig["position"]), red=float(sig["red"]), green=float(sig["green"]), offset=float(sig["offset"]))
+            if sig
+            else None
+        )
         network = StraightNetwork(cfg["speed_limits"], cfg["lane_width"])
         self.road = StraightRoad(network, np_random=self.np_random, signal=signal)
         lane = self.params["ego_lane"]
@@ -159,7 +188,9 @@ class LaneChangeEnv(AbstractEnv):
         self.last_red_violation = False
         self.red_violations = 0
 
-    def add_traffic(self, lane: int, x: float, speed_factor: float, speed: float | None = None, lane_change: bool = True, key: bool = False) -> TrafficVehicle:
+    def add_traffic(
+        self, lane: int, x: float, speed_factor: float, speed: float | None = None, lane_change: bool = True, key: bool = False
+    ) -> TrafficVehicle:
         """Put an IDM/MOBIL vehicle on ``lane`` at ``x`` (world metres; the ego starts at 0)."""
         net: StraightNetwork = self.road.network
         limit = self.effective_config["speed_limits"][lane]
@@ -280,7 +311,11 @@ class LaneChangeEnv(AbstractEnv):
 
     def _reward(self, action) -> float:
         r = self._rewards(action)
-        return float(r["progress"] * r["on_road"] + self.config["collision_penalty"] * r["collision"] + self.config["speeding_penalty"] * r["speeding"])
+        return float(
+            r["progress"] * r["on_road"]
+            + self.config["collision_penalty"] * r["collision"]
+            + self.config["speeding_penalty"] * r["speeding"]
+        )
 
     def front_vehicle(self) -> Vehicle | None:
         return self.road.neighbour_vehicles(self.vehicle, self.vehicle.lane_index)[0]

@@ -9,12 +9,13 @@ exclusion zones ``(lane, x_from, x_to)`` relative to the ego.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from envs.config import ConfigError, validate_config, COMMON_DEFAULTS
+from envs.config import COMMON_DEFAULTS, ConfigError, validate_config
 
 Rng = np.random.Generator
 
@@ -119,7 +120,13 @@ def _populate_fast_approach(env, p: dict, rng: Rng) -> None:
 
 FAST_APPROACH = Family(
     "fast_approach",
-    {"leader_gap": [35.0, 60.0], "leader_speed_factor": [0.4, 0.6], "approach_gap": [15.0, 40.0], "approach_speed_factor": [1.0, 1.0], "traffic_density": 0.5},
+    {
+        "leader_gap": [35.0, 60.0],
+        "leader_speed_factor": [0.4, 0.6],
+        "approach_gap": [15.0, 40.0],
+        "approach_speed_factor": [1.0, 1.0],
+        "traffic_density": 0.5,
+    },
     _draw_fast_approach,
     _populate_fast_approach,
 )
@@ -152,7 +159,12 @@ def _draw_signal(cfg: dict, rng: Rng) -> dict:
     cfg = dict(cfg)
     if cfg["signal"] is None:
         red, green = _u(rng, cfg["signal_red"]), _u(rng, cfg["signal_green"])
-        cfg["signal"] = {"position": _u(rng, cfg["signal_position"]), "red": red, "green": green, "offset": float(rng.uniform(0, red + green))}
+        cfg["signal"] = {
+            "position": _u(rng, cfg["signal_position"]),
+            "red": red,
+            "green": green,
+            "offset": float(rng.uniform(0, red + green)),
+        }
     return {"ego_lane": _ego_lane(cfg, rng), "exclusions": [], "config": cfg}
 
 

@@ -84,7 +84,15 @@ class TrafficVehicle(IDMVehicle):
             self.speed = 0.0
 
 
-class EgoVehicle(TrafficVehicle):
+class EgoColour:
+    """The ego is drawn green, red once crashed (highway-env reads ``vehicle.color``)."""
+
+    @property
+    def color(self) -> tuple[int, int, int]:
+        return (200, 0, 0) if self.crashed else (50, 200, 0)
+
+
+class EgoVehicle(EgoColour, TrafficVehicle):
     """The controlled vehicle for continuous actions: it executes the (acceleration, steering) it is
     given and holds it between policy steps. :meth:`decide` gives the IDM/MOBIL command instead."""
 
@@ -97,7 +105,7 @@ class EgoVehicle(TrafficVehicle):
             Vehicle.act(self, action)
 
 
-class EgoMDPVehicle(MDPVehicle):
+class EgoMDPVehicle(EgoColour, MDPVehicle):
     """The controlled vehicle for DiscreteMetaAction (RL agents): highway-env's MDPVehicle, no reversing."""
 
     MIN_SPEED = 0.0

@@ -58,7 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     from agents import AGENTS
     from envs import SCENARIOS
 
-    p = argparse.ArgumentParser(prog="python -m lanechange.evaluate", description="Run agents on the same scenario seeds; write results.json and report.md.")
+    p = argparse.ArgumentParser(
+        prog="python -m lanechange.evaluate", description="Run agents on the same scenario seeds; write results.json and report.md."
+    )
     p.add_argument("--agents", default="idm", help=f"comma-separated agent names ({', '.join(AGENTS)}); default idm")
     p.add_argument("--scenario", default="mixed", help=f"scenario name ({', '.join(SCENARIOS)}) or gymnasium id; default mixed")
     p.add_argument("--episodes", type=int, default=50, help="episodes per agent (seeds SEED .. SEED+EPISODES-1); default 50")
@@ -157,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     config_json = json.dumps(config, sort_keys=True)
     tasks = [(a, args.scenario, config_json, s) for a in agents for s in range(args.seed, args.seed + args.episodes) if (a, s) not in done]
     with open(journal, "a") as fh, tqdm(total=len(tasks), desc="episodes", unit="ep", disable=None) as bar:
+
         def collect(rec: dict[str, Any]) -> None:
             records.append(rec)
             fh.write(json.dumps(rec) + "\n")

@@ -8,7 +8,8 @@ lane_index, speeding, crashed, offroad, red_light_violation, headway_s.
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 import numpy as np
 
@@ -52,11 +53,13 @@ def episode_metrics(infos: list[dict[str, Any]], solver_failures: int = 0) -> di
         "red_light_violation": float(any(i["red_light_violation"] for i in steps)),
         "speeding_rate": float(np.mean([i["speeding"] for i in steps])),
         "completed": float(not (collision or offroad or solver_failures > 0)),
-        "lane_changes": float(sum(a != b for a, b in zip(lanes[:-1], lanes[1:]))),
+        "lane_changes": float(sum(a != b for a, b in zip(lanes[:-1], lanes[1:], strict=True))),
     }
 
 
-def bootstrap_ci(values: Iterable[float], samples: int = BOOTSTRAP_SAMPLES, seed: int = BOOTSTRAP_SEED, level: float = 0.95) -> tuple[float, float]:
+def bootstrap_ci(
+    values: Iterable[float], samples: int = BOOTSTRAP_SAMPLES, seed: int = BOOTSTRAP_SEED, level: float = 0.95
+) -> tuple[float, float]:
     """Percentile bootstrap interval of the mean; deterministic for a seed."""
     x = np.asarray(list(values), dtype=np.float64)
     x = x[np.isfinite(x)]
@@ -78,7 +81,9 @@ def aggregate(episodes: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         return out
     names = {k: ep_key for k, (ep_key, _) in AGGREGATE_KEYS.items()}
     known = set(names.values()) | {"seed", "steps"}
-    extra = sorted({k for ep in episodes for k, v in ep.items() if k not in known and isinstance(v, (int, float)) and not isinstance(v, bool)})
+    extra = sorted(
+        {k for ep in episodes for k, v in ep.items() if k not in known and isinstance(v, (int, float)) and not isinstance(v, bool)}
+    )
     names.update({k: k for k in extra})
     for key, ep_key in names.items():
         vals = [float(ep[ep_key]) for ep in episodes if isinstance(ep.get(ep_key), (int, float))]

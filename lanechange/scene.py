@@ -16,8 +16,8 @@ dataset reader both produce Scenes, everything else consumes them.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 import torch

@@ -1,0 +1,242 @@
+"""Watch and steer the testbed.
+
+    python -m lanechange.play [--agent idm] [--scenario mixed] [--seed 0]
+    python -m lanechange.play --headless --video videos/NAME.mp4 [--episodes N] [--agent A] [--scenario S] [--seed K]
+
+Keys in the window:
+    SPACE   pause / resume            .      single step while paused
+    N       restart with the next seed  R    restart the same seed
+    A       switch to the next agent   S     spawn a slow vehicle ahead of the ego
+    M       manual control on / off    arrows (manual): LEFT/RIGHT change lane, UP/DOWN target speed +-2 m/s
+    H       show / hide this help      Q, ESC  quit
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import numpy as np
+
+from lanechange.cli import UsageError, ensure_writable_file, parse_json_object, run_cli
+
+KEYS_HELP = __doc__.split("Keys in the window:")[1].strip("\n")
+DEFAULT_AGENT = "idm"
+MANUAL_GAIN = 1.0  # 1/s: acceleration per m/s of speed error in manual mode
+
+
+class Player:
+    """The play loop without the window: state, keys and one step at a time (tests drive it)."""
+
+    def __init__(
+        self, agent: str, scenario: str, seed: int, scenario_config: dict | None = None, agent_names: list[str] | None = None
+    ) -> None:
+        from agents import AGENTS
+
+        self.agent_names = agent_names or list(AGENTS)
+        if agent not in self.agent_names:
+            self.agent_names.insert(0, agent)
+        self.scenario, self.config, self.seed = scenario, scenario_config or {}, seed
+        self.paused = False
+        self.manual = False
+        self.show_help = False
+        self.quit = False
+        self.renderer = None
+        self._build(agent)
+
+    # ------------------------------------------------------------------ setup
+    def _build(self, agent_name: str) -> None:
+        from lanechange.harness import make_agent_env
+
+        if getattr(self, "env", None) is not None:
+            self.env.close()
+        self.agent_name = agent_name
+        self.agent, self.env = make_agent_env(agent_name, self.scenario, self.config)
+        self.renderer = None
+        self.restart(self.seed)
+
+    def restart(self, seed: int) -> None:
+        from envs.scene_extraction import ego_frame
+
+        self.seed = seed
+        self.obs, self.info = self.env.reset(seed=seed)
+        self.agent.reset(self.env)
+        self.done = False
+        self.plan, self.plan_frame = None, ego_frame(self.env)
+        ego = self.env.unwrapped.vehicle
+        self.manual_lane = ego.lane_index[2]
+        self.manual_speed = float(ego.speed)
+
+    # ------------------------------------------------------------------ keys
+    def handle_key(self, key: int) -> None:
+        import pygame
+
+        ego = self.env.unwrapped.vehicle
+        lanes = self.env.unwrapped.road.network.lanes_count
+        if key == pygame.K_SPACE:
+            self.paused = not self.paused
+        elif key == pygame.K_PERIOD:
+            if self.paused:
+                self.step(force=True)
+        elif key == pygame.K_n:
+            self.restart(self.seed + 1)
+        elif key == pygame.K_r:
+            self.restart(self.seed)
+        elif key == pygame.K_a:
+            i = self.agent_names.index(self.agent_name)
+            self._build(self.agent_names[(i + 1) % len(self.agent_names)])
+        elif key == pygame.K_s:
+            self.env.unwrapped.spawn_slow_vehicle_ahead()
+        elif key == pygame.K_m:
+            self.manual = not self.manual
+            self.manual_lane, self.manual_speed = ego.lane_index[2], float(ego.speed)
+        elif key == pygame.K_h:
+            self.show_help = not self.show_help
+        elif key in (pygame.K_q, pygame.K_ESCAPE):
+            self.quit = True
+        elif self.manual and key == pygame.K_LEFT:
+            self.manual_lane = max(self.manual_lane - 1, 0)
+        elif self.manual and key == pygame.K_RIGHT:
+            self.manual_lane = min(self.manual_lane + 1, lanes - 1)
+        elif self.manual and key == pygame.K_UP:
+            self.manual_speed = min(self.manual_speed + 2.0, 40.0)
+        elif self.manual and key == pygame.K_DOWN:
+            self.manual_speed = max(self.manual_speed - 2.0, 0.0)
+
+    # ------------------------------------------------------------------ stepping
+    def manual_action(self):
+        """The action that steers to the manual lane and tracks the manual speed."""
+        from agents.base import normalize_continuous
+
+        env = self.env.unwrapped
+        ego = env.vehicle
+        if env.config["action_type"] == "discrete":
+            if self.manual_lane != ego.target_lane_index[2]:
+                return 0 if self.manual_lane < ego.target_lane_index[2] else 2
+            return 3 if self.manual_speed > ego.speed + 2 else 4 if self.manual_speed < ego.speed - 2 else 1
+        steering = ego.steering_control(("0", "1", self.manual_lane))
+        return normalize_continuous(env, MANUAL_GAIN * (self.manual_speed - ego.speed), steering)
+
+    def step(self, force: bool = False) -> bool:
+        """Advance one policy step unless paused; on episode end restart with the next seed.
+        Returns True when a step was taken."""
+        from envs.scene_extraction import ego_frame
+
+        if self.quit or (self.paused and not force):
+            return False
+        if self.done:
+            self.restart(self.seed + 1)
+        frame = ego_frame(self.env)
+        if self.manual:
+            action = self.manual_action()
+            self.plan = None
+        else:
+            action = self.agent.act(self.env, self.obs)
+            self.plan = self.agent.plan_info
+        self.plan_frame = frame
+        self.obs, _, terminated, truncated, self.info = self.env.step(action)
+        self.done = terminated or truncated
+        return True
+
+    def render(self) -> np.ndarray:
+        from envs.rendering import Renderer, hud_lines
+
+        if self.renderer is None:
+            self.renderer = Renderer(self.env)
+        mode = "MANUAL " if self.manual else ""
+        mode += "PAUSED " if self.paused else ""
+        extra = KEYS_HELP.replace("\n", " |") if self.show_help else f"{mode}H: help"
+        return self.renderer.frame(self.plan, self.plan_frame, hud_lines(self.env, self.agent_name, self.seed, self.plan, extra))
+
+
+def record_video(player: Player, path: str, episodes: int, fps: int) -> int:
+    """Render ``episodes`` episodes headless into an mp4; returns the number of frames."""
+    import imageio.v2 as imageio
+    from tqdm import tqdm
+
+    frames = 0
+    with imageio.get_writer(path, fps=fps, macro_block_size=1, codec="libx264", quality=6) as writer:
+        for ep in range(episodes):
+            if ep:
+                player.restart(player.seed + 1)
+            writer.append_data(player.render())
+            frames += 1
+            steps = int(player.env.unwrapped.config["duration"] * player.env.unwrapped.config["policy_frequency"])
+            with tqdm(total=steps, desc=f"episode {ep + 1}/{episodes} seed {player.seed}", unit="step", disable=None, leave=False) as bar:
+                while not player.done:
+                    player.step()
+                    writer.append_data(player.render())
+                    frames += 1
+                    bar.update(1)
+    return frames
+
+
+def run_window(player: Player, fps: int) -> None:
+    import pygame
+
+    pygame.display.init()
+    first = player.render()
+    screen = pygame.display.set_mode((first.shape[1], first.shape[0]))
+    pygame.display.set_caption("lanechange: H for help")
+    clock = pygame.time.Clock()
+    while not player.quit:
+        for event in pygame.event.get():
+            if event.type == pygame.QUIT:
+                player.quit = True
+            elif event.type == pygame.KEYDOWN:
+                player.handle_key(event.key)
+        player.step()
+        frame = player.render()
+        screen.blit(pygame.surfarray.make_surface(frame.transpose(1, 0, 2)), (0, 0))
+        pygame.display.flip()
+        clock.tick(fps)
+    pygame.quit()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from agents import AGENTS
+    from envs import SCENARIOS
+
+    p = argparse.ArgumentParser(
+        prog="python -m lanechange.play",
+        description="Watch and steer the testbed in a window, or render a video headless.",
+        epilog="Keys in the window:\n" + KEYS_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--agent", default=DEFAULT_AGENT, help=f"agent ({', '.join(AGENTS)}); default {DEFAULT_AGENT}")
+    p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
+    p.add_argument("--seed", type=int, default=0, help="first episode seed; default 0")
+    p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides")
+    p.add_argument("--headless", action="store_true", help="no window: render offscreen into --video")
+    p.add_argument("--video", default=None, help="mp4 path for --headless (e.g. videos/demo.mp4)")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to record with --headless; default 1")
+    p.add_argument("--fps", type=int, default=10, help="frames per second (the policy runs at 10 Hz); default 10")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    config = parse_json_object(args.scenario_config, "--scenario-config")
+    if args.headless and not args.video:
+        raise UsageError("--headless needs --video PATH.mp4")
+    if args.video:
+        if not args.video.endswith(".mp4"):
+            raise UsageError(f"--video must name an .mp4 file, got '{args.video}'")
+        ensure_writable_file(args.video)
+    if args.episodes < 1:
+        raise UsageError("--episodes must be at least 1")
+    if args.headless:
+        os.environ["SDL_VIDEODRIVER"] = "offscreen"
+    elif not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise UsageError("no display found; use --headless --video videos/NAME.mp4")
+    player = Player(args.agent, args.scenario, args.seed, config)
+    if args.headless:
+        frames = record_video(player, args.video, args.episodes, args.fps)
+        print(f"wrote {args.video}: {frames} frames, {frames / args.fps:.1f} s at {args.fps} fps")
+    else:
+        run_window(player, args.fps)
+    return 0
+
+
+if __name__ == "__main__":
+    run_cli(main)

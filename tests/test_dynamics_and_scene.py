@@ -1,0 +1,68 @@
+import numpy as np
+import pytest
+import torch
+
+from lanechange import dynamics
+from lanechange.scene import Scene, SceneError, constant_velocity_prediction, ego_to_world, make_straight_scene, world_to_ego
+
+
+def test_rollout_matches_stepwise_eq2_and_inverts():
+    torch.manual_seed(0)
+    x0 = torch.tensor([[0.0, 0.0, 0.1, 15.0], [5.0, -2.0, -0.2, 3.0]], dtype=torch.float64)
+    u = torch.stack((torch.randn(2, 30) * 2, torch.randn(2, 30) * 0.05), dim=-1).double()
+    states = dynamics.rollout(x0, u)
+    s = x0
+    for t in range(30):
+        s = dynamics.step(s, u[:, t])
+        assert torch.allclose(s, states[:, t], atol=1e-9)
+    recovered = dynamics.controls_from_states(torch.cat((x0[:, None], states), dim=1))
+    assert torch.allclose(recovered, u, atol=1e-6)
+
+
+def test_rollout_is_differentiable_and_turns_left_for_positive_steering():
+    x0 = torch.tensor([[0.0, 0.0, 0.0, 10.0]])
+    u = torch.zeros(1, 20, 2)
+    u[..., 1] = 0.05
+    u.requires_grad_(True)
+    states = dynamics.rollout(x0, u)
+    assert states[0, -1, 1] > 0  # y left: positive steering turns left in the ego frame
+    states[0, -1, 1].backward()
+    assert u.grad is not None and torch.all(u.grad[0, :-2, 1] > 0)
+
+
+def test_scene_validation_names_the_bad_tensor():
+    scene = make_straight_scene()
+    with pytest.raises(SceneError, match="lane_mask"):
+        scene.replace(lane_mask=scene.lane_mask.float()).validate()
+    with pytest.raises(SceneError, match="neighbor_history "):
+        scene.replace(neighbor_history=scene.neighbor_history[:, :, :5]).validate()
+    with pytest.raises(SceneError, match="ego_size.*NaN"):
+        scene.replace(ego_size=torch.full((1, 2), float("nan"))).validate()
+    with pytest.raises(SceneError, match="current lane"):
+        scene.replace(lane_mask=torch.tensor([[True, False, True]])).validate()
+
+
+def test_scene_stack_index_and_numpy_round_trip():
+    a = make_straight_scene(ego_speed=10.0, neighbors=[(20.0, 0.0, 5.0)])
+    b = make_straight_scene(ego_speed=20.0, lanes_available=(False, True, True))
+    both = Scene.stack([a, b])
+    assert both.batch_size == 2
+    assert both[1].lane_mask.tolist() == [[False, True, True]]
+    again = Scene.from_numpy(both.to_numpy())
+    assert torch.equal(again.ego_history, both.ego_history)
+    assert torch.allclose(both.ego_state[:, 3], torch.tensor([10.0, 20.0]))
+
+
+def test_constant_velocity_prediction_moves_neighbours_along_their_velocity():
+    scene = make_straight_scene(neighbors=[(20.0, 4.0, 10.0)])
+    pred = constant_velocity_prediction(scene)
+    assert pred.shape == (1, 10, 50, 3)
+    assert torch.allclose(pred[0, 0, -1, :2], torch.tensor([70.0, 4.0]), atol=1e-4)
+
+
+def test_frame_transforms_invert_each_other():
+    pts = np.random.default_rng(0).normal(size=(7, 2)) * 10
+    origin, heading = np.array([3.0, -1.0]), 0.7
+    assert np.allclose(ego_to_world(world_to_ego(pts, origin, heading), origin, heading), pts)
+    ahead = world_to_ego(origin + 5 * np.array([np.cos(heading), np.sin(heading)]), origin, heading)
+    assert np.allclose(ahead, [5.0, 0.0])

@@ -1,0 +1,110 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from lanechange import evaluate
+from lanechange.metrics import AGGREGATE_KEYS, aggregate, bootstrap_ci, episode_metrics
+
+SHORT = '{"duration": 3.0}'
+
+
+def _run(tmp_path, name, *extra):
+    out = tmp_path / name
+    code = evaluate.main(
+        [
+            "--agents",
+            "idm",
+            "--scenario",
+            "mixed",
+            "--episodes",
+            "4",
+            "--seed",
+            "1000",
+            "--out",
+            str(out),
+            "--scenario-config",
+            SHORT,
+            *extra,
+        ]
+    )
+    assert code == 0
+    return json.loads((out / "results.json").read_text()), out
+
+
+def test_results_schema_and_identical_aggregates_across_runs_and_workers(tmp_path):
+    a, out = _run(tmp_path, "a")
+    b, _ = _run(tmp_path, "b", "--workers", "2")
+    agg = a["results"]["idm"]["aggregate"]
+    assert set(AGGREGATE_KEYS) <= set(agg)
+    for stat in agg.values():
+        assert stat["ci95"][0] <= stat["mean"] <= stat["ci95"][1]
+    assert agg == b["results"]["idm"]["aggregate"]
+    assert [e["seed"] for e in a["results"]["idm"]["episodes"]] == [1000, 1001, 1002, 1003]
+    report = (out / "report.md").read_text()
+    assert "| idm |" in report and "collision_rate" in report
+
+
+def test_interrupted_run_resumes_from_its_journal(tmp_path, capsys):
+    first, out = _run(tmp_path, "r")
+    journal = out / "episodes.jsonl"
+    lines = journal.read_text().splitlines()
+    journal.write_text("\n".join(lines[:2]) + "\n")  # as if killed after two episodes
+    (out / "results.json").unlink()
+    again, _ = _run(tmp_path, "r")
+    assert "resuming: 2 episodes" in capsys.readouterr().err
+    assert again["results"]["idm"]["aggregate"] == first["results"]["idm"]["aggregate"]
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "lanechange.evaluate", *args], capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--agents", "nobody"], "unknown agent 'nobody'; valid: idm"),
+        (["--scenario", "autobahn"], "unknown scenario 'autobahn'; valid: slow-leader"),
+        (["--scenario-config", '{"lanes_count": 9}'], "'lanes_count' must be an integer from 2 to 5"),
+        (["--scenario-config", '{"lane": 2}'], "unknown scenario config key(s) ['lane']; valid keys:"),
+        (["--scenario-config", "{oops"], "--scenario-config is not valid JSON"),
+        (["--out", "/proc/forbidden"], "cannot write to output directory"),
+    ],
+)
+def test_bad_input_gives_one_clear_line_and_no_traceback(args, message):
+    res = _cli("--episodes", "1", *args)
+    assert res.returncode == 2
+    assert message in res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_episode_metrics_from_infos():
+    base = {
+        "x": 0.0,
+        "speed": 10.0,
+        "lon_acc": 1.0,
+        "lat_acc": -0.5,
+        "lane_index": 1,
+        "speeding": False,
+        "crashed": False,
+        "offroad": False,
+        "red_light_violation": False,
+        "headway_s": 2.0,
+    }
+    infos = [base, {**base, "x": 1.0}, {**base, "x": 2.0, "lane_index": 0, "speeding": True, "headway_s": None}]
+    m = episode_metrics(infos)
+    assert m["progress_m"] == 2.0 and m["lane_changes"] == 1 and m["speeding_rate"] == 0.5
+    assert m["safety_index"] == pytest.approx((2.0 + 20.0) / 2)
+    assert m["acc_mps2"] == 1.0 and m["lat_acc_mps2"] == 0.5 and m["completed"] == 1.0
+    assert episode_metrics(infos, solver_failures=1)["completed"] == 0.0
+
+
+def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
+    vals = [0, 0, 1, 0, 1, 1, 0, 0, 0, 1] * 5
+    lo, hi = bootstrap_ci(vals)
+    assert (lo, hi) == bootstrap_ci(vals)
+    assert lo < 0.4 < hi and hi - lo < 0.35
+    assert bootstrap_ci([3.0, 3.0]) == (3.0, 3.0)
+    agg = aggregate([{"seed": 1, "collision": 1.0, "custom_rate": 0.5}, {"seed": 2, "collision": 0.0, "custom_rate": 1.0}])
+    assert agg["collision_rate"]["mean"] == 0.5 and agg["custom_rate"]["mean"] == 0.75 and "seed" not in agg

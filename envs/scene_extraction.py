@@ -77,12 +77,13 @@ def _history_array(track) -> tuple[np.ndarray, np.ndarray]:
     return hist, mask
 
 
-def scene_from_env(env, max_neighbors: int = MAX_NEIGHBORS) -> Scene:
+def scene_from_env(env, max_neighbors: int = MAX_NEIGHBORS, return_vehicles: bool = False):
     """The current Scene of a LaneChangeEnv (batch of one, float32).
 
     Neighbours are the ``max_neighbors`` vehicles nearest to the ego now, nearest first. Lane slots
     are the lanes left of, at, and right of the ego's closest lane; a lane beyond the road's edge is
     masked. ``signal_red`` is set while the signal asks to stop (red or amber).
+    With ``return_vehicles`` it returns ``(scene, neighbour_vehicles)``, the vehicles in slot order.
     """
     env = env.unwrapped
     ego = env.vehicle
@@ -129,7 +130,7 @@ def scene_from_env(env, max_neighbors: int = MAX_NEIGHBORS) -> Scene:
     def f(a):
         return torch.as_tensor(np.asarray(a), dtype=torch.float32)[None]
 
-    return Scene(
+    scene = Scene(
         ego_history=f(ego_hist),
         ego_history_mask=torch.as_tensor(ego_mask)[None],
         neighbor_history=f(nb_hist),
@@ -144,3 +145,4 @@ def scene_from_env(env, max_neighbors: int = MAX_NEIGHBORS) -> Scene:
         stop_line_mask=torch.tensor([stop_present]),
         signal_red=torch.tensor([bool(stop_present and env.road.stop_requested())]),
     ).validate()
+    return (scene, others) if return_vehicles else scene

@@ -14,6 +14,10 @@ class UsageError(ValueError):
     """Bad input from the user; printed as one line, no traceback."""
 
 
+class CleanFailure(RuntimeError):
+    """A run that stops for a known reason (e.g. a non-finite loss); one line, exit code 1."""
+
+
 def user_errors() -> tuple[type[BaseException], ...]:
     """Exception types that are the user's input, not our bug: reported without a traceback."""
     from agents import UnknownAgentError
@@ -30,6 +34,9 @@ def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = No
     except user_errors() as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
+    except CleanFailure as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(1)
     except KeyboardInterrupt:
         print("interrupted; completed work is kept", file=sys.stderr)
         sys.exit(130)

@@ -1,0 +1,234 @@
+"""Synthetic dataset: expert (idm) demonstrations on the testbed, as Scenes with labels.
+
+    python -m lanechange.datagen --scenario mixed --episodes 200 --seed 0 --out data/synth [--workers 2]
+
+Episodes SEED .. SEED+EPISODES-1 are grouped into shards of ``--episodes-per-shard``; the last
+``--val-fraction`` of the shards (whole episodes) form the validation split. A shard is written
+atomically, so an interrupted run continues from its completed shards when run again with the same
+arguments. See lanechange.data for the format.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import lanechange
+from lanechange.cli import UsageError, ensure_writable_dir, git_commit, parse_json_object, run_cli
+from lanechange.data import DatasetError, decision_from_lanes, file_hash, read_shard, write_shard
+from lanechange.dynamics import controls_from_states
+from lanechange.scene import FUTURE_STEPS, STATE_DIM
+
+STANDSTILL_SPEED = 0.5  # m/s
+REASON_GAP = 15.0  # m: a leader this close is a reason to stand still
+
+
+def _future_block(states: list[dict], vehicles: list, t: int, frame, to_rh) -> tuple[np.ndarray, np.ndarray]:
+    """Futures (len(vehicles), T, 5) in the ego frame at t, and masks (len, T)."""
+    fut = np.zeros((len(vehicles), FUTURE_STEPS, STATE_DIM))
+    mask = np.zeros((len(vehicles), FUTURE_STEPS), dtype=bool)
+    for i, v in enumerate(vehicles):
+        rows = [states[t + k].get(v) for k in range(1, FUTURE_STEPS + 1)]
+        ok = np.array([r is not None for r in rows])
+        if ok.any():
+            arr = np.array([r if r is not None else (0.0,) * 5 for r in rows])
+            fut[i] = frame.states_to_ego(to_rh(arr)) * ok[:, None]
+            mask[i] = ok
+    return fut, mask
+
+
+def episode_samples(scenario: str, config: dict, seed: int, stride: int) -> tuple[list[dict], int]:
+    """Run the expert for one episode; return its samples (dicts of arrays) and the number dropped."""
+    from envs.scene_extraction import ego_frame, scene_from_env, to_right_handed
+    from lanechange.harness import make_agent_env
+
+    agent, env = make_agent_env("idm", scenario, config)
+    obs, info = env.reset(seed=seed)
+    agent.reset(env)
+    u = env.unwrapped
+    states: list[dict] = []
+    lanes: list[int] = []
+    snapshots: dict[int, tuple] = {}
+    infos = [info]
+    done = False
+    while True:
+        t = len(states)
+        states.append({v: (v.position[0], v.position[1], v.heading, v.velocity[0], v.velocity[1]) for v in u.road.vehicles})
+        lanes.append(u.vehicle.lane_index[2])
+        if t % stride == 0:
+            scene, vehicles = scene_from_env(env, return_vehicles=True)
+            snapshots[t] = (scene, vehicles, ego_frame(env), u.vehicle)
+        if done:
+            break
+        obs, _, terminated, truncated, info = env.step(agent.act(env, obs))
+        infos.append(info)
+        done = terminated or truncated
+    env.close()
+    samples, dropped = [], 0
+    for t, (scene, vehicles, frame, ego) in snapshots.items():
+        if t + FUTURE_STEPS >= len(states):
+            continue
+        ego_fut, ego_mask = _future_block(states, [ego], t, frame, to_right_handed)
+        if not ego_mask.all():
+            continue
+        nb_fut = np.zeros((scene.neighbor_history.shape[1], FUTURE_STEPS, STATE_DIM))
+        nb_mask = np.zeros((scene.neighbor_history.shape[1], FUTURE_STEPS), dtype=bool)
+        if vehicles:
+            f, m = _future_block(states, vehicles, t, frame, to_right_handed)
+            nb_fut[: len(vehicles)], nb_mask[: len(vehicles)] = f, m
+        speeds = np.hypot(ego_fut[0, :, 3], ego_fut[0, :, 4])
+        gap = infos[t].get("gap_m")
+        if (
+            scene.ego_state[0, 3] < STANDSTILL_SPEED
+            and speeds.max() < STANDSTILL_SPEED
+            and (gap is None or gap > REASON_GAP)
+            and not bool(scene.signal_red[0])
+        ):
+            dropped += 1
+            continue
+        now = scene.ego_state[0].numpy().astype(np.float64)
+        traj = np.concatenate([now[None], np.stack((ego_fut[0, :, 0], ego_fut[0, :, 1], ego_fut[0, :, 2], speeds), -1)])
+        controls = controls_from_states(torch.from_numpy(traj)[None])[0].numpy()
+        rel = np.clip(np.array(lanes[t + 1 : t + 1 + FUTURE_STEPS]) - lanes[t], -1, 1)
+        sample = {k: v[0] for k, v in scene.to_numpy().items()}
+        sample.update(
+            ego_future=ego_fut[0].astype(np.float32),
+            ego_future_mask=ego_mask[0],
+            neighbor_future=nb_fut.astype(np.float32),
+            neighbor_future_mask=nb_mask,
+            expert_controls=controls.astype(np.float32),
+            expert_lanes=rel.astype(np.int8),
+            expert_alpha=np.int8(decision_from_lanes(rel)),
+            episode_seed=np.int64(seed),
+            step=np.int32(t),
+        )
+        samples.append(sample)
+    return samples, dropped
+
+
+def _shard_task(args: tuple) -> dict:
+    path, scenario, config_json, seeds, stride = args
+    path = Path(path)
+    samples, dropped = [], 0
+    for seed in seeds:
+        s, d = episode_samples(scenario, json.loads(config_json), seed, stride)
+        samples += s
+        dropped += d
+    if not samples:
+        return {"path": str(path), "samples": 0, "dropped": dropped, "episodes": len(seeds)}
+    arrays = {k: np.stack([s[k] for s in samples]) for k in samples[0]}
+    write_shard(path, arrays)
+    return {"path": str(path), "samples": len(samples), "dropped": dropped, "episodes": len(seeds)}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from envs import SCENARIOS
+
+    p = argparse.ArgumentParser(prog="python -m lanechange.datagen", description="Record expert (idm) demonstrations as Scene shards.")
+    p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
+    p.add_argument("--episodes", type=int, default=200, help="episodes; default 200")
+    p.add_argument("--seed", type=int, default=0, help="first episode seed; default 0")
+    p.add_argument("--out", default="data/synth", help="dataset folder; default data/synth")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes; default 1")
+    p.add_argument("--stride", type=int, default=5, help="policy steps between samples of an episode; default 5 (0.5 s)")
+    p.add_argument("--episodes-per-shard", type=int, default=10, help="episodes per shard file; default 10")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="share of shards (whole episodes) for validation; default 0.1")
+    p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from envs import make_env
+
+    args = build_parser().parse_args(argv)
+    if args.episodes < 1 or args.stride < 1 or args.episodes_per_shard < 1:
+        raise UsageError("--episodes, --stride and --episodes-per-shard must be at least 1")
+    if not 0.0 <= args.val_fraction < 1.0:
+        raise UsageError("--val-fraction must be in [0, 1)")
+    config = parse_json_object(args.scenario_config, "--scenario-config")
+    make_env(args.scenario, config).close()  # validates scenario and config before any work
+    out = ensure_writable_dir(args.out)
+    run_key = {k: getattr(args, k) for k in ("scenario", "episodes", "seed", "stride", "episodes_per_shard", "val_fraction")}
+    run_key["scenario_config"] = config
+    key_path = out / "run.json"
+    if key_path.exists() and json.loads(key_path.read_text()) != run_key:
+        raise UsageError(f"{out} holds a dataset made with other arguments ({key_path}); choose another --out or delete it")
+    key_path.write_text(json.dumps(run_key, indent=1))
+
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    groups = [seeds[i : i + args.episodes_per_shard] for i in range(0, len(seeds), args.episodes_per_shard)]
+    n_val = math.ceil(len(groups) * args.val_fraction) if args.val_fraction > 0 and len(groups) > 1 else 0
+    tasks, done = [], []
+    for i, group in enumerate(groups):
+        split = "val" if i >= len(groups) - n_val else "train"
+        (out / split).mkdir(exist_ok=True)
+        path = out / split / f"shard_{group[0]:07d}.npz"
+        if path.exists():
+            try:
+                n = len(read_shard(path)["expert_alpha"])
+                done.append({"path": str(path), "samples": n, "episodes": len(group), "dropped": None})
+                continue
+            except DatasetError:
+                path.unlink()  # a shard cut short by an interruption: redo it
+        tasks.append((str(path), args.scenario, json.dumps(config), group, args.stride))
+    if done:
+        print(f"resuming: {len(done)} of {len(groups)} shards already complete", file=sys.stderr)
+    start = time.perf_counter()
+    results = list(done)
+    samples_new = 0
+    with tqdm(total=len(seeds), initial=sum(d["episodes"] for d in done), desc="episodes", unit="ep", disable=None) as bar:
+
+        def collect(res: dict) -> None:
+            nonlocal samples_new
+            results.append(res)
+            samples_new += res["samples"]
+            bar.update(res["episodes"])
+            bar.set_postfix(samples=sum(r["samples"] for r in results), rate=f"{samples_new / (time.perf_counter() - start):.0f}/s")
+
+        if args.workers == 1:
+            for t in tasks:
+                collect(_shard_task(t))
+        else:
+            with mp.get_context("spawn").Pool(args.workers) as pool:
+                for res in pool.imap_unordered(_shard_task, tasks):
+                    collect(res)
+
+    splits = {}
+    for split in ("train", "val"):
+        shards = sorted((out / split).glob("shard_*.npz")) if (out / split).exists() else []
+        shards = [s for s in shards if not s.name.endswith(".tmp.npz")]
+        split_groups = [g for i, g in enumerate(groups) if (i >= len(groups) - n_val) == (split == "val")]
+        splits[split] = {
+            "shards": [s.name for s in shards],
+            "samples": sum(r["samples"] for r in results if Path(r["path"]).parent.name == split),
+            "episode_seeds": [split_groups[0][0], split_groups[-1][-1]] if split_groups else None,
+        }
+    all_shards = sorted((out / "train").glob("shard_*.npz")) + sorted((out / "val").glob("shard_*.npz"))
+    manifest = {
+        "format": 1,
+        "lanechange_version": lanechange.__version__,
+        "git_commit": git_commit(),
+        "command": "python -m lanechange.datagen " + " ".join(sys.argv[1:] if argv is None else argv),
+        **run_key,
+        "expert": "idm",
+        "splits": splits,
+        "samples": sum(s["samples"] for s in splits.values()),
+        "dropped_standstill": sum(r["dropped"] or 0 for r in results),
+        "content_hash": file_hash([p for p in all_shards if not p.name.endswith(".tmp.npz")]),
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    print(f"wrote {manifest['samples']} samples ({splits['train']['samples']} train, {splits['val']['samples']} val) to {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    run_cli(main)

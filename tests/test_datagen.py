@@ -1,0 +1,87 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from lanechange import datagen, dynamics
+from lanechange.cli import UsageError
+from lanechange.data import DatasetError, SceneDataset, read_shard
+
+ARGS = [
+    "--scenario",
+    "slow-leader",
+    "--episodes",
+    "4",
+    "--seed",
+    "50",
+    "--episodes-per-shard",
+    "2",
+    "--val-fraction",
+    "0.5",
+    "--scenario-config",
+    '{"duration": 8.0}',
+]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth")
+    assert datagen.main([*ARGS, "--out", str(out)]) == 0
+    return out
+
+
+def test_manifest_splits_by_episode_seed(dataset):
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    assert manifest["splits"]["train"]["episode_seeds"] == [50, 51] and manifest["splits"]["val"]["episode_seeds"] == [52, 53]
+    train, val = SceneDataset(dataset / "train"), SceneDataset(dataset / "val")
+    assert set(train.arrays["episode_seed"]) == {50, 51} and set(val.arrays["episode_seed"]) == {52, 53}
+    assert manifest["samples"] == len(train) + len(val) > 0
+    assert len(manifest["content_hash"]) == 64 and manifest["lanechange_version"]
+
+
+def test_samples_follow_the_scene_contract_and_labels_are_consistent(dataset):
+    data = SceneDataset(dataset / "train")
+    batch = data.batch(np.arange(len(data)))
+    scene = batch.scene
+    assert scene.has_future and scene.ego_future.shape[1:] == (50, 5)
+    assert torch.allclose(scene.ego_history[:, -1, :3], torch.zeros(3), atol=1e-4)
+    traj = dynamics.rollout(scene.ego_state, batch.expert_controls)
+    err = torch.linalg.vector_norm(traj[..., :2] - scene.ego_future[..., :2], dim=-1)
+    assert err.mean() < 0.3  # the recovered controls reproduce the expert through the shared model
+    assert set(batch.expert_alpha.tolist()) <= {-1, 0, 1}
+    assert (batch.expert_lanes.abs() <= 1).all()
+    # neighbour futures start where their histories end (the same vehicles, tracked)
+    present = scene.neighbor_future_mask[:, :, 0] & scene.neighbor_mask
+    jump = torch.linalg.vector_norm(scene.neighbor_future[:, :, 0, :2] - scene.neighbor_history[:, :, -1, :2], dim=-1)[present]
+    assert len(jump) and jump.max() < 5.0
+
+
+def test_interrupted_run_continues_from_completed_shards(dataset, tmp_path, capsys):
+    out = tmp_path / "again"
+    assert datagen.main([*ARGS, "--out", str(out)]) == 0
+    first = json.loads((out / "manifest.json").read_text())["content_hash"]
+    victim = sorted((out / "train").glob("shard_*.npz"))[0]
+    victim.write_bytes(victim.read_bytes()[:100])  # as if killed while writing
+    assert datagen.main([*ARGS, "--out", str(out)]) == 0
+    assert "resuming: 1 of 2 shards already complete" in capsys.readouterr().err
+    assert json.loads((out / "manifest.json").read_text())["content_hash"] == first
+    with pytest.raises(UsageError, match="made with other arguments"):
+        datagen.main([*ARGS[:-2], "--out", str(out)])
+
+
+def test_corrupt_shard_and_empty_folder_give_errors_naming_the_file(tmp_path, dataset):
+    bad = tmp_path / "train"
+    bad.mkdir()
+    shard = bad / "shard_0000000.npz"
+    shard.write_bytes(b"not a zip file at all")
+    with pytest.raises(DatasetError, match="shard_0000000.npz"):
+        read_shard(shard)
+    with pytest.raises(DatasetError, match="shard_0000000.npz"):
+        SceneDataset(bad)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(DatasetError, match="holds no shards"):
+        SceneDataset(empty)
+    with pytest.raises(DatasetError, match="does not exist"):
+        SceneDataset(tmp_path / "missing")

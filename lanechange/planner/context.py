@@ -42,7 +42,7 @@ def check_tensor(name: str, t, shape: tuple, dtype: torch.dtype | None = None, f
     """
     if not isinstance(t, torch.Tensor):
         raise PlannerInputError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if t.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape)):
+    if t.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape, strict=True)):
         want = "x".join("?" if s is None else str(s) for s in shape)
         raise PlannerInputError(f"{name} has shape {tuple(t.shape)}, expected ({want})")
     if float_ok and not t.is_floating_point():

@@ -12,16 +12,17 @@ term                  count  residual (lane k = slot 0/1/2 = alpha -1/0/+1)
 per lane k, x3:
   tracking (Eq. 5-6)   2     lateral offset d_k to lane k's centreline along its normal n:
                              sqrt(w_tr_x) d n_x, sqrt(w_tr_y) d n_y
-  lv_safety (Eq. 7-10) 2     sqrt(w_v_lon) * min(0, v_LV - v_x)  (= xi * (v_LV - v_x)),
+  lv_safety (Eq. 7-10) 2     sqrt(w_v_lon) min(0, v_LV - v_x)  (= xi * (v_LV - v_x)),
                              sqrt(w_d_lon) / sqrt(dd^2 + eps^2), dd = max(0, |p_LV - p| - l)
   efficiency (Eq. 16)  1     sqrt(w_velo) (v_x - v_limit_k)
 adjacent lanes k=0,2:
-  nv_safety (Eq.11-14) 2     sqrt(w_v_lat) * max(0, v_NV - v_x),  sqrt(w_d_lat) / sqrt(dd^2+eps^2)
+  nv_safety (Eq.11-14) 2     sqrt(w_v_lat) max(0, v_NV - v_x),  sqrt(w_d_lat) / sqrt(dd^2+eps^2)
 comfort               2     sqrt(w_a) a, sqrt(w_delta) delta
 collision (Eq. 15-16) 1     sqrt(w_col) (L_x / 2) max(0, 1 - rho^2), rho = normalised distance to
                              the nearest interacting agent (ellipse L_x x L_y around it)
 red_light (Eq. 17)    1     sqrt(w_red) max(0, x + l/2 - (x_stop - margin)) when the signal is red
-binary                3     sqrt(w_bi) b_k (1 - b_k)
+binary                3     sqrt(2 w_bi) s_k s_j for the lane pairs k < j (s = sqrt(b)), i.e.
+                             a cost w_bi sum_k b_k (1 - b_k) on the simplex
 equality              1     sqrt(w_eq) (b_-1 + b_0 + b_1 - 1)
 ====================  =====  ===========================================================
 
@@ -39,10 +40,18 @@ residuals.
 
 Binary and equality terms. The printed Eq. (17)-(18), ``max(0, b(b-1))`` and
 ``max(0, sum b - 1)``, only keep b in [0, 1] with sum <= 1, and since every soft cost is weighted
-by b they would let every b fall to 0. We implement the intent (DESIGN.md): a residual ``b (1 - b)``
-that is zero only at b in {0, 1} (b >= 0 is held by the parametrisation b = s^2, b <= 1 by the
-equality term and a projection of |s| <= 1 in the solver) and a **two-sided** equality residual
-``sum(b) - 1``, with the paper's w_bi = 10 and w_eq = 1000.
+by b they would let every b fall to 0. We implement the intent (DESIGN.md): a binary cost
+``w_bi * b (1 - b)`` per lane, zero only at b in {0, 1}, and a **two-sided** equality residual
+``sqrt(w_eq) (sum(b) - 1)``, with the paper's w_bi = 10 and w_eq = 1000. Like Eq. (17) the binary
+cost is ``w_bi b (1 - b)`` itself, not its square: on the simplex ``sum_k b_k (1 - b_k) =
+2 sum_{k<j} b_k b_j``, so it is written exactly as the three least-squares residuals
+``sqrt(2 w_bi) s_k s_j`` (polynomial in s, smooth). This matters for the decision: a squared
+``(b (1 - b))^2`` grows like p^2 away from a vertex and loses against any linear cost difference
+Delta, leaving b stuck at p ~ Delta / (4 w_bi), neither 0 nor 1; the unsquared cost grows like
+2 w_bi p, so a vertex is either kept exactly (Delta < 2 w_bi) or left for the cheaper lane.
+b is held in [0, 1] with sum(b) = 1: b = s^2 >= 0 by the parametrisation, and the solver
+projects each iterate back onto sum(s^2) = 1 (:func:`lanechange.planner.solver.project_roots`);
+the equality residual keeps the Gauss-Newton step tangent to that sphere.
 
 Other choices, documented: the LV/NV velocity indicators xi of Eq. (9), (13) times the velocity
 difference are written as the equivalent hinges ``min(0, .)`` / ``max(0, .)`` (continuous); the
@@ -71,18 +80,18 @@ from .context import PlannerContext, PlannerInputError, check_tensor
 
 # ---------------------------------------------------------------------- weights
 SOFT_WEIGHTS: dict[str, float] = {
-    "tracking_x": 1.0,  # w_tr,x
-    "tracking_y": 1.0,  # w_tr,y
-    "lv_speed": 1.0,  # w_v-lon
-    "lv_distance": 25.0,  # w_d-lon
-    "nv_speed": 2.0,  # w_v-lat
-    "nv_distance": 25.0,  # w_d-lat
-    "efficiency": 0.5,  # w_velo
-    "acceleration": 0.2,  # w_rc,1
-    "steering": 20.0,  # w_rc,2
+    "tracking_x": 0.5,  # w_tr,x
+    "tracking_y": 0.5,  # w_tr,y
+    "lv_speed": 0.3,  # w_v-lon
+    "lv_distance": 20.0,  # w_d-lon
+    "nv_speed": 1.0,  # w_v-lat
+    "nv_distance": 20.0,  # w_d-lat
+    "efficiency": 0.1,  # w_velo
+    "acceleration": 0.1,  # w_rc,1
+    "steering": 500.0,  # w_rc,2
 }
 HARD_WEIGHTS: dict[str, float] = {
-    "collision": 100.0,  # w_safe
+    "collision": 200.0,  # w_safe
     "red_light": 200.0,  # w_stop
     "binary": 10.0,  # w_bi (paper)
     "equality": 1000.0,  # w_eq (paper)
@@ -307,7 +316,8 @@ def local_terms(states: torch.Tensor, u: torch.Tensor, s: torch.Tensor, ctx: Pla
 
     # --- decision terms ---------------------------------------------------------------------------
     b = s * s
-    r_bin = sw["binary"] * b * (1 - b)
+    # pairwise products: on the simplex sum_{k<j} 2 b_k b_j = sum_k b_k (1 - b_k)
+    r_bin = (sw["binary"] * math.sqrt(2.0)) * torch.stack((s[..., 0] * s[..., 1], s[..., 0] * s[..., 2], s[..., 1] * s[..., 2]), -1)
     r_eq = (sw["equality"] * (b.sum(-1) - 1))[..., None]
 
     r = torch.cat((r_lane.flatten(2), r_nv.flatten(2), r_comf, r_col, r_red, r_bin, r_eq), -1)
@@ -347,7 +357,11 @@ def local_terms(states: torch.Tensor, u: torch.Tensor, s: torch.Tensor, ctx: Pla
     eye3 = torch.eye(3, dtype=dtype, device=states.device)
     Js_lane = (R_lane[..., None] * eye3[:, None, :]).flatten(2, 3)  # (B,T,15,3)
     Js_nv = (R_nv[..., None] * eye3[(0, 2), None, :]).flatten(2, 3)  # (B,T,4,3)
-    Js_bin = (sw["binary"] * (2 * s - 4 * s * b))[..., None] * eye3  # (B,T,3,3)
+    zs = torch.zeros_like(s[..., 0])
+    s0, s1, s2 = s.unbind(-1)
+    Js_bin = (sw["binary"] * math.sqrt(2.0)) * torch.stack(
+        (torch.stack((s1, s0, zs), -1), torch.stack((s2, zs, s0), -1), torch.stack((zs, s2, s1), -1)), -2
+    )  # (B,T,3 pairs,3)
     Js_eq = (2 * sw["equality"] * s)[:, :, None, :]
     Js = torch.cat((Js_lane, Js_nv, torch.zeros(B, T, 4, 3, dtype=dtype, device=states.device), Js_bin, Js_eq), 2)
 

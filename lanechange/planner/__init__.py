@@ -1,0 +1,47 @@
+"""The integrated decision-making and trajectory optimiser (paper Sec. III-C, III-D, IV).
+
+Public API::
+
+    ctx = PlannerContext.from_scene(scene, predictions)          # LV / NV per lane, futures
+    r = objective_residuals(u, b, ctx, weights)                  # (B, M), cost = (r**2).sum(-1)
+    terms = objective_terms(u, b, ctx, weights)                  # name -> (B,) cost
+    plan = solve(scene, predictions, u_init, b_init, weights, mode="infer")   # PlanResult
+    alpha = decision_from_b(plan.decisions)                      # (B,) in {-1, 0, 1}
+"""
+
+from .context import PlannerContext, PlannerInputError
+from .objective import (
+    HARD_WEIGHTS,
+    RESIDUALS_PER_STEP,
+    SOFT_WEIGHTS,
+    TERM_NAMES,
+    TERM_SLICES,
+    PlannerWeights,
+    cost_terms_from_residuals,
+    objective_residuals,
+    objective_terms,
+    residuals_from_root,
+)
+from .solver import INFER_DEFAULTS, TRAIN_DEFAULTS, PlanResult, decision_from_b, dense_jacobian, rollout_jacobian, solve
+
+__all__ = [
+    "HARD_WEIGHTS",
+    "INFER_DEFAULTS",
+    "RESIDUALS_PER_STEP",
+    "SOFT_WEIGHTS",
+    "TERM_NAMES",
+    "TERM_SLICES",
+    "TRAIN_DEFAULTS",
+    "PlanResult",
+    "PlannerContext",
+    "PlannerInputError",
+    "PlannerWeights",
+    "cost_terms_from_residuals",
+    "decision_from_b",
+    "dense_jacobian",
+    "objective_residuals",
+    "objective_terms",
+    "residuals_from_root",
+    "rollout_jacobian",
+    "solve",
+]

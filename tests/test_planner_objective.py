@@ -1,0 +1,146 @@
+"""The planner objective: residual layout, analytic Jacobians, weights, structured normal equations."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from lanechange.dynamics import rollout
+from lanechange.planner import (
+    RESIDUALS_PER_STEP,
+    TERM_SLICES,
+    PlannerContext,
+    PlannerInputError,
+    PlannerWeights,
+    dense_jacobian,
+    objective_residuals,
+    objective_terms,
+    residuals_from_root,
+    rollout_jacobian,
+)
+from lanechange.planner.objective import _constants, local_terms, sqrt_weights
+from lanechange.planner.solver import damped_step, normal_equations
+from lanechange.scene import constant_velocity_prediction, make_straight_scene
+
+T = 20
+
+
+def busy_context(dtype=torch.float64):
+    # LV in every lane, an NV behind on the left, a close vehicle (collision active), a red light
+    scene = make_straight_scene(
+        20.0, neighbors=[(14, 0, 15), (-10, 4, 25), (30, -4, 22), (3, 4.5, 20), (-12, -4, 10)], stop_line_x=30, signal_red=True
+    ).to(dtype=dtype)
+    pred = constant_velocity_prediction(scene, steps=T)
+    return scene, pred, PlannerContext.from_scene(scene, pred)
+
+
+def random_point(dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    u = torch.randn(1, T, 2, generator=g, dtype=dtype) * torch.tensor([1.0, 0.05], dtype=dtype)
+    s = torch.rand(1, T, 3, generator=g, dtype=dtype) * 0.8 + 0.1
+    return u, s
+
+
+def test_context_picks_leaders_and_followers():
+    _, _, ctx = busy_context()
+    assert ctx.lv_mask.tolist() == [[True, True, True]]
+    assert ctx.nv_mask.tolist() == [[True, False, True]]  # slot 1 never has an NV
+    assert ctx.lv_pos[0, 1, 0, 0].item() == pytest.approx(14 + 15 * 0.1)  # current-lane LV, step 1
+    assert ctx.lv_pos[0, 0, 0, 0].item() == pytest.approx(3 + 20 * 0.1)  # nearest ahead in the left lane
+    assert ctx.nv_pos[0, 0, 0, 0].item() == pytest.approx(-10 + 25 * 0.1)
+    assert torch.allclose(ctx.lv_vel[0, 1], torch.full((T,), 15.0, dtype=torch.float64))  # finite differences
+    assert bool(ctx.stop_active[0])
+
+
+def test_residual_layout_and_breakdown():
+    _, _, ctx = busy_context()
+    u, s = random_point()
+    r = residuals_from_root(u, s, ctx)
+    assert r.shape == (1, T * RESIDUALS_PER_STEP)
+    assert sorted(i for idx in TERM_SLICES.values() for i in idx) == list(range(RESIDUALS_PER_STEP))
+    terms = objective_terms(u, s * s, ctx)
+    assert torch.allclose(sum(terms.values()), (r * r).sum(-1))
+    for name in ("tracking", "lv_safety", "nv_safety", "efficiency", "comfort", "collision", "red_light", "binary"):
+        assert terms[name].item() > 0, name  # every term active in this scene
+    assert torch.allclose(objective_residuals(u, s * s, ctx), r)
+
+
+def test_lane_terms_linear_in_b():
+    _, _, ctx = busy_context()
+    u, s = random_point()
+    w = {"binary": 1e-12, "equality": 1e-12}
+    t1 = objective_terms(u, s * s, ctx, w)
+    t2 = objective_terms(u, 2 * s * s, ctx, w)
+    for name in ("tracking", "lv_safety", "efficiency", "nv_safety"):
+        assert t2[name].item() == pytest.approx(2 * t1[name].item(), rel=1e-9)
+
+
+def test_rollout_jacobian_matches_autograd():
+    _, _, ctx = busy_context()
+    u, _ = random_point()
+    states = rollout(ctx.x0, u)
+    G = rollout_jacobian(ctx.x0, u, states)
+    ref = torch.autograd.functional.jacobian(lambda uu: rollout(ctx.x0, uu), u)[:, :, :, 0]
+    assert torch.allclose(G, ref, atol=1e-10)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_analytic_jacobian_matches_autograd(seed):
+    _, _, ctx = busy_context()
+    u, s = random_point(seed=seed)
+    w = PlannerWeights()
+    _, J = dense_jacobian(u, s, ctx, w)
+    Ju, Js = torch.autograd.functional.jacobian(lambda a, b: residuals_from_root(a, b, ctx, w), (u, s))
+    ref = torch.cat((Ju.reshape(1, -1, T * 2), Js.reshape(1, -1, T * 3)), -1)
+    assert torch.allclose(J, ref, atol=1e-8, rtol=1e-6), (J - ref).abs().max()
+
+
+def test_structured_step_equals_dense_normal_equations():
+    _, _, ctx = busy_context()
+    u, s = random_point()
+    w = PlannerWeights()
+    r, J = dense_jacobian(u, s, ctx, w)
+    N = J.mT @ J
+    lam = torch.tensor([0.1], dtype=torch.float64)
+    damped = N + torch.diag_embed(lam * (torch.diagonal(N, dim1=-2, dim2=-1) + 1e-6))
+    ref = -torch.linalg.solve(damped, J.mT @ r[..., None]).squeeze(-1)
+    states = rollout(ctx.x0, u)
+    loc = local_terms(states, u, s, ctx, sqrt_weights(w, torch.float64), _constants(w))
+    du, ds, ok = damped_step(*normal_equations(rollout_jacobian(ctx.x0, u, states), loc), lam, ctx.lane_mask)
+    assert bool(ok.all())
+    assert torch.allclose(du, ref[:, : 2 * T], atol=1e-7 * float(ref.abs().max()))
+    assert torch.allclose(ds.flatten(1), ref[:, 2 * T :], atol=1e-7 * float(ref.abs().max()))
+
+
+def test_weights_positive_configurable_and_learnable():
+    w = PlannerWeights(soft={"efficiency": 0.7}, hard={"collision": 123.0})
+    v = w.values()
+    assert v["efficiency"].item() == pytest.approx(0.7)
+    assert v["collision"].item() == pytest.approx(123.0)
+    assert v["binary"].item() == 10.0 and v["equality"].item() == 1000.0
+    assert [n for n, _ in w.named_parameters()] == ["log_soft"]  # hard weights are not parameters
+    with torch.no_grad():
+        w.log_soft.fill_(-50.0)
+    assert all(v[k].item() > 0 for k in w.soft_names for v in [w.values()])
+    with pytest.raises(ValueError, match="tracking_q"):
+        PlannerWeights(soft={"tracking_q": 1.0})
+    with pytest.raises(ValueError, match="positive"):
+        PlannerWeights(hard={"binary": 0.0})
+
+
+def test_masked_lane_contributes_nothing():
+    scene = make_straight_scene(20.0, neighbors=[(20, 0, 12)], lanes_available=(True, True, False)).to(dtype=torch.float64)
+    ctx = PlannerContext.from_scene(scene, constant_velocity_prediction(scene, steps=T))
+    u, s = random_point()
+    r = residuals_from_root(u, s, ctx).reshape(1, T, RESIDUALS_PER_STEP)
+    assert torch.isfinite(r).all()
+    assert (r[..., [10, 11, 12, 13, 14, 17, 18]] == 0).all()  # right lane's lane and NV residuals
+
+
+def test_objective_rejects_bad_inputs():
+    _, _, ctx = busy_context()
+    u, s = random_point()
+    with pytest.raises(PlannerInputError, match="u has shape"):
+        objective_residuals(u[:, :-1], s, ctx)
+    with pytest.raises(PlannerInputError, match="b is torch.float32"):
+        objective_residuals(u, s.float(), ctx)

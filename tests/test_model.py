@@ -182,6 +182,31 @@ def test_no_neighbours_and_only_the_current_lane_is_finite_everywhere():
     assert all(v == v for v in metrics.values())  # no NaN
 
 
+def test_stationary_agents_give_finite_headings_and_gradients():
+    model = Predictor("tiny").train()
+    scene = with_futures(make_straight_scene(0.0, [(10.0, 0.0, 0.0), (-8.0, 4.0, 0.0)]))
+    out = model(scene)
+    torch.testing.assert_close(out.neighbor_futures[0, :, :2, :, 2], torch.zeros(3, 2, T))  # standing still keeps heading 0
+    loss, best_k = prediction_loss(out, scene)
+    (loss + score_loss(out, best_k) + out.neighbor_futures[..., 2].sum()).backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_state_dict_round_trips_with_weights_only_and_runs_in_float64():
+    model = tiny_model()
+    buffer = io.BytesIO()
+    torch.save({"model": model.state_dict(), "config": model.config.to_dict()}, buffer)
+    buffer.seek(0)
+    saved = torch.load(buffer, weights_only=True)
+    clone = Predictor(PredictorConfig.from_dict(saved["config"])).eval()
+    clone.load_state_dict(saved["model"])
+    scene = make_straight_scene(20.0, [(25.0, 0.0, 15.0)])
+    with torch.no_grad():
+        torch.testing.assert_close(clone(scene).ego_controls, model(scene).ego_controls)
+        out64 = clone.double()(scene.to(dtype=torch.float64))
+    assert out64.ego_futures.dtype == torch.float64 and torch.isfinite(out64.decision_probs).all()
+
+
 def test_losses_need_futures_and_valid_targets():
     scene = make_straight_scene(lanes_available=(False, True, True))
     out = tiny_model()(scene)
@@ -236,7 +261,12 @@ def test_prediction_loss_picks_the_best_future_and_metrics_measure_it():
     assert metrics["ego_ade"] == pytest.approx(0.0) and metrics["neighbor_fde"] == pytest.approx(2.0)
     assert metrics["neighbor_ade"] == pytest.approx(2.0) and metrics["min_ego_ade"] == pytest.approx(0.0)
     assert metrics["neighbor_count"] == 1
-    # masked future steps do not count
+    # masked future steps do not count, in the loss nor in the metrics
+    late = scene.replace(ego_future_mask=torch.arange(T)[None] < 10, neighbor_future_mask=torch.zeros(1, 10, T, dtype=torch.bool))
+    off = truth_ego[:, None].repeat(1, 3, 1, 1)
+    off[:, :, 10:, 1] += 5.0  # wrong only where the ego's future is masked
+    loss, _ = prediction_loss(fake_output(scene, off, nb), late)
+    assert loss.item() == 0.0
     masked = scene.replace(ego_future_mask=torch.zeros(1, T, dtype=torch.bool))
     assert ade_fde(fake_output(scene, ego, nb), masked)["ego_count"] == 0
     torch.testing.assert_close(score_loss(out, best_k), torch.nn.functional.cross_entropy(out.score_logits, best_k))

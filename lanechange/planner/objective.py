@@ -405,7 +405,9 @@ def objective_residuals(u: torch.Tensor, b: torch.Tensor, context: PlannerContex
     :func:`residuals_from_root` with ``s = sqrt(b)`` for a parametrisation that is smooth at b = 0.
     """
     _check_uv(u, b, context, "b")
-    return residuals_from_root(u, b.clamp_min(0.0).sqrt(), context, weights)
+    # a safe root: b = 0 (a masked or abandoned lane) gets s = 0 with a zero, not NaN, gradient
+    root = torch.where(b > 0, b.clamp_min(1e-12).sqrt(), torch.zeros_like(b))
+    return residuals_from_root(u, root, context, weights)
 
 
 def cost_terms_from_residuals(r: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -274,7 +274,9 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
     consts = _constants(weights)
     lane_mask = ctx.lane_mask
     b0 = initial_decisions(b_init, lane_mask, T, b_floor)
-    s = b0.sqrt()
+    # masked lanes have b0 = 0 exactly; sqrt's infinite slope there would turn their (zero)
+    # gradient into NaN, so take the root of the available lanes only
+    s = torch.where(b0 > 0, b0.clamp_min(1e-12).sqrt(), torch.zeros_like(b0))
     u = u + 0  # a fresh tensor (in train mode still connected to u_init)
     states = rollout(ctx.x0, u)
     loc = local_terms(states, u, s, ctx, sw, consts, jac=iterations > 0)

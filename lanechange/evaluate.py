@@ -38,15 +38,18 @@ REPORT_KEYS = list(AGGREGATE_KEYS)
 _CACHE: dict[tuple, tuple] = {}
 
 
-def _task(args: tuple[str, str, str, int]) -> dict[str, Any]:
+def _task(args: tuple[str, str, str, int, str | None]) -> dict[str, Any]:
     """Worker: one (agent, seed) episode. Errors are returned, not raised, with their seed."""
-    agent_name, scenario, config_json, seed = args
+    agent_name, scenario, config_json, seed, checkpoint = args
     from lanechange.harness import make_agent_env, run_episode
 
     try:
-        key = (agent_name, scenario, config_json)
+        key = (agent_name, scenario, config_json, checkpoint)
         if key not in _CACHE:
-            _CACHE[key] = make_agent_env(agent_name, scenario, json.loads(config_json))
+            import torch
+
+            torch.set_num_threads(1)  # batch-1 inference: threads only add contention
+            _CACHE[key] = make_agent_env(agent_name, scenario, json.loads(config_json), checkpoint=checkpoint)
         agent, env = _CACHE[key]
         record, _ = run_episode(agent, env, seed)
         return {"agent": agent_name, **record}
@@ -68,17 +71,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/eval", help="output directory; default results/eval")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes; default 1")
     p.add_argument("--scenario-config", default=None, help="JSON object overriding scenario config keys, e.g. '{\"lanes_count\": 4}'")
+    p.add_argument("--checkpoint", default=None, help="model file for the learned agents (default: their shipped model in models/)")
+    p.add_argument("--open-loop", action="store_true", help="evaluate plans against held-out expert data (--data) instead of driving")
+    p.add_argument("--data", default="data/synth/val", help="held-out split for --open-loop; default data/synth/val")
+    p.add_argument("--batch-size", type=int, default=32, help="batch size for --open-loop; default 32")
     return p
 
 
-def validate_inputs(agents: list[str], scenario: str, config: dict) -> None:
-    """Fail fast, before any simulation: unknown names or config keys give a clear error."""
+def validate_inputs(agents: list[str], scenario: str, config: dict, checkpoint: str | None) -> None:
+    """Fail fast, before any simulation: unknown names, config keys or models give a clear error."""
     from agents import make_agent
     from envs import make_env, scenario_id
 
     scenario_id(scenario)
     for name in agents:
-        make_agent(name)
+        make_agent(name, checkpoint=checkpoint)
     make_env(scenario, config).close()
 
 
@@ -126,8 +133,10 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError("--episodes must be at least 1")
     if args.workers < 1:
         raise UsageError("--workers must be at least 1")
+    if args.open_loop:
+        return open_loop_main(args, agents, argv)
     config = parse_json_object(args.scenario_config, "--scenario-config")
-    validate_inputs(agents, args.scenario, config)
+    validate_inputs(agents, args.scenario, config, args.checkpoint)
     out = ensure_writable_dir(args.out)
 
     meta = {
@@ -141,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
         "git_commit": git_commit(),
         "command": "python -m lanechange.evaluate " + " ".join(sys.argv[1:] if argv is None else argv),
     }
-    run_key = {k: meta[k] for k in ("scenario", "scenario_config", "seed", "episodes", "agents")}
+    meta["checkpoint"] = args.checkpoint
+    run_key = {k: meta[k] for k in ("scenario", "scenario_config", "seed", "episodes", "agents", "checkpoint")}
     journal = out / "episodes.jsonl"
     key_file = out / "run.json"
     records: list[dict[str, Any]] = []
@@ -157,7 +167,12 @@ def main(argv: list[str] | None = None) -> int:
 
     done = {(r["agent"], r["seed"]) for r in records}
     config_json = json.dumps(config, sort_keys=True)
-    tasks = [(a, args.scenario, config_json, s) for a in agents for s in range(args.seed, args.seed + args.episodes) if (a, s) not in done]
+    tasks = [
+        (a, args.scenario, config_json, s, args.checkpoint)
+        for a in agents
+        for s in range(args.seed, args.seed + args.episodes)
+        if (a, s) not in done
+    ]
     with open(journal, "a") as fh, tqdm(total=len(tasks), desc="episodes", unit="ep", disable=None) as bar:
 
         def collect(rec: dict[str, Any]) -> None:
@@ -180,6 +195,93 @@ def main(argv: list[str] | None = None) -> int:
     if doc["errors"]:
         print(f"{len(doc['errors'])} episode(s) failed; see {out / 'results.json'}", file=sys.stderr)
         return 1
+    return 0
+
+
+OPEN_LOOP_KEYS = {
+    "plan_err_1s": "position error of the plan to the expert at 1 s (m)",
+    "plan_err_3s": "at 3 s (m)",
+    "plan_err_5s": "at 5 s (m)",
+    "collision_rate": "share of plans overlapping a neighbour's ground-truth future",
+    "off_route_rate": "share of plans leaving every available lane",
+    "acc_mps2": "mean |acceleration| of the plan (m/s^2)",
+    "lat_acc_mps2": "mean |lateral acceleration| of the plan (m/s^2)",
+    "decision_accuracy": "share of optimized decisions equal to the expert's",
+}
+_OPEN_LOOP_SOURCE = {
+    "collision_rate": "collision",
+    "off_route_rate": "off_route",
+    "acc_mps2": "acc",
+    "lat_acc_mps2": "lat_acc",
+    "decision_accuracy": "decision_acc",
+}
+
+
+def open_loop_main(args: argparse.Namespace, agents: list[str], argv: list[str] | None) -> int:
+    """Plans of each learned agent on held-out samples, against the expert's futures."""
+    import numpy as np
+    import torch
+
+    from agents import LEARNED, make_agent
+    from lanechange.data import DatasetError, SceneDataset
+    from lanechange.metrics import bootstrap_ci
+    from lanechange.openloop import open_loop_metrics
+
+    torch.set_num_threads(max(torch.get_num_threads(), 1))
+    not_learned = [a for a in agents if a not in LEARNED]
+    if not_learned:
+        raise UsageError(
+            f"--open-loop evaluates agents with a predictor and an optimizer ({', '.join(sorted(LEARNED))}); not: {', '.join(not_learned)}"
+        )
+    try:
+        data = SceneDataset(args.data)
+    except DatasetError as exc:
+        raise UsageError(str(exc)) from None
+    built = {name: make_agent(name, checkpoint=args.checkpoint) for name in agents}
+    out = ensure_writable_dir(args.out)
+    results: dict[str, Any] = {}
+    for name, agent in built.items():
+        per_sample: dict[str, list] = {}
+        for batch in tqdm(
+            data.batches(args.batch_size), total=-(-len(data) // args.batch_size), desc=f"open loop {name}", unit="batch", disable=None
+        ):
+            plan, _, _ = agent.plan(batch.scene)
+            m = open_loop_metrics(plan.trajectory, plan.controls, plan.alpha_star, batch.scene, batch.expert_alpha)
+            for k, v in m.items():
+                per_sample.setdefault(k, []).extend(v.tolist())
+        agg = {}
+        for key in OPEN_LOOP_KEYS:
+            vals = np.asarray(per_sample[_OPEN_LOOP_SOURCE.get(key, key)])
+            lo, hi = bootstrap_ci(vals)
+            agg[key] = {"mean": float(vals.mean()), "ci95": [lo, hi], "n": len(vals)}
+        results[name] = {"aggregate": agg}
+    doc = {
+        "schema": SCHEMA_VERSION,
+        "mode": "open_loop",
+        "data": str(args.data),
+        "data_hash": data.content_hash,
+        "checkpoint": args.checkpoint,
+        "agents": agents,
+        "lanechange_version": lanechange.__version__,
+        "git_commit": git_commit(),
+        "command": "python -m lanechange.evaluate " + " ".join(sys.argv[1:] if argv is None else argv),
+        "results": results,
+    }
+    (out / "results.json").write_text(json.dumps(doc, indent=1))
+    lines = [
+        f"# Open-loop evaluation on {args.data} ({len(data)} samples)",
+        "",
+        f"Command: `{doc['command']}`  ",
+        f"Commit: `{doc['git_commit']}`",
+        "",
+    ]
+    lines.append("| agent | " + " | ".join(OPEN_LOOP_KEYS) + " |")
+    lines.append("|---" * (len(OPEN_LOOP_KEYS) + 1) + "|")
+    for name, r in results.items():
+        lines.append(f"| {name} | " + " | ".join(format_cell(r["aggregate"][k]) for k in OPEN_LOOP_KEYS) + " |")
+    lines += ["", "Metrics: " + "; ".join(f"`{k}` {v}" for k, v in OPEN_LOOP_KEYS.items()) + "."]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    print((out / "report.md").read_text())
     return 0
 
 

@@ -29,6 +29,14 @@ AGGREGATE_KEYS: dict[str, tuple[str, str]] = {
     "speeding_rate": ("speeding_rate", "share of time more than 1 m/s over the lane's limit"),
     "completion_rate": ("completed", "share of episodes without collision, leaving the road or solver failure"),
     "lane_changes": ("lane_changes", "lane changes per episode"),
+    # agents with an optimizer (agents.difflane.DiffLaneAgent.episode_metrics)
+    "convergence_rate": ("convergence_rate", "share of solves that converged within the iteration cap"),
+    "compliance_rate": ("compliance_rate", "share of solves whose decisions meet the binary and sum-to-one constraints"),
+    "olc_rate": (
+        "olc_rate",
+        "share of executed lane changes whose optimized decision differs from the initial one (episodes with lane changes)",
+    ),
+    "solver_failures": ("solver_failures", "solves per episode that failed and fell back to braking"),
 }
 
 

@@ -41,6 +41,7 @@ class Player:
         self.manual = False
         self.show_help = False
         self.quit = False
+        self.message = ""
         self.renderer = None
         self._build(agent)
 
@@ -48,10 +49,10 @@ class Player:
     def _build(self, agent_name: str) -> None:
         from lanechange.harness import make_agent_env
 
+        agent, env = make_agent_env(agent_name, self.scenario, self.config)
         if getattr(self, "env", None) is not None:
             self.env.close()
-        self.agent_name = agent_name
-        self.agent, self.env = make_agent_env(agent_name, self.scenario, self.config)
+        self.agent_name, self.agent, self.env = agent_name, agent, env
         self.renderer = None
         self.restart(self.seed)
 
@@ -84,7 +85,12 @@ class Player:
             self.restart(self.seed)
         elif key == pygame.K_a:
             i = self.agent_names.index(self.agent_name)
-            self._build(self.agent_names[(i + 1) % len(self.agent_names)])
+            for name in self.agent_names[i + 1 :] + self.agent_names[: i + 1]:
+                try:
+                    self._build(name)
+                    break
+                except FileNotFoundError as exc:  # a learned agent whose model is not there
+                    self.message = str(exc).split(";")[0]
         elif key == pygame.K_s:
             self.env.unwrapped.spawn_slow_vehicle_ahead()
         elif key == pygame.K_m:
@@ -145,7 +151,7 @@ class Player:
             self.renderer = Renderer(self.env)
         mode = "MANUAL " if self.manual else ""
         mode += "PAUSED " if self.paused else ""
-        extra = KEYS_HELP.replace("\n", " |") if self.show_help else f"{mode}H: help"
+        extra = KEYS_HELP.replace("\n", " |") if self.show_help else f"{mode}H: help  {self.message}"
         return self.renderer.frame(self.plan, self.plan_frame, hud_lines(self.env, self.agent_name, self.seed, self.plan, extra))
 
 

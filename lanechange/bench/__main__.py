@@ -10,6 +10,7 @@ import sys
 SUBCOMMANDS = {
     "env": ("lanechange.bench.env", "policy steps per second of every scenario, with highway-fast-v0 as reference"),
     "planner": ("lanechange.bench.planner", "wall time of the optimizer: inference b1, training b32, scipy reference"),
+    "agent": ("lanechange.bench.agent", "closed-loop step time of difflane (predictor + optimizer, batch 1)"),
 }
 
 

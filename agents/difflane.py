@@ -1,0 +1,143 @@
+"""difflane: the paper's agent. Scene -> predictor -> optimizer (inference mode) -> first control.
+
+Variants (the paper's ablations and baselines share this loop):
+    decision_init=False  the optimizer starts from lane keeping instead of the predicted decision
+    action_init=False    the optimizer starts from zero controls instead of the predicted ones
+    fixed_weights=True   hand-set cost weights (the planner's defaults) instead of the learned ones
+    cv_prediction=True   neighbours move at constant velocity instead of the predicted futures
+
+A solve that fails (non-finite step) falls back to braking along the current lane; fallbacks are
+counted and never end the episode.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agents.base import PlanInfo, normalize_continuous
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "difflane-small.pt"
+FALLBACK_DECEL = -3.0  # m/s^2
+COMPLIANCE_TOL_BINARY = 0.05
+COMPLIANCE_TOL_SUM = 0.01
+
+
+def compliant(decisions: torch.Tensor) -> torch.Tensor:
+    """(B, T, 3) -> (B,) bool: every b within 0.05 of 0 or 1 and |sum b - 1| < 0.01 at every step."""
+    near = torch.minimum(decisions.abs(), (1 - decisions).abs()) <= COMPLIANCE_TOL_BINARY
+    sums = (decisions.sum(-1) - 1).abs() < COMPLIANCE_TOL_SUM
+    return near.all(-1).all(-1) & sums.all(-1)
+
+
+class DiffLaneAgent:
+    name = "difflane"
+    action_type = "continuous"
+
+    def __init__(
+        self,
+        checkpoint: str | Path | None = None,
+        decision_init: bool = True,
+        action_init: bool = True,
+        fixed_weights: bool = False,
+        cv_prediction: bool = False,
+        iterations: int | None = None,
+        name: str | None = None,
+    ) -> None:
+        from lanechange.planner import PlannerWeights
+        from lanechange.train import load_checkpoint, model_from_checkpoint
+
+        path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
+        if not path.exists():
+            raise FileNotFoundError(
+                f"no difflane checkpoint at {path}; train and export one with "
+                "`python -m lanechange.train --config small --data data/synth --out runs/difflane --export models/difflane-small.pt` "
+                "(after `python -m lanechange.datagen --out data/synth`)"
+            )
+        self.model, self.weights = model_from_checkpoint(load_checkpoint(path))
+        if fixed_weights:
+            self.weights = PlannerWeights(learnable=False)
+        self.decision_init, self.action_init, self.cv_prediction = decision_init, action_init, cv_prediction
+        self.iterations = iterations
+        if name:
+            self.name = name
+        self.plan_info: PlanInfo | None = None
+        self.reset(None)
+
+    def reset(self, env) -> None:
+        self.plan_info = None
+        self.log: list[tuple[int, int, int, bool, bool, bool]] = []  # lane, alpha_init, alpha*, converged, compliant, failed
+
+    @torch.no_grad()
+    def plan(self, scene):
+        """Predict and optimize for a Scene batch; returns (plan result, predictions, initial decision)."""
+        from lanechange.planner import solve
+        from lanechange.scene import constant_velocity_prediction
+
+        ml = self.model(scene).most_likely()
+        preds, u0, d0 = ml.neighbor_futures, ml.ego_controls, ml.decision_probs
+        if self.cv_prediction:
+            preds = constant_velocity_prediction(scene, steps=preds.shape[2])
+        if not self.action_init:
+            u0 = torch.zeros_like(u0)
+        if not self.decision_init:
+            d0 = torch.zeros_like(d0)
+            d0[:, 1] = 1.0
+        result = solve(scene, preds, u0, d0, self.weights, mode="infer", iterations=self.iterations)
+        return result, preds, d0
+
+    def act(self, env, obs) -> np.ndarray:
+        from envs.scene_extraction import scene_from_env
+
+        scene = scene_from_env(env)
+        result, preds, d0 = self.plan(scene)
+        ego = env.unwrapped.vehicle
+        failed = bool(result.failed[0]) or not bool(torch.isfinite(result.controls).all())
+        alpha_init = int(d0[0].argmax()) - 1
+        alpha = int(result.alpha_star[0])
+        self.log.append((ego.lane_index[2], alpha_init, alpha, bool(result.converged[0]), bool(compliant(result.decisions)[0]), failed))
+        valid = scene.neighbor_mask[0].numpy()
+        self.plan_info = PlanInfo(
+            plan=result.trajectory[0, :, :2].numpy(),
+            predictions=preds[0, valid, :, :2].numpy(),
+            decision_init=d0[0].numpy(),
+            decision_final=result.decisions[0].mean(0).numpy(),
+            alpha=alpha,
+            solver={
+                "iterations": int(result.iterations[0]),
+                "converged": bool(result.converged[0]),
+                "failed": failed,
+                "cost": float(result.final_cost[0]),
+            },
+        )
+        if failed:  # brake along the current lane
+            steering = ego.steering_control(ego.lane_index)
+            return normalize_continuous(env, FALLBACK_DECEL, steering)
+        a, delta = result.controls[0, 0].tolist()
+        # the planner steers in the ego frame (y left); highway-env's positive steering turns right
+        return normalize_continuous(env, a, -delta)
+
+    def episode_metrics(self) -> dict[str, float]:
+        """Solver statistics of the episode, aggregated by the harness."""
+        if not self.log:
+            return {}
+        lanes = [r[0] for r in self.log]
+        changes = olc = 0
+        for t in range(1, len(self.log)):
+            if lanes[t] != lanes[t - 1]:
+                direction = int(np.sign(lanes[t] - lanes[t - 1]))
+                s = t - 1  # the first solve of the run that asked for this change
+                while s > 0 and self.log[s - 1][2] == direction and lanes[s - 1] == lanes[t - 1]:
+                    s -= 1
+                changes += 1
+                olc += int(self.log[s][1] != self.log[s][2])
+        out = {
+            "convergence_rate": float(np.mean([r[3] for r in self.log])),
+            "compliance_rate": float(np.mean([r[4] for r in self.log])),
+            "solver_failures": float(sum(r[5] for r in self.log)),
+        }
+        if changes:
+            out["olc_rate"] = olc / changes
+        return out

@@ -1,0 +1,62 @@
+"""`python -m lanechange.bench agent`: closed-loop step time of difflane at batch 1.
+
+Times ``DiffLaneAgent.act`` (scene extraction, predictor, optimizer in inference mode, action
+mapping) on real testbed states, one torch thread, and reports the median as ``agent_step_ms``
+with the predictor and planner parts measured on the same scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", default=None, help="difflane model (default: the shipped one in models/)")
+    p.add_argument("--steps", type=int, default=100, help="closed-loop steps timed; default 100")
+    p.add_argument("--scenario", default="mixed", help="scenario; default mixed")
+    p.add_argument("--seed", type=int, default=0, help="default 0")
+    p.add_argument("--threads", type=int, default=1, help="torch threads; default 1")
+
+
+def run(args: argparse.Namespace) -> dict:
+    import torch
+
+    from envs.scene_extraction import scene_from_env
+    from lanechange.harness import make_agent_env
+    from lanechange.planner import solve
+
+    torch.set_num_threads(args.threads)
+    agent, env = make_agent_env("difflane", args.scenario, checkpoint=args.checkpoint)
+    obs, _ = env.reset(seed=args.seed)
+    agent.reset(env)
+    step_ms, predictor_ms, planner_ms, iterations = [], [], [], []
+    episode = 0
+    for _ in range(args.steps):
+        t0 = time.perf_counter()
+        action = agent.act(env, obs)
+        step_ms.append(1000 * (time.perf_counter() - t0))
+        scene = scene_from_env(env)
+        with torch.no_grad():
+            t0 = time.perf_counter()
+            ml = agent.model(scene).most_likely()
+            predictor_ms.append(1000 * (time.perf_counter() - t0))
+            t0 = time.perf_counter()
+            result = solve(scene, ml.neighbor_futures, ml.ego_controls, ml.decision_probs, agent.weights, mode="infer")
+            planner_ms.append(1000 * (time.perf_counter() - t0))
+            iterations.append(int(result.iterations[0]))
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            episode += 1
+            obs, _ = env.reset(seed=args.seed + episode)
+            agent.reset(env)
+    return {
+        "agent_step_ms": round(statistics.median(step_ms), 2),
+        "predictor_ms": round(statistics.median(predictor_ms), 2),
+        "planner_ms": round(statistics.median(planner_ms), 2),
+        "planner_iterations_median": statistics.median(iterations),
+        "steps": args.steps,
+        "threads": args.threads,
+        "target_ms": 30.0,
+    }

@@ -1,0 +1,184 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from agents.difflane import DiffLaneAgent, compliant
+from lanechange import datagen, evaluate, train
+from lanechange.cli import UsageError
+from lanechange.harness import make_agent_env, run_episode
+
+QUICK = ["--config", "tiny", "--batch-size", "8", "--max-train-batches", "2", "--max-val-batches", "1", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth")
+    args = [
+        "--scenario",
+        "slow-leader",
+        "--episodes",
+        "4",
+        "--seed",
+        "7",
+        "--episodes-per-shard",
+        "2",
+        "--val-fraction",
+        "0.5",
+        "--scenario-config",
+        '{"duration": 8.0}',
+    ]
+    assert datagen.main([*args, "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def run(data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    assert (
+        train.main(
+            [*QUICK, "--data", str(data), "--out", str(out), "--epochs", "2", "--pretrain-epochs", "1", "--export", str(out / "export.pt")]
+        )
+        == 0
+    )
+    return out
+
+
+def test_checkpoint_holds_what_a_resume_needs_and_loads_weights_only(run, data):
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    for key in ("model", "weights", "optimizer", "config", "data_hash", "epoch", "history"):
+        assert key in state
+    assert state["epoch"] == 2 and state["data_hash"] == json.loads((data / "manifest.json").read_text())["content_hash"]
+    phases = [h["phase"] for h in state["history"]]
+    assert phases == ["pretrain", "joint"]
+    joint = state["history"][1]
+    for key in (
+        "val/ego_ade",
+        "val/plan_err_1s",
+        "val/plan_err_3s",
+        "val/plan_err_5s",
+        "val/decision_acc",
+        "weights/efficiency",
+        "train/planning",
+    ):
+        assert key in joint and np.isfinite(joint[key])
+    provenance = json.loads((run / "export.json").read_text())
+    assert provenance["seed"] == 0 and provenance["data_hash"] == state["data_hash"] and "command" in provenance
+
+
+def test_resume_continues_exactly(run, data, tmp_path):
+    out = tmp_path / "r"
+    base = [*QUICK, "--data", str(data), "--out", str(out), "--pretrain-epochs", "1"]
+    assert train.main([*base, "--epochs", "1"]) == 0
+    with pytest.raises(UsageError, match="exists; pass --resume"):
+        train.main([*base, "--epochs", "2"])
+    assert train.main([*base, "--epochs", "2", "--resume"]) == 0
+    resumed = torch.load(out / "checkpoint.pt", weights_only=True)
+    straight = torch.load(run / "checkpoint.pt", weights_only=True)
+    for k, v in straight["model"].items():
+        assert torch.allclose(v, resumed["model"][k], atol=1e-6), k
+    assert torch.allclose(straight["weights"]["log_soft"], resumed["weights"]["log_soft"], atol=1e-6)
+
+
+def test_checkpoint_of_another_config_is_refused_with_the_difference(run, data):
+    with pytest.raises(UsageError, match="d_model"):
+        train.main(["--config", "small", "--data", str(data), "--out", str(run), "--epochs", "3", "--resume", "--threads", "1"])
+    state = train.load_checkpoint(run / "checkpoint.pt")
+    with pytest.raises(UsageError, match="d_model"):
+        train.model_from_checkpoint(state, expect=train.CONFIGS["small"])
+
+
+def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(data, tmp_path, monkeypatch):
+    out = tmp_path / "nan"
+    real = train.joint_step
+
+    def poisoned(model, weights, batch, pretrain):
+        losses, info = real(model, weights, batch, pretrain)
+        if not pretrain:
+            losses.total = losses.total * float("nan")
+        return losses, info
+
+    monkeypatch.setattr(train, "joint_step", poisoned)
+    with pytest.raises(train.TrainingError, match="non-finite loss at epoch 2"):
+        train.main([*QUICK, "--data", str(data), "--out", str(out), "--epochs", "2", "--pretrain-epochs", "1"])
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert state["epoch"] == 1 and all(torch.isfinite(v).all() for v in state["model"].values())
+
+
+def test_missing_dataset_gives_a_clear_error(tmp_path):
+    with pytest.raises(UsageError, match="no manifest.json"):
+        train.main([*QUICK, "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")])
+
+
+def test_difflane_drives_with_plan_info_and_solver_statistics(run):
+    agent, env = make_agent_env("difflane", "slow-leader", {"duration": 2.0}, checkpoint=str(run / "export.pt"))
+    record, infos = run_episode(agent, env, seed=3)
+    assert record["steps"] == 20
+    info = agent.plan_info
+    assert info.plan.shape == (50, 2) and info.decision_init.shape == (3,) and info.solver["iterations"] >= 1
+    assert 0.0 <= record["convergence_rate"] <= 1.0 and 0.0 <= record["compliance_rate"] <= 1.0
+
+
+def test_solver_failure_falls_back_to_braking_and_is_counted(run, monkeypatch):
+    agent, env = make_agent_env("difflane", "dense", {"duration": 1.0, "traffic_density": 0.0}, checkpoint=str(run / "export.pt"))
+    env.reset(seed=0)
+    agent.reset(env)
+    real = agent.plan
+
+    def failing(scene):
+        result, preds, d0 = real(scene)
+        result.failed[:] = True
+        return result, preds, d0
+
+    monkeypatch.setattr(agent, "plan", failing)
+    action = agent.act(env, None)
+    assert env.action_type.get_action(action)["acceleration"] == pytest.approx(-3.0, abs=1e-5)
+    assert agent.episode_metrics()["solver_failures"] == 1
+
+
+def test_missing_checkpoint_names_the_command_that_trains_it(tmp_path):
+    with pytest.raises(FileNotFoundError, match="python -m lanechange.train"):
+        DiffLaneAgent(tmp_path / "missing.pt")
+
+
+def test_olc_rate_counts_changes_whose_optimized_decision_differs_from_the_initial_one(run):
+    agent = DiffLaneAgent(run / "export.pt")
+    # (lane, alpha_init, alpha*, converged, compliant, failed): a change to the left decided by the
+    # optimizer against a 'keep' initialisation, then a change to the right the predictor proposed
+    agent.log = [(1, 0, 0, 1, 1, 0), (1, 0, -1, 1, 1, 0), (1, -1, -1, 1, 1, 0), (0, 0, 0, 1, 1, 0), (0, 1, 1, 1, 1, 0), (1, 0, 0, 1, 1, 0)]
+    assert agent.episode_metrics()["olc_rate"] == 0.5
+
+
+def test_compliance_check():
+    good = torch.zeros(1, 4, 3)
+    good[..., 1] = 1.0
+    assert compliant(good).item()
+    half = good.clone()
+    half[0, 2] = torch.tensor([0.5, 0.5, 0.0])
+    assert not compliant(half).item()
+
+
+def test_open_loop_evaluation_reports_the_table_ii_metrics(run, data, tmp_path):
+    out = tmp_path / "ol"
+    assert (
+        evaluate.main(
+            ["--open-loop", "--agents", "difflane", "--checkpoint", str(run / "export.pt"), "--data", str(data / "val"), "--out", str(out)]
+        )
+        == 0
+    )
+    doc = json.loads((out / "results.json").read_text())
+    agg = doc["results"]["difflane"]["aggregate"]
+    for key in (
+        "plan_err_1s",
+        "plan_err_3s",
+        "plan_err_5s",
+        "collision_rate",
+        "off_route_rate",
+        "acc_mps2",
+        "lat_acc_mps2",
+        "decision_accuracy",
+    ):
+        assert key in agg and np.isfinite(agg[key]["mean"])
+    with pytest.raises(UsageError, match="not: idm"):
+        evaluate.main(["--open-loop", "--agents", "idm", "--data", str(data / "val"), "--out", str(out)])

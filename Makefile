@@ -4,7 +4,12 @@ PY := $(VENV)/bin/python
 PYTHON ?= python3
 export SDL_AUDIODRIVER ?= dummy
 
-.PHONY: setup play test test-slow lint bench clean
+.PHONY: setup play test test-slow lint bench models clean
+
+# The shipped difflane model, rebuilt from scratch with the project's own commands (CPU; see README).
+DATA_EPISODES ?= 300
+EPOCHS ?= 10
+PRETRAIN_EPOCHS ?= 3
 
 setup: $(VENV)/.installed
 
@@ -34,6 +39,12 @@ lint: setup
 bench: setup
 	$(PY) -m lanechange.bench env --json
 	$(PY) -m lanechange.bench planner --json
+	$(PY) -m lanechange.bench agent --json
+
+models: setup
+	$(PY) -m lanechange.datagen --scenario mixed --episodes $(DATA_EPISODES) --seed 0 --out data/synth --workers 2
+	$(PY) -m lanechange.train --config small --data data/synth --out runs/difflane-small --epochs $(EPOCHS) \
+		--pretrain-epochs $(PRETRAIN_EPOCHS) --seed 0 --threads 2 --export models/difflane-small.pt
 
 clean:
 	rm -rf $(VENV) .pytest_cache

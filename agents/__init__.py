@@ -18,11 +18,32 @@ def _difflane(**variant) -> Callable[..., Agent]:
     return build
 
 
+def _il(checkpoint: str | Path | None = None) -> Agent:
+    from agents.imitation import ILAgent
+
+    return ILAgent(checkpoint)
+
+
+def _il_opt(checkpoint: str | Path | None = None) -> Agent:
+    from agents.difflane import DiffLaneAgent
+    from agents.imitation import il_checkpoint
+
+    return DiffLaneAgent(il_checkpoint(checkpoint), name="il-opt")
+
+
 AGENTS: dict[str, Callable[..., Agent]] = {
     "idm": lambda checkpoint=None: IDMAgent(),
     "difflane": _difflane(),
+    "difflane-no-decision-init": _difflane(decision_init=False, name="difflane-no-decision-init"),
+    "difflane-no-action-init": _difflane(action_init=False, name="difflane-no-action-init"),
+    "difflane-fixed-weights": _difflane(fixed_weights=True, name="difflane-fixed-weights"),
+    "difflane-cv-prediction": _difflane(cv_prediction=True, name="difflane-cv-prediction"),
+    "il": _il,
+    "il-opt": _il_opt,
+    "ppo": lambda checkpoint=None: __import__("agents.ppo", fromlist=["PPOAgent"]).PPOAgent(checkpoint),  # lazy: SB3 loads on use
 }
-LEARNED = {"difflane"}  # agents that load a checkpoint (models/ by default, or --checkpoint)
+# agents that load a checkpoint (models/ by default, or --checkpoint); all but idm
+LEARNED = {name for name in AGENTS if name != "idm"}
 
 
 class UnknownAgentError(ValueError):

@@ -220,24 +220,22 @@ _OPEN_LOOP_SOURCE = {
 def open_loop_main(args: argparse.Namespace, agents: list[str], argv: list[str] | None) -> int:
     """Plans of each learned agent on held-out samples, against the expert's futures."""
     import numpy as np
-    import torch
 
-    from agents import LEARNED, make_agent
+    from agents import make_agent
     from lanechange.data import DatasetError, SceneDataset
     from lanechange.metrics import bootstrap_ci
     from lanechange.openloop import open_loop_metrics
 
-    torch.set_num_threads(max(torch.get_num_threads(), 1))
-    not_learned = [a for a in agents if a not in LEARNED]
-    if not_learned:
+    built = {name: make_agent(name, checkpoint=args.checkpoint) for name in agents}
+    no_plan = [a for a, agent in built.items() if not hasattr(agent, "plan")]
+    if no_plan:
         raise UsageError(
-            f"--open-loop evaluates agents with a predictor and an optimizer ({', '.join(sorted(LEARNED))}); not: {', '.join(not_learned)}"
+            f"--open-loop needs agents that plan on a Scene batch (difflane and its variants, il, il-opt); not: {', '.join(no_plan)}"
         )
     try:
         data = SceneDataset(args.data)
     except DatasetError as exc:
         raise UsageError(str(exc)) from None
-    built = {name: make_agent(name, checkpoint=args.checkpoint) for name in agents}
     out = ensure_writable_dir(args.out)
     results: dict[str, Any] = {}
     for name, agent in built.items():

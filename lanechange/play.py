@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 
 import numpy as np
 
 from lanechange.cli import UsageError, ensure_writable_file, parse_json_object, run_cli
 
 KEYS_HELP = __doc__.split("Keys in the window:")[1].strip("\n")
-DEFAULT_AGENT = "idm"
+DEFAULT_AGENT = "difflane"  # the shipped model; idm where models/difflane-small.pt is missing
 MANUAL_GAIN = 1.0  # 1/s: acceleration per m/s of speed error in manual mode
 
 
@@ -235,7 +236,16 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["SDL_VIDEODRIVER"] = "offscreen"
     elif not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise UsageError("no display found; use --headless --video videos/NAME.mp4")
-    player = Player(args.agent, args.scenario, args.seed, config)
+    import torch
+
+    torch.set_num_threads(1)  # batch-1 inference: more threads only add contention
+    try:
+        player = Player(args.agent, args.scenario, args.seed, config)
+    except FileNotFoundError as exc:
+        if args.agent != DEFAULT_AGENT:
+            raise
+        print(f"note: {exc}\nfalling back to the idm agent", file=sys.stderr)
+        player = Player("idm", args.scenario, args.seed, config)
     if args.headless:
         frames = record_video(player, args.video, args.episodes, args.fps)
         print(f"wrote {args.video}: {frames} frames, {frames / args.fps:.1f} s at {args.fps} fps")

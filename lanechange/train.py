@@ -72,15 +72,20 @@ def planning_loss(plan, scene, predictions, weights: PlannerWeights) -> torch.Te
     return (r**2).sum(-1).mean() / r.shape[-1]
 
 
-def joint_step(model: Predictor, weights: PlannerWeights, batch: Batch, pretrain: bool) -> tuple[StepLosses, dict]:
-    """Losses of one batch; in joint mode also the plan (for metrics)."""
+def joint_step(
+    model: Predictor, weights: PlannerWeights, batch: Batch, pretrain: bool, imitation_only: bool = False
+) -> tuple[StepLosses, dict]:
+    """Losses of one batch; in joint mode also the plan (for metrics). ``imitation_only`` is the
+    Vanilla-IL baseline: prediction + score + the decision's cross-entropy to the expert's."""
     scene = batch.scene
     out = model(scene)
     l_pred, best_k = prediction_loss(out, scene)
     l_score = score_loss(out, best_k)
     parts = {"prediction": l_pred, "score": l_score}
     info: dict = {}
-    if not pretrain:
+    if imitation_only:
+        parts["decision"] = decision_loss(out, batch.expert_alpha, lane_mask=scene.lane_mask)
+    elif not pretrain:
         ml = out.most_likely()
         preds = ml.neighbor_futures
         plan = solve(scene, preds, ml.ego_controls, ml.decision_probs, weights, mode="train")
@@ -185,6 +190,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-train-batches", type=int, default=None, help="cap batches per epoch (quick runs)")
     p.add_argument("--max-val-batches", type=int, default=None, help="cap validation batches")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument(
+        "--imitation-only",
+        action="store_true",
+        help="Vanilla IL baseline: every epoch trains prediction, score and the decision against the expert; no optimizer",
+    )
     p.add_argument("--export", default=None, help="at the end, copy the checkpoint here with a provenance .json beside it")
     return p
 
@@ -193,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.config not in CONFIGS:
         raise UsageError(f"unknown config '{args.config}'; valid: {', '.join(CONFIGS)}")
-    if args.epochs < 1 or not 0 <= args.pretrain_epochs <= args.epochs or args.batch_size < 1:
+    if args.epochs < 1 or args.batch_size < 1 or not (args.imitation_only or 0 <= args.pretrain_epochs <= args.epochs):
         raise UsageError("need --epochs >= 1, 0 <= --pretrain-epochs <= --epochs and --batch-size >= 1")
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -249,19 +259,18 @@ def main(argv: list[str] | None = None) -> int:
         n_batches = min(n_batches, args.max_train_batches)
     run_start = time.perf_counter()
     for epoch in range(start_epoch, args.epochs):
-        pretrain = epoch < args.pretrain_epochs
+        pretrain = epoch < args.pretrain_epochs or args.imitation_only
+        phase = "imitation" if args.imitation_only else "pretrain" if pretrain else "joint"
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(args.lr, epoch, args.epochs)
         model.train()
         sums: dict[str, float] = {}
         skipped = 0
-        bar = tqdm(
-            total=n_batches, desc=f"epoch {epoch + 1}/{args.epochs} {'pretrain' if pretrain else 'joint'}", unit="batch", disable=None
-        )
+        bar = tqdm(total=n_batches, desc=f"epoch {epoch + 1}/{args.epochs} {phase}", unit="batch", disable=None)
         for i, batch in enumerate(train_data.batches(args.batch_size, shuffle=True, seed=args.seed * 1000 + epoch, drop_last=True)):
             if i >= n_batches:
                 break
-            losses, _ = joint_step(model, weights, batch, pretrain)
+            losses, _ = joint_step(model, weights, batch, pretrain, args.imitation_only)
             if not torch.isfinite(losses.total):
                 writer.close()
                 raise TrainingError(
@@ -290,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
         w = {f"weights/{k}": float(v.detach()) for k, v in weights.values().items() if k in weights.soft_names}
         record = {
             "epoch": epoch + 1,
-            "phase": "pretrain" if pretrain else "joint",
+            "phase": phase,
             "lr": optimizer.param_groups[0]["lr"],
             "skipped_steps": skipped,
             **train_metrics,

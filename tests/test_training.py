@@ -93,8 +93,8 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(data, tmp_pat
     out = tmp_path / "nan"
     real = train.joint_step
 
-    def poisoned(model, weights, batch, pretrain):
-        losses, info = real(model, weights, batch, pretrain)
+    def poisoned(model, weights, batch, pretrain, *rest):
+        losses, info = real(model, weights, batch, pretrain, *rest)
         if not pretrain:
             losses.total = losses.total * float("nan")
         return losses, info
@@ -182,3 +182,30 @@ def test_open_loop_evaluation_reports_the_table_ii_metrics(run, data, tmp_path):
         assert key in agg and np.isfinite(agg[key]["mean"])
     with pytest.raises(UsageError, match="not: idm"):
         evaluate.main(["--open-loop", "--agents", "idm", "--data", str(data / "val"), "--out", str(out)])
+
+
+def test_imitation_only_baseline_trains_without_the_optimizer_and_drives(data, tmp_path, monkeypatch):
+    out = tmp_path / "il"
+    calls = []
+    import lanechange.train as t
+
+    real_solve = t.solve
+    monkeypatch.setattr(t, "solve", lambda *a, **k: calls.append(k.get("mode")) or real_solve(*a, **k))
+    assert (
+        train.main([*QUICK, "--data", str(data), "--out", str(out), "--epochs", "1", "--imitation-only", "--export", str(out / "il.pt")])
+        == 0
+    )
+    assert "train" not in calls  # validation solves in inference mode only; training never calls the optimizer
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert state["history"][0]["phase"] == "imitation" and "train/decision" in state["history"][0]
+    for name in (
+        "il",
+        "il-opt",
+        "difflane-no-decision-init",
+        "difflane-no-action-init",
+        "difflane-fixed-weights",
+        "difflane-cv-prediction",
+    ):
+        agent, env = make_agent_env(name, "slow-leader", {"duration": 0.5}, checkpoint=str(out / "il.pt"))
+        record, _ = run_episode(agent, env, seed=1)
+        assert record["steps"] == 5 and agent.plan_info.plan.shape == (50, 2), name

@@ -1,0 +1,76 @@
+"""il: Vanilla imitation learning, the paper's baseline. The predictor (trained by
+``python -m lanechange.train --imitation-only``) executes its own most likely decision and the
+first of its own ego controls; there is no optimizer. (``il-opt`` is the same model with the
+optimizer applied at inference: agents.difflane.DiffLaneAgent on the IL checkpoint.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agents.base import PlanInfo, normalize_continuous
+
+DEFAULT_IL_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "il-small.pt"
+IL_TRAIN_COMMAND = (
+    "`python -m lanechange.train --config small --data data/synth --out runs/il-small --imitation-only --export models/il-small.pt`"
+)
+
+
+def il_checkpoint(checkpoint: str | Path | None) -> Path:
+    path = Path(checkpoint) if checkpoint else DEFAULT_IL_CHECKPOINT
+    if not path.exists():
+        raise FileNotFoundError(f"no IL checkpoint at {path}; train and export one with {IL_TRAIN_COMMAND}")
+    return path
+
+
+@dataclass
+class ILPlan:
+    """The IL agent's own plan, in the fields the open-loop metrics read from a PlanResult."""
+
+    trajectory: torch.Tensor  # (B, T, 4)
+    controls: torch.Tensor  # (B, T, 2)
+    alpha_star: torch.Tensor  # (B,)
+
+
+class ILAgent:
+    name = "il"
+    action_type = "continuous"
+
+    def __init__(self, checkpoint: str | Path | None = None) -> None:
+        from lanechange.train import load_checkpoint, model_from_checkpoint
+
+        self.model, _ = model_from_checkpoint(load_checkpoint(il_checkpoint(checkpoint)))
+        self.plan_info: PlanInfo | None = None
+
+    def reset(self, env) -> None:
+        self.plan_info = None
+
+    @torch.no_grad()
+    def plan(self, scene):
+        """The most likely future's ego plan and decision for a Scene batch (no optimizer)."""
+        from lanechange.planner import decision_from_b
+
+        ml = self.model(scene).most_likely()
+        return ILPlan(ml.ego_future, ml.ego_controls, decision_from_b(ml.decision_probs)), ml.neighbor_futures, ml.decision_probs
+
+    @torch.no_grad()
+    def act(self, env, obs) -> np.ndarray:
+        from envs.scene_extraction import scene_from_env
+
+        scene = scene_from_env(env)
+        ml = self.model(scene).most_likely()
+        probs = ml.decision_probs[0].numpy()
+        valid = scene.neighbor_mask[0].numpy()
+        self.plan_info = PlanInfo(
+            plan=ml.ego_future[0, :, :2].numpy(),
+            predictions=ml.neighbor_futures[0, valid, :, :2].numpy(),
+            decision_init=probs,
+            decision_final=probs,
+            alpha=int(probs.argmax()) - 1,
+        )
+        a, delta = ml.ego_controls[0, 0].tolist()
+        return normalize_continuous(env, a, -delta)  # ego-frame steering (y left) -> highway-env's

@@ -18,8 +18,8 @@ from lanechange.planner import (
     residuals_from_root,
     rollout_jacobian,
 )
-from lanechange.planner.objective import _constants, local_terms, sqrt_weights
-from lanechange.planner.solver import damped_step, normal_equations
+from lanechange.planner.objective import _constants, sqrt_weights, step_terms
+from lanechange.planner.solver import damped_step, normal_equations, total_cost
 from lanechange.scene import constant_velocity_prediction, make_straight_scene
 
 T = 20
@@ -95,21 +95,26 @@ def test_analytic_jacobian_matches_autograd(seed):
     assert torch.allclose(J, ref, atol=1e-8, rtol=1e-6), (J - ref).abs().max()
 
 
-def test_structured_step_equals_dense_normal_equations():
+def test_structured_control_step_equals_dense_normal_equations():
     _, _, ctx = busy_context()
     u, s = random_point()
     w = PlannerWeights()
     r, J = dense_jacobian(u, s, ctx, w)
-    N = J.mT @ J
+    Ju = J[..., : 2 * T]  # the solver steps the controls at fixed decisions
+    N = Ju.mT @ Ju
     lam = torch.tensor([0.1], dtype=torch.float64)
     damped = N + torch.diag_embed(lam * (torch.diagonal(N, dim1=-2, dim2=-1) + 1e-6))
-    ref = -torch.linalg.solve(damped, J.mT @ r[..., None]).squeeze(-1)
+    ref = -torch.linalg.solve(damped, Ju.mT @ r[..., None]).squeeze(-1)
     states = rollout(ctx.x0, u)
-    loc = local_terms(states, u, s, ctx, sqrt_weights(w, torch.float64), _constants(w))
-    du, ds, ok = damped_step(*normal_equations(rollout_jacobian(ctx.x0, u, states), loc), lam, ctx.lane_mask)
+    sw = sqrt_weights(w, torch.float64)
+    st = step_terms(states, ctx, sw, _constants(w))
+    A, g = normal_equations(rollout_jacobian(ctx.x0, u, states), st, s * s, u, sw)
+    assert torch.allclose(A, N, atol=1e-8 * float(N.abs().max()))
+    assert torch.allclose(g, (Ju.mT @ r[..., None]).squeeze(-1), atol=1e-8 * float(g.abs().max()))
+    du, ok = damped_step(A, g, lam)
     assert bool(ok.all())
-    assert torch.allclose(du, ref[:, : 2 * T], atol=1e-7 * float(ref.abs().max()))
-    assert torch.allclose(ds.flatten(1), ref[:, 2 * T :], atol=1e-7 * float(ref.abs().max()))
+    assert torch.allclose(du, ref, atol=1e-7 * float(ref.abs().max()))
+    assert torch.allclose(total_cost(st, u, s * s, sw), (r * r).sum(-1), rtol=1e-10)
 
 
 def test_weights_positive_configurable_and_learnable():

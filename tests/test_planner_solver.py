@@ -125,19 +125,13 @@ def _compliant(res):
     return ((b - b.round()).abs().amax((1, 2)) < 0.05) & ((b.sum(-1) - 1).abs().amax(1) < 0.01)
 
 
-@pytest.mark.xfail(reason="measured ~80% with the default weights (w_bi = 10): see README planner section", strict=False)
 def test_compliance_over_200_random_scenes():
+    # inference defaults (beta 0.5, 10 iterations), the paper's w_bi = 10 and w_eq = 1000
     scenes = random_batch(200, seed=1)
     res = solve(scenes, constant_velocity_prediction(scenes), torch.zeros(200, T, 2), random_b_init(scenes, 1))
     assert _compliant(res).float().mean().item() >= 0.99
-
-
-def test_compliance_regression_guard_and_exact_equality():
-    scenes = random_batch(200, seed=1)
-    res = solve(scenes, constant_velocity_prediction(scenes), torch.zeros(200, T, 2), random_b_init(scenes, 1))
-    assert ((res.decisions.sum(-1) - 1).abs() < 1e-5).all()  # projection: every step a convex combination
+    assert ((res.decisions.sum(-1) - 1).abs() < 1e-5).all()  # every step an exact convex combination
     assert (res.decisions >= 0).all() and (res.decisions <= 1 + 1e-6).all()
-    assert _compliant(res).float().mean().item() >= 0.75
     assert not bool(res.failed.any())
 
 
@@ -160,8 +154,8 @@ def test_non_finite_step_keeps_last_good_iterate(monkeypatch):
     real = solver_mod.damped_step
 
     def poisoned(*a):
-        du, ds, ok = real(*a)
-        return du * float("nan"), ds, ok & torch.isfinite(du * float("nan")).all(-1)
+        du, ok = real(*a)
+        return du * float("nan"), ok & torch.isfinite(du * float("nan")).all(-1)
 
     monkeypatch.setattr(solver_mod, "damped_step", poisoned)
     scene = make_straight_scene(20.0, neighbors=[(20, 0, 12)])

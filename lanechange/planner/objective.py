@@ -32,11 +32,11 @@ Decision weighting (Eq. 6, 10, 14, 16). The paper weights each lane's cost by ``
 minimum over the simplex is an interior mix (b_k proportional to 1 / R_k^2) that the binary term
 (at most w_bi / 16 per lane and step) cannot undo when the soft costs are large; the linear
 weighting has its minimum at a vertex of the simplex, which is what the decision needs.
-``sqrt(b)`` has an infinite slope at 0, so the solver does not optimise b itself but its root
-``s = sqrt(b)`` (``b = s ** 2``): every residual is then a polynomial in s, ``s * R_k`` with the
-smooth Jacobian ``R_k``, b >= 0 holds by construction, and the equality term keeps b <= 1.
-:func:`objective_residuals` takes b and :func:`residuals_from_root` takes s; they are the same
-residuals.
+The decisions are stepped directly in b by the solver (a conditional-gradient step on the simplex,
+:func:`lanechange.planner.solver.decision_step`), so the infinite slope of ``sqrt(b)`` at 0 never
+enters a derivative there; :func:`residuals_from_root` takes the root ``s = sqrt(b)`` instead of b
+(every residual is then a polynomial in s, smooth at b = 0), for generic least-squares solvers
+such as scipy's; :func:`objective_residuals` takes b; they are the same residuals.
 
 Binary and equality terms. The printed Eq. (17)-(18), ``max(0, b(b-1))`` and
 ``max(0, sum b - 1)``, only keep b in [0, 1] with sum <= 1, and since every soft cost is weighted
@@ -49,9 +49,8 @@ cost is ``w_bi b (1 - b)`` itself, not its square: on the simplex ``sum_k b_k (1
 ``(b (1 - b))^2`` grows like p^2 away from a vertex and loses against any linear cost difference
 Delta, leaving b stuck at p ~ Delta / (4 w_bi), neither 0 nor 1; the unsquared cost grows like
 2 w_bi p, so a vertex is either kept exactly (Delta < 2 w_bi) or left for the cheaper lane.
-b is held in [0, 1] with sum(b) = 1: b = s^2 >= 0 by the parametrisation, and the solver
-projects each iterate back onto sum(s^2) = 1 (:func:`lanechange.planner.solver.project_roots`);
-the equality residual keeps the Gauss-Newton step tangent to that sphere.
+The solver keeps every b(t) an exact convex combination (sum 1, in [0, 1]), so the equality
+residual is 0 along its iterates; it matters for generic solvers of the residuals.
 
 Other choices, documented: the LV/NV velocity indicators xi of Eq. (9), (13) times the velocity
 difference are written as the equivalent hinges ``min(0, .)`` / ``max(0, .)`` (continuous); the
@@ -230,142 +229,146 @@ def _nearest_segment(p: torch.Tensor, lanes: torch.Tensor) -> tuple[torch.Tensor
     return off, n
 
 
-def tracking_terms(p, ctx: PlannerContext, sw):
-    """Eq. (5): per lane (B,T,3,2) residuals and their position derivative (B,T,3,2,2)."""
-    off, n = _nearest_segment(p, ctx.lanes)
-    wv = torch.stack((sw["tracking_x"], sw["tracking_y"]))  # (2,)
-    R = off[..., None] * n * wv
-    dR_dp = (n * wv)[..., :, None] * n[..., None, :]
-    return R, dR_dp
+class StepTerms(NamedTuple):
+    """The residuals of every step before the decision weighting, and their state derivatives.
+
+    R (B, T, 3, 7): per lane k, the rows (tracking x, tracking y, LV speed, LV distance,
+    efficiency, NV speed, NV distance) *without* the factor sqrt(b_k) (lane 1's NV rows are 0);
+    Q (B, T, 2): the unweighted collision and red-light hinges; dR (B, T, 3, 7, 4) and
+    dQ (B, T, 2, 4): their derivatives with respect to the step's state x(t+1) = (x, y, heading, v)
+    (None when ``jac=False``). The lane cost of step t is ``c_k(t) = |R_k(t)|^2``, so the lane part of
+    the objective is exactly ``sum_t sum_k b_k(t) c_k(t)`` (linear in b).
+    """
+
+    R: torch.Tensor
+    Q: torch.Tensor
+    dR: torch.Tensor | None
+    dQ: torch.Tensor | None
 
 
-def _gap_terms(p, other_pos, other_len, mask, ego_len, sw_d, eps):
-    """sqrt(w) / sqrt(dd^2 + eps^2) with dd = max(0, |p_o - p| - (l_ego + l_o)/2): (B,T,3), d/dp (B,T,3,2)."""
-    diff = other_pos.transpose(1, 2) - p[:, :, None, :]  # (B,T,3,2)
-    dist = torch.sqrt((diff * diff).sum(-1) + 1e-12)
-    gap = dist - (ego_len[:, None] + other_len)[:, None, :] / 2
-    dd = gap.clamp_min(0.0)
-    q = dd * dd + eps * eps
-    inv = torch.rsqrt(q)
-    m = mask[:, None, :].to(p.dtype)
-    R = sw_d * inv * m
-    # dR/dp = dR/d(dd) * d(dist)/dp = (-sw dd / q^1.5) * (-diff / dist); zero where dd = 0
-    dR_dp = (sw_d * m * dd * inv / q / dist)[..., None] * diff
-    return R, dR_dp
-
-
-def local_terms(states: torch.Tensor, u: torch.Tensor, s: torch.Tensor, ctx: PlannerContext, sw, consts, jac: bool = True) -> Local:
-    """All residuals of every step, and (``jac=True``) their analytic local derivatives."""
+def step_terms(states: torch.Tensor, ctx: PlannerContext, sw, consts, jac: bool = True) -> StepTerms:
+    """All decision-independent pieces of the residuals of every step (see :class:`StepTerms`)."""
     B, T = states.shape[:2]
     dtype = states.dtype
     p = states[..., :2]
     th = states[..., 2]
     v = states[..., 3]
     cos, sin = torch.cos(th), torch.sin(th)
-    vx = v * cos  # (B,T)
-    dvx = torch.stack((torch.zeros_like(v), torch.zeros_like(v), -v * sin, cos), -1)  # d vx / d state (B,T,4)
+    vx = (v * cos)[..., None]  # (B,T,1)
+    lane_m = ctx.lane_mask[:, None, :].to(dtype)  # (B,1,3)
 
-    # --- per lane: tracking (2), lv speed, lv distance, efficiency ---------------------------
-    R_tr, dtr_dp = tracking_terms(p, ctx, sw)  # (B,T,3,2), (B,T,3,2,2)
-    lane_m = ctx.lane_mask[:, None, :].to(dtype)
-    dv_lv = ctx.lv_vel.transpose(1, 2) - vx[..., None]  # (B,T,3)
+    # tracking (Eq. 5): offset to the nearest segment of each lane along its unit left normal
+    off, n = _nearest_segment(p, ctx.lanes)  # (B,T,3), (B,T,3,2)
+    wtr = torch.stack((sw["tracking_x"], sw["tracking_y"]))
+    ntr = n * wtr  # (B,T,3,2)
+    # LV speed hinge min(0, v_LV - v_x) and NV speed hinge max(0, v_NV - v_x)
+    dv_lv = ctx.lv_vel.transpose(1, 2) - vx
     act_lv = (dv_lv < 0) & ctx.lv_mask[:, None, :]
-    R_lvv = sw["lv_speed"] * torch.where(act_lv, dv_lv, torch.zeros_like(dv_lv))
-    R_lvd, dlvd_dp = _gap_terms(p, ctx.lv_pos, ctx.lv_length, ctx.lv_mask, ctx.ego_length, sw["lv_distance"], consts["eps"])
-    R_eff = sw["efficiency"] * (vx[..., None] - ctx.speed_limit[:, None, :])
-    R_lane = torch.cat((R_tr, R_lvv[..., None], R_lvd[..., None], R_eff[..., None]), -1) * lane_m[..., None]  # (B,T,3,5)
-
-    # --- adjacent lanes: nv speed, nv distance -------------------------------------------------
-    dv_nv = ctx.nv_vel.transpose(1, 2) - vx[..., None]
+    dv_nv = ctx.nv_vel.transpose(1, 2) - vx
     act_nv = (dv_nv > 0) & ctx.nv_mask[:, None, :]
-    R_nvv = sw["nv_speed"] * torch.where(act_nv, dv_nv, torch.zeros_like(dv_nv))
-    R_nvd, dnvd_dp = _gap_terms(p, ctx.nv_pos, ctx.nv_length, ctx.nv_mask, ctx.ego_length, sw["nv_distance"], consts["eps"])
-    R_nv = torch.stack((R_nvv, R_nvd), -1)[:, :, (0, 2)]  # (B,T,2,2)
+    zero = torch.zeros((), dtype=dtype, device=states.device)
+    lvv = torch.where(act_lv, dv_lv, zero) * sw["lv_speed"]
+    nvv = torch.where(act_nv, dv_nv, zero) * sw["nv_speed"]
+    # LV / NV distance terms sqrt(w) / sqrt(dd^2 + eps^2), one pass for both (B,T,6,.)
+    other = torch.cat((ctx.lv_pos, ctx.nv_pos), 1).transpose(1, 2)  # (B,T,6,2)
+    diff = other - p[:, :, None, :]
+    dist = torch.sqrt((diff * diff).sum(-1) + 1e-12)
+    half = (ctx.ego_length[:, None] + torch.cat((ctx.lv_length, ctx.nv_length), 1)) / 2  # (B,6)
+    dd = (dist - half[:, None, :]).clamp_min(0.0)
+    q = dd * dd + consts["eps"] * consts["eps"]
+    inv = torch.rsqrt(q)
+    swd = torch.cat((sw["lv_distance"].expand(3), sw["nv_distance"].expand(3)))
+    m_d = torch.cat((ctx.lv_mask, ctx.nv_mask), 1)[:, None, :].to(dtype) * swd  # (B,1,6)
+    Rd = inv * m_d  # (B,T,6)
+    eff = (vx - ctx.speed_limit[:, None, :]) * sw["efficiency"]
+    R = torch.stack(
+        (off * ntr[..., 0], off * ntr[..., 1], lvv, Rd[..., :3], eff, nvv, Rd[..., 3:]), -1
+    ) * lane_m[..., None]  # (B,T,3,7)
 
-    # --- lane-weighted residuals: s_k * R_k ----------------------------------------------------
-    s_nv = s[:, :, (0, 2)]
-    r_lane = s[..., None] * R_lane
-    r_nv = s_nv[..., None] * R_nv
-
-    # --- comfort ---------------------------------------------------------------------------------
-    wc = torch.stack((sw["acceleration"], sw["steering"]))
-    r_comf = u * wc
-
-    # --- collision hinge to the nearest interacting agent ----------------------------------------
+    # collision hinge to the nearest interacting agent
     N = ctx.obs_pos.shape[1]
     if N:
-        diff = ctx.obs_pos.transpose(1, 2) - p[:, :, None, :]  # (B,T,N,2)
+        cdiff = ctx.obs_pos.transpose(1, 2) - p[:, :, None, :]  # (B,T,N,2)
         lx = (ctx.ego_length[:, None] + ctx.obs_size[..., 0]) / 2 + consts["gap_lon"]  # (B,N)
         ly = (ctx.ego_width[:, None] + ctx.obs_size[..., 1]) / 2 + consts["gap_lat"]
         inv_l = torch.stack((1 / lx, 1 / ly), -1)[:, None]  # (B,1,N,2)
-        z = diff * inv_l
+        z = cdiff * inv_l
         rho2 = (z * z).sum(-1)
         rho2 = torch.where(ctx.obs_mask[:, None, :], rho2, torch.full_like(rho2, 1e6))
         rho2_min, idx = rho2.min(dim=-1)  # (B,T)
-        lx_sel = torch.gather(lx[:, None, :].expand(-1, T, -1), 2, idx[..., None]).squeeze(-1)
+        lx_sel = torch.gather(lx, 1, idx)  # (B,T)
         act_c = rho2_min < 1
-        r_col = (sw["collision"] * lx_sel / 2 * (1 - rho2_min).clamp_min(0.0))[..., None]
+        r_col = sw["collision"] * lx_sel / 2 * (1 - rho2_min).clamp_min(0.0)
     else:
-        r_col = torch.zeros(B, T, 1, dtype=dtype, device=states.device)
-
-    # --- red light hinge --------------------------------------------------------------------------
-    front = p[..., 0] + ctx.ego_length[:, None] / 2
-    over = front - (ctx.stop_x[:, None] - consts["stop_margin"])
+        r_col = torch.zeros(B, T, dtype=dtype, device=states.device)
+    # red-light hinge
+    over = p[..., 0] + (ctx.ego_length / 2 - ctx.stop_x + consts["stop_margin"])[:, None]
     act_r = (over > 0) & ctx.stop_active[:, None]
-    r_red = (sw["red_light"] * torch.where(act_r, over, torch.zeros_like(over)))[..., None]
+    r_red = torch.where(act_r, over, zero) * sw["red_light"]
+    Q = torch.stack((r_col, r_red), -1)
+    if not jac:
+        return StepTerms(R, Q, None, None)
 
-    # --- decision terms ---------------------------------------------------------------------------
-    b = s * s
-    # pairwise products: on the simplex sum_{k<j} 2 b_k b_j = sum_k b_k (1 - b_k)
-    r_bin = (sw["binary"] * math.sqrt(2.0)) * torch.stack((s[..., 0] * s[..., 1], s[..., 0] * s[..., 2], s[..., 1] * s[..., 2]), -1)
-    r_eq = (sw["equality"] * (b.sum(-1) - 1))[..., None]
+    # ---- analytic derivatives with respect to the state (x, y, heading, v)
+    dR = torch.zeros(B, T, 3, 7, 4, dtype=dtype, device=states.device)
+    dR[..., 0:2, 0:2] = ntr[..., :, None] * n[..., None, :]  # d(off n_i w_i)/dp = w_i n_i n^T
+    # d vx / d(heading, v) = (-v sin, cos); the speed hinges carry -sqrt(w) * that where active
+    dvx = torch.stack((-v * sin, cos), -1)[:, :, None, :]  # (B,T,1,2)
+    dR[..., 2, 2:] = torch.where(act_lv[..., None], -sw["lv_speed"] * dvx, zero)
+    dR[..., 5, 2:] = torch.where(act_nv[..., None], -sw["nv_speed"] * dvx, zero)
+    dR[..., 4, 2:] = sw["efficiency"] * dvx
+    # distance rows: dR/dp = (-sw dd / q^1.5) * (-diff / dist); zero where dd = 0
+    gd = (m_d * dd * inv / q / dist)[..., None] * diff  # (B,T,6,2)
+    dR[..., 3, 0:2] = gd[:, :, :3]
+    dR[..., 6, 0:2] = gd[:, :, 3:]
+    dR = dR * lane_m[..., None, None]
+    dQ = torch.zeros(B, T, 2, 4, dtype=dtype, device=states.device)
+    if N:
+        grad_p = torch.stack((cdiff[..., 0] / lx[:, None, :], cdiff[..., 1] * lx[:, None, :] / (ly * ly)[:, None, :]), -1)
+        g_sel = torch.gather(grad_p, 2, idx[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
+        dQ[..., 0, 0:2] = torch.where(act_c[..., None], sw["collision"] * g_sel, zero)
+    dQ[..., 1, 0] = torch.where(act_r, sw["red_light"], zero)
+    return StepTerms(R, Q, dR, dQ)
 
-    r = torch.cat((r_lane.flatten(2), r_nv.flatten(2), r_comf, r_col, r_red, r_bin, r_eq), -1)
+
+def assemble_residuals(st: StepTerms, u: torch.Tensor, s: torch.Tensor, sw) -> torch.Tensor:
+    """The per-step residual vector (B, T, 27) in the documented layout, from the step terms, the
+    controls and the decision roots s = sqrt(b)."""
+    r_lane = (s[..., None] * st.R[..., :5]).flatten(2)  # (B,T,15)
+    r_nv = (s[:, :, (0, 2), None] * st.R[:, :, (0, 2), 5:]).flatten(2)  # (B,T,4)
+    r_comf = u * torch.stack((sw["acceleration"], sw["steering"]))
+    s0, s1, s2 = s.unbind(-1)
+    r_bin = (sw["binary"] * math.sqrt(2.0)) * torch.stack((s0 * s1, s0 * s2, s1 * s2), -1)
+    r_eq = (sw["equality"] * ((s * s).sum(-1) - 1))[..., None]
+    return torch.cat((r_lane, r_nv, r_comf, st.Q, r_bin, r_eq), -1)
+
+
+def local_terms(states: torch.Tensor, u: torch.Tensor, s: torch.Tensor, ctx: PlannerContext, sw, consts, jac: bool = True) -> Local:
+    """All residuals of every step, and (``jac=True``) their analytic local derivatives."""
+    B, T = states.shape[:2]
+    dtype = states.dtype
+    st = step_terms(states, ctx, sw, consts, jac=jac)
+    r = assemble_residuals(st, u, s, sw)
     if not jac:
         return Local(r, None, None, None)
-
-    # ================================ analytic local Jacobians ====================================
-    def pos4(d):  # a derivative w.r.t. position (..., 2) as one w.r.t. the state (..., 4)
-        return torch.cat((d, torch.zeros_like(d)), -1)
-
-    # per lane, derivative of R_lane w.r.t. the state (B,T,3,5,4): rows tr_x, tr_y, lv_v, lv_d, eff
-    dlvv = torch.where(act_lv[..., None], -sw["lv_speed"] * dvx[:, :, None, :], torch.zeros((), dtype=dtype))  # (B,T,3,4)
-    deff = (sw["efficiency"] * dvx)[:, :, None, :].expand(-1, -1, 3, -1)
-    dR_lane = torch.cat((pos4(dtr_dp), dlvv[:, :, :, None], pos4(dlvd_dp)[:, :, :, None], deff[:, :, :, None]), 3)
-    dR_lane = dR_lane * lane_m[..., None, None]
-    dnvv = torch.where(act_nv[..., None], -sw["nv_speed"] * dvx[:, :, None, :], torch.zeros((), dtype=dtype))
-    dnvd = pos4(dnvd_dp)
-    dR_nv = torch.stack((dnvv, dnvd), 3)[:, :, (0, 2)]  # (B,T,2,2,4)
-
-    Jx_lane = s[..., None, None] * dR_lane
-    Jx_nv = s_nv[..., None, None] * dR_nv
-    Jx = [Jx_lane.flatten(2, 3), Jx_nv.flatten(2, 3), torch.zeros(B, T, 2, 4, dtype=dtype, device=states.device)]
-    if N:
-        grad_p = torch.stack((diff[..., 0] / lx[:, None, :], diff[..., 1] * lx[:, None, :] / (ly * ly)[:, None, :]), -1)  # (B,T,N,2)
-        g_sel = torch.gather(grad_p, 2, idx[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
-        g_col = torch.where(act_c[..., None], sw["collision"] * g_sel, torch.zeros((), dtype=dtype))
-        Jx.append(torch.cat((g_col, torch.zeros(B, T, 2, dtype=dtype, device=states.device)), -1)[:, :, None, :])
-    else:
-        Jx.append(torch.zeros(B, T, 1, 4, dtype=dtype, device=states.device))
-    j_red = torch.zeros(B, T, 1, 4, dtype=dtype, device=states.device)
-    j_red[..., 0, 0] = torch.where(act_r, sw["red_light"], torch.zeros((), dtype=dtype))
-    Jx.append(j_red)
-    Jx.append(torch.zeros(B, T, 4, 4, dtype=dtype, device=states.device))
-    Jx = torch.cat(Jx, 2)
-
-    # derivative w.r.t. s (B,T,m,3): lane rows -> R_k in column k; binary/equality rows
-    eye3 = torch.eye(3, dtype=dtype, device=states.device)
-    Js_lane = (R_lane[..., None] * eye3[:, None, :]).flatten(2, 3)  # (B,T,15,3)
-    Js_nv = (R_nv[..., None] * eye3[(0, 2), None, :]).flatten(2, 3)  # (B,T,4,3)
-    zs = torch.zeros_like(s[..., 0])
+    m = RESIDUALS_PER_STEP
+    dev = states.device
+    Jx = torch.zeros(B, T, m, 4, dtype=dtype, device=dev)
+    Jx[:, :, :15] = (s[..., None, None] * st.dR[:, :, :, :5]).flatten(2, 3)
+    Jx[:, :, 15:19] = (s[:, :, (0, 2), None, None] * st.dR[:, :, (0, 2), 5:]).flatten(2, 3)
+    Jx[:, :, 21:23] = st.dQ
+    Js = torch.zeros(B, T, m, 3, dtype=dtype, device=dev)
+    for k in range(3):
+        Js[:, :, 5 * k : 5 * k + 5, k] = st.R[:, :, k, :5]
+    Js[:, :, 15:17, 0] = st.R[:, :, 0, 5:]
+    Js[:, :, 17:19, 2] = st.R[:, :, 2, 5:]
+    a = sw["binary"] * math.sqrt(2.0)
     s0, s1, s2 = s.unbind(-1)
-    Js_bin = (sw["binary"] * math.sqrt(2.0)) * torch.stack(
-        (torch.stack((s1, s0, zs), -1), torch.stack((s2, zs, s0), -1), torch.stack((zs, s2, s1), -1)), -2
-    )  # (B,T,3 pairs,3)
-    Js_eq = (2 * sw["equality"] * s)[:, :, None, :]
-    Js = torch.cat((Js_lane, Js_nv, torch.zeros(B, T, 4, 3, dtype=dtype, device=states.device), Js_bin, Js_eq), 2)
-
-    Ju = torch.zeros(RESIDUALS_PER_STEP, 2, dtype=dtype, device=states.device)
+    Js[:, :, 23, 0], Js[:, :, 23, 1] = a * s1, a * s0
+    Js[:, :, 24, 0], Js[:, :, 24, 2] = a * s2, a * s0
+    Js[:, :, 25, 1], Js[:, :, 25, 2] = a * s2, a * s1
+    Js[:, :, 26] = 2 * sw["equality"] * s
+    Ju = torch.zeros(m, 2, dtype=dtype, device=dev)
     Ju[19, 0] = sw["acceleration"]
     Ju[20, 1] = sw["steering"]
     return Local(r, Jx, Js, Ju)

@@ -1,29 +1,45 @@
-"""Batched damped Gauss-Newton over the controls and the relaxed decisions (paper Sec. IV-B).
+"""Batched solver over the controls and the relaxed decisions (paper Sec. IV-B).
 
-Variables per batch element: the controls u (T x 2) and the decision roots s = sqrt(b) (T x 3),
-``5 T`` in all (250 for T = 50). Each iteration:
+Variables per batch element: the controls u (T x 2) and the decisions b (T x 3). Each iteration is
+one block Gauss-Seidel sweep, decisions first, with the paper's step size beta for both blocks:
 
-1. roll the bicycle model out (:func:`lanechange.dynamics.rollout`) and take its Jacobian
-   ``G = dx(t)/du(j)`` in closed form (:func:`rollout_jacobian`; lower triangular in time: a control
-   acts on later states only);
-2. evaluate the residuals of every step and their analytic derivatives with respect to that step's
-   state and decision (:func:`lanechange.planner.objective.local_terms`);
-3. form the normal equations without ever building the (M x 5T) Jacobian: with ``J_x(t)`` the
-   residual-by-state block of step t, the control block is ``A = sum_t G_t^T (J_x^T J_x)_t G_t``
-   (a 4-row-per-step compressed Jacobian), the coupling ``C_t = G_t^T (J_x^T J_s)_t`` and the
-   decision block is block-diagonal, one 3 x 3 block ``(J_s^T J_s)_t`` per step, because b(t) only
-   touches the residuals of step t;
-4. eliminate the decisions (Schur complement, 3 x 3 inverses), solve the (2T x 2T) damped system
-   for the controls by Cholesky, back-substitute the decisions;
-5. take the step ``beta * delta`` (Levenberg-Marquardt damping ``lambda diag(J^T J)``, adapted per element: an
-   iterate that does not lower the cost is rejected and lambda grows, so the current iterate is
-   always the best one so far). A non-finite step (or a failed factorisation) keeps the last good
-   iterate and sets ``failed``.
+1. **decisions** -- a conditional-gradient (Frank-Wolfe) step at the current controls,
+   :func:`decision_step`: b(t) moves by beta towards the vertex that minimises the linearised
+   objective of step t. At fixed controls the decision part of the objective is exactly linear
+   lane costs plus the concave binary term, so the step never raises the cost and b reaches a
+   vertex as (1 - beta)^n;
+2. **controls** -- a damped Gauss-Newton step at the new decisions: roll the bicycle model out
+   (:func:`lanechange.dynamics.rollout`), take its Jacobian ``G = dx(t)/du(j)`` in closed form
+   (:func:`rollout_jacobian`; lower triangular in time: a control acts on later states only),
+   evaluate the decision-independent residual pieces of every step and their analytic state
+   derivatives once (:func:`lanechange.planner.objective.step_terms`), weight them by b and form
+   the normal equations without ever building the (M x 2T) Jacobian
+   (``A = sum_t G_t^T (J_x^T J_x)_t G_t``, :func:`normal_equations`), solve the damped (2T x 2T)
+   system by Cholesky and take ``beta * du`` (Levenberg-Marquardt damping ``lambda diag(A)``,
+   adapted per element: a step that does not lower the cost is rejected and lambda grows, so the
+   current iterate is always the best one so far). A non-finite step (or a failed factorisation)
+   keeps the last good iterate and sets ``failed``.
+
+Why not Gauss-Newton on the decisions too (what this solver did first, on s = sqrt(b), with a
+projection onto sum(b) = 1): measured on 200 random scenes, only ~80% ended with every b within
+0.05 of a vertex after the 10 inference iterations. Instrumenting the failing scenes showed two
+causes. (a) Gauss-Newton cannot see the binary term's concavity (its model of every residual is
+convex), and in s the lane costs b_k c_k = s_k^2 c_k add a curvature c_k that the true objective on
+the simplex does not have (the constraint's curvature cancels it), so the GN step towards the
+vertex is too short by a factor ~ (c_k - c_j + 2 w_bi) / (c_k + 2 w_bi) and, near b = 1/2, the
+iterate escapes the unstable mix only by ~20% per iteration. (b) Half the failing scenes lost most
+of their iterations to rejected joint steps: a control step into the collision hinge (blind until
+entered) is rejected with the decision step coupled to it, and lambda grows tenfold each time.
+The block scheme fixes both: the decision step is exact for the decision subproblem's structure
+and is kept even when the control step is rejected. Compliance is >= 99.5% on five seeds of 200
+scenes, and the final objective is lower (median 88 vs 105 on the test batch).
 
 ``mode="train"`` runs the fixed number of iterations with autograd on (the unrolled iterations are
 differentiable: gradients reach the initial controls and decision, the predictions and the
-learnable weights); ``mode="infer"`` runs under ``torch.no_grad`` and stops once every element has
-converged (relative cost decrease below ``ftol``).
+learnable weights; the vertex each decision step heads for is a discrete choice, so the decisions'
+gradient flows through the convex combination and the controls, not through that choice);
+``mode="infer"`` runs under ``torch.no_grad`` and stops once every element has converged (relative
+cost decrease below ``ftol`` and every b(t) within 0.01 of its vertex).
 """
 
 from __future__ import annotations
@@ -36,7 +52,17 @@ from lanechange.dynamics import DT, WHEELBASE, rollout
 from lanechange.scene import Scene
 
 from .context import PlannerContext, PlannerInputError, check_tensor
-from .objective import RESIDUALS_PER_STEP, Local, PlannerWeights, _constants, cost_terms_from_residuals, local_terms, sqrt_weights
+from .objective import (
+    RESIDUALS_PER_STEP,
+    PlannerWeights,
+    StepTerms,
+    _constants,
+    assemble_residuals,
+    cost_terms_from_residuals,
+    local_terms,
+    sqrt_weights,
+    step_terms,
+)
 
 TRAIN_DEFAULTS = {"beta": 0.4, "iterations": 2}
 INFER_DEFAULTS = {"beta": 0.5, "iterations": 10}
@@ -61,7 +87,8 @@ class PlanResult:
     cost_terms  dict name -> (B,) cost of each term at the result
     final_cost  (B,)       total cost sum(r^2) at the result
     iterations  (B,)       iterations run before the element converged (or the cap)
-    converged   (B,)       bool: the last accepted step lowered the cost by at most ftol (relative)
+    converged   (B,)       bool: the last iteration lowered the cost by at most ftol (relative), its
+                           control step was accepted and every b(t) is within 0.01 of a vertex
     failed      (B,)       bool: some step was non-finite (the last good iterate was kept)
     b_init      (B, T, 3)  the initial decision as used (masked, renormalised, floored)
     """
@@ -120,74 +147,86 @@ def rollout_jacobian(x0: torch.Tensor, u: torch.Tensor, states: torch.Tensor, dt
 
 
 # ---------------------------------------------------------------------- linear algebra
-def normal_equations(G: torch.Tensor, loc: Local):
-    """The pieces of J^T J and J^T r, structured (see the module docstring).
+def normal_equations(G: torch.Tensor, st: StepTerms, b: torch.Tensor, u: torch.Tensor, sw):
+    """J_u^T J_u and J_u^T r of the controls at fixed decisions b, without building J (M x 2T).
 
-    Returns A (B,2T,2T), C (B,2T,T,3), D (B,T,3,3), g_u (B,2T), g_s (B,T,3).
+    The residuals of step t depend on the controls only through the state x(t+1) (and, for
+    comfort, u(t) itself), so with ``G_t = dx(t+1)/du`` and the step's state Jacobian ``J_x(t)``:
+    ``A = sum_t G_t^T (J_x^T J_x)_t G_t + W_comfort`` and ``g = sum_t G_t^T (J_x^T r)_t + W_comfort u``.
+    The lane rows enter as ``sqrt(b_k) R_k``, so ``(J_x^T J_x)_t = sum_k b_k dR_k^T dR_k + dQ^T dQ``.
+    Returns A (B, 2T, 2T), g (B, 2T).
     """
     B, T = G.shape[:2]
-    Jl = torch.cat((loc.Jx, loc.Js), -1)  # (B,T,m,7)
-    JlT = Jl.transpose(-1, -2)
-    Nl = JlT @ Jl  # (B,T,7,7)
-    gl = (JlT @ loc.r[..., None]).squeeze(-1)  # (B,T,7)
-    H, Cx, D = Nl[..., :4, :4], Nl[..., :4, 4:], Nl[..., 4:, 4:]
-    Gt = G.reshape(B, T, 4, 2 * T)
-    HG = (H @ Gt).reshape(B, 4 * T, 2 * T)
-    Gf = Gt.reshape(B, 4 * T, 2 * T)
-    A = Gf.transpose(1, 2) @ HG
-    JuTJu = loc.Ju.T @ loc.Ju  # (2,2), comfort only: no cross terms with Jx, Js
-    A = A + torch.kron(torch.eye(T, dtype=A.dtype, device=A.device), JuTJu)[None]
-    g_u = (Gf.transpose(1, 2) @ gl[..., :4].reshape(B, 4 * T, 1)).squeeze(-1) + (loc.r @ loc.Ju).reshape(B, 2 * T)
-    C = torch.einsum("btiu,btic->butc", Gt, Cx)
-    return A, C, D, g_u, gl[..., 4:]
+    dRt = st.dR.transpose(-1, -2)  # (B,T,3,4,7)
+    H = (b[..., None, None] * (dRt @ st.dR)).sum(2) + st.dQ.transpose(-1, -2) @ st.dQ  # (B,T,4,4)
+    gx = (b[..., None] * (dRt @ st.R[..., None]).squeeze(-1)).sum(2) + (st.dQ.transpose(-1, -2) @ st.Q[..., None]).squeeze(-1)
+    Gf = G.reshape(B, T * 4, 2 * T)
+    HG = (H @ G.reshape(B, T, 4, 2 * T)).reshape(B, T * 4, 2 * T)
+    GfT = Gf.transpose(1, 2)
+    wc2 = torch.stack((sw["acceleration"], sw["steering"])) ** 2
+    A = GfT @ HG + torch.diag_embed(wc2.repeat(T))
+    g = (GfT @ gx.reshape(B, T * 4, 1)).squeeze(-1) + (u * wc2).reshape(B, 2 * T)
+    return A, g
 
 
-def damped_step(A, C, D, g_u, g_s, lam, lane_mask):
-    """Solve (N + lam diag(N)) delta = -g with the decisions eliminated. Returns du (B,2T), ds (B,T,3), ok (B,)."""
-    B, n_u = g_u.shape
-    T = D.shape[1]
-    eye3 = torch.eye(3, dtype=D.dtype, device=D.device)
-    free = lane_mask[:, None, :].to(D.dtype)  # (B,1,3)
-    # masked lanes: identity rows/cols, zero right-hand side -> zero step
-    # Levenberg-Marquardt damping lam * (diag(N) + 1e-6): scale-free across the very differently
-    # scaled control and decision blocks (the equality term alone puts ~4 w_eq on diag(D))
-    lam4 = lam[:, None, None, None]
-    Dm = D * free[..., :, None] * free[..., None, :]
-    Dm = Dm + eye3 * (lam4 * (torch.diagonal(Dm, dim1=-2, dim2=-1)[..., None, :] + 1e-6) + (1 - free)[..., None, :])
-    g_s = g_s * free
-    C = C * free[:, None]
-    Dinv = torch.linalg.inv(Dm)
-    CD = torch.einsum("butc,btcd->butd", C, Dinv).reshape(B, n_u, 3 * T)
-    Cf = C.reshape(B, n_u, 3 * T)
-    S = A - CD @ Cf.transpose(1, 2) + torch.diag_embed(lam[:, None] * (torch.diagonal(A, dim1=-2, dim2=-1) + 1e-6))
-    rhs = -g_u + (CD @ g_s.reshape(B, 3 * T, 1)).squeeze(-1)
+def damped_step(A: torch.Tensor, g: torch.Tensor, lam: torch.Tensor):
+    """Solve (A + lam (diag(A) + 1e-6)) du = -g by Cholesky (Levenberg-Marquardt, scale-free).
+    Returns du (B, 2T) and ok (B,): the factorisation succeeded and du is finite."""
+    n = g.shape[1]
+    S = A + torch.diag_embed(lam[:, None] * (torch.diagonal(A, dim1=-2, dim2=-1) + 1e-6))
     L, info = torch.linalg.cholesky_ex(S)
     ok = info == 0
     if not bool(ok.all()):
-        L = torch.where(ok[:, None, None], L, torch.eye(n_u, dtype=A.dtype, device=A.device))
-    du = torch.cholesky_solve(rhs[..., None], L).squeeze(-1)
-    ds = (Dinv @ (-g_s - torch.einsum("butc,bu->btc", C, du))[..., None]).squeeze(-1) * free
-    ok = ok & torch.isfinite(du).all(-1) & torch.isfinite(ds).all((1, 2))
-    return du, ds, ok
+        L = torch.where(ok[:, None, None], L, torch.eye(n, dtype=A.dtype, device=A.device))
+    du = torch.cholesky_solve(-g[..., None], L).squeeze(-1)
+    return du, ok & torch.isfinite(du).all(-1)
 
 
-def project_roots(s: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
-    """Project decision roots back onto the feasible set: s >= 0, masked lanes 0, and
-    sum(s^2) = sum(b) = 1 (s / |s|). The equality residual keeps the Gauss-Newton step tangent to
-    that sphere; the projection removes the second-order drift of a finite step (beta * delta),
-    so every iterate is an exact convex combination and b is held in [0, 1]."""
-    s = s.abs() * free
-    s = torch.where(s > 1e-6, s, torch.zeros_like(s))  # b < 1e-12 is 0 (and no denormals downstream)
-    norm = torch.linalg.vector_norm(s, dim=-1, keepdim=True)
-    uniform = free / free.sum(-1, keepdim=True).sqrt()
-    return torch.where(norm > 1e-9, s / norm.clamp_min(1e-9), uniform)
+def decision_step(b: torch.Tensor, lane_cost: torch.Tensor, lane_mask: torch.Tensor, w_bi, gamma: float):
+    """One conditional-gradient (Frank-Wolfe) step of the decisions at fixed controls.
+
+    At fixed controls the decision part of the objective is, per step t and exactly,
+    ``f_t(b) = sum_k b_k c_k(t) + 2 w_bi sum_{k<j} b_k b_j`` (+ the equality term, 0 on the simplex):
+    linear lane costs plus the concave binary term, so its minimisers over the simplex are vertices.
+    The step moves b(t) by ``gamma`` towards the vertex e_k* that minimises the linearisation,
+    ``k* = argmin_k (c_k(t) - 2 w_bi b_k(t))`` over the available lanes (the binary term's
+    hysteresis: the current majority lane is kept unless another is cheaper by more than
+    ``2 w_bi (b_k - b_j)``). Because f_t is concave, ``f_t(b + gamma (e - b)) <= f_t(b) +
+    gamma grad f_t . (e - b) <= f_t(b)``: the step never raises the cost, needs no acceptance test,
+    keeps b an exact convex combination (sum 1, in [0, 1], unavailable lanes at 0), and reaches
+    the vertex geometrically, as ``(1 - gamma)^n``.
+    Returns the new b and the largest distance (B,) of any b(t) to its target vertex.
+    """
+    key = lane_cost - 2 * w_bi * b
+    key = torch.where(lane_mask[:, None, :], key, torch.full_like(key, float("inf")))
+    target = torch.nn.functional.one_hot(key.detach().argmin(-1), 3).to(b.dtype)
+    b_new = b + gamma * (target - b)
+    gap = (1 - (b_new * target).sum(-1)).amax(-1)
+    return b_new, gap
+
+
+def total_cost(st: StepTerms, u: torch.Tensor, b: torch.Tensor, sw) -> torch.Tensor:
+    """sum(r^2) (B,) from the step terms, the controls and the decisions (equal to the squared norm
+    of :func:`lanechange.planner.objective.assemble_residuals`, computed without the layout)."""
+    wc2 = torch.stack((sw["acceleration"], sw["steering"])) ** 2
+    lane = (b * (st.R * st.R).sum(-1)).sum((1, 2))
+    other = (st.Q * st.Q).sum((1, 2)) + (u * u * wc2).sum((1, 2))
+    b0, b1, b2 = b.unbind(-1)
+    binary = 2 * sw["binary"] ** 2 * (b0 * b1 + b0 * b2 + b1 * b2).sum(1)
+    equality = sw["equality"] ** 2 * ((b.sum(-1) - 1) ** 2).sum(1)
+    return lane + other + binary + equality
+
+
+def _safe_sqrt(b: torch.Tensor) -> torch.Tensor:
+    return torch.where(b > 0, b.clamp_min(1e-30).sqrt(), torch.zeros_like(b))
 
 
 # ---------------------------------------------------------------------- inputs
 def initial_decisions(b_init: torch.Tensor, lane_mask: torch.Tensor, T: int, floor: float) -> torch.Tensor:
     """b_init (B,3) or (B,T,3) probabilities -> (B,T,3): masked lanes 0, renormalised, and mixed with
     ``floor`` of the uniform distribution over the available lanes (so that no available lane starts
-    exactly at b = 0, a stationary point of the root parametrisation)."""
+    exactly at b = 0, a stationary point of the root parametrisation s = sqrt(b) that generic
+    solvers such as scipy's use; the solver's own decision step does not need it)."""
     m = lane_mask[:, None, :].to(b_init.dtype)
     b = (b_init[:, None, :] if b_init.dim() == 2 else b_init).clamp_min(0.0).expand(-1, T, -1) * m
     tot = b.sum(-1, keepdim=True)
@@ -242,7 +281,8 @@ def solve(
             (no grad; beta 0.5, 10 iterations, stops early once all elements converged).
         beta: step size (None: the mode's default). iterations: cap (None: the mode's default).
         context: a precomputed :class:`PlannerContext` (else built from scene and predictions).
-        ftol: converged when an accepted step lowers the cost by at most ftol * cost.
+        ftol: converged when an iteration lowers the cost by at most ftol * cost (and every b(t)
+            is within 0.01 of a vertex).
         damping: initial Levenberg lambda. b_floor: mix of uniform in the initial decision.
     Raises:
         PlannerInputError (a ValueError) naming the bad tensor.
@@ -267,61 +307,64 @@ def _where(mask, a, b):
     return torch.where(mask.view(-1, *([1] * (a.dim() - 1))), a, b)
 
 
-def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damping, b_floor, train):
+def _select_terms(mask, new: StepTerms, old: StepTerms) -> StepTerms:
+    return StepTerms(*(None if n is None or o is None else _where(mask, n, o) for n, o in zip(new, old, strict=True)))
+
+
+def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damping, b_floor, train, b_tol=0.01):
     B, T = ctx.batch_size, ctx.horizon
     dtype = ctx.dtype
     sw = sqrt_weights(weights, dtype)
     consts = _constants(weights)
+    w_bi = sw["binary"] ** 2
     lane_mask = ctx.lane_mask
-    b0 = initial_decisions(b_init, lane_mask, T, b_floor)
-    # masked lanes have b0 = 0 exactly; sqrt's infinite slope there would turn their (zero)
-    # gradient into NaN, so take the root of the available lanes only
-    s = torch.where(b0 > 0, b0.clamp_min(1e-12).sqrt(), torch.zeros_like(b0))
+    b = initial_decisions(b_init, lane_mask, T, b_floor)
+    b0 = b
     u = u + 0  # a fresh tensor (in train mode still connected to u_init)
     states = rollout(ctx.x0, u)
-    loc = local_terms(states, u, s, ctx, sw, consts, jac=iterations > 0)
-    cost = (loc.r * loc.r).sum((1, 2))
+    st = step_terms(states, ctx, sw, consts, jac=iterations > 0)
+    cost = total_cost(st, u, b, sw)
     failed = ~torch.isfinite(cost)
     lam = torch.full((B,), damping, dtype=dtype, device=u.device)
     done = torch.zeros(B, dtype=torch.bool, device=u.device)
     iters = torch.zeros(B, dtype=torch.long, device=u.device)
-    free = lane_mask[:, None, :].to(dtype)
     for it in range(iterations):
+        active = ~done
+        # 1. decisions: a conditional-gradient step at the current controls (never raises the cost)
+        b_new, gap = decision_step(b, (st.R * st.R).sum(-1), lane_mask, w_bi, beta)
+        b = _where(active, b_new, b)
+        cost_b = total_cost(st, u, b, sw)
+        # 2. controls: a damped Gauss-Newton step at the new decisions, kept only if it lowers the cost
         G = rollout_jacobian(ctx.x0, u, states)
-        A, C, D, g_u, g_s = normal_equations(G, loc)
-        du, ds, ok = damped_step(A, C, D, g_u, g_s, lam, lane_mask)
+        A, g = normal_equations(G, st, b, u, sw)
+        du, ok = damped_step(A, g, lam)
         du = torch.where(ok[:, None], du, torch.zeros_like(du))
-        ds = _where(ok, ds, torch.zeros_like(ds))
         u_new = u + beta * du.reshape(B, T, 2)
-        s_new = project_roots(s + beta * ds, free)
         states_new = rollout(ctx.x0, u_new)
         last = it == iterations - 1
-        loc_new = local_terms(states_new, u_new, s_new, ctx, sw, consts, jac=not last)
-        cost_new = (loc_new.r * loc_new.r).sum((1, 2))
-        active = ~done
-        accept = ok & torch.isfinite(cost_new) & (cost_new <= cost) & active
-        conv_now = accept & ((cost - cost_new) <= ftol * cost)
+        st_new = step_terms(states_new, ctx, sw, consts, jac=not last)
+        cost_new = total_cost(st_new, u_new, b, sw)
+        accept = ok & torch.isfinite(cost_new) & (cost_new <= cost_b) & active
+        # converged: the whole iteration lowered the cost by at most ftol (relative), the control
+        # step was accepted and every b(t) is within b_tol of its vertex
+        conv_now = accept & ((cost - cost_new) <= ftol * cost) & (gap <= b_tol)
         u = _where(accept, u_new, u)
-        s = _where(accept, s_new, s)
         states = _where(accept, states_new, states)
-        if last:
-            loc = Local(_where(accept, loc_new.r, loc.r), None, None, None)
-        else:
-            loc = Local(*(_where(accept, n, o) for n, o in zip(loc_new[:3], loc[:3], strict=True)), loc.Ju)
-        cost = torch.where(accept, cost_new, cost)
+        st = _select_terms(accept, st_new, st)  # (the last iteration keeps R and Q only)
+        cost = torch.where(accept, cost_new, torch.where(active, cost_b, cost))
         lam = torch.where(accept, (lam * 0.3).clamp_min(1e-6), torch.where(active, (lam * 10).clamp_max(1e6), lam))
         failed = failed | (active & ~ok)
         iters = iters + active.long()
         done = done | conv_now
         if not train and bool(done.all()):
             break
-    b = s * s
+    r = assemble_residuals(st, u, _safe_sqrt(b), sw)
     return PlanResult(
         controls=u,
         trajectory=states,
         decisions=b,
         alpha_star=decision_from_b(b),
-        cost_terms=cost_terms_from_residuals(loc.r),
+        cost_terms=cost_terms_from_residuals(r),
         final_cost=cost,
         iterations=iters,
         converged=done,

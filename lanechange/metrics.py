@@ -40,6 +40,11 @@ AGGREGATE_KEYS: dict[str, tuple[str, str]] = {
 }
 
 
+# what every agent's aggregate carries; agents with an optimizer add OPTIMIZER_KEYS
+CORE_KEYS = tuple(k for k in AGGREGATE_KEYS if k not in ("convergence_rate", "compliance_rate", "olc_rate", "solver_failures"))
+OPTIMIZER_KEYS = ("convergence_rate", "compliance_rate", "olc_rate", "solver_failures")
+
+
 def episode_metrics(infos: list[dict[str, Any]], solver_failures: int = 0) -> dict[str, float]:
     """The per-episode metrics from the infos of ``reset`` (first) and every ``step`` after it."""
     if len(infos) < 2:

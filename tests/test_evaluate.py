@@ -5,7 +5,7 @@ import sys
 import pytest
 
 from lanechange import evaluate
-from lanechange.metrics import AGGREGATE_KEYS, aggregate, bootstrap_ci, episode_metrics
+from lanechange.metrics import CORE_KEYS, aggregate, bootstrap_ci, episode_metrics
 
 SHORT = '{"duration": 3.0}'
 
@@ -37,7 +37,7 @@ def test_results_schema_and_identical_aggregates_across_runs_and_workers(tmp_pat
     a, out = _run(tmp_path, "a")
     b, _ = _run(tmp_path, "b", "--workers", "2")
     agg = a["results"]["idm"]["aggregate"]
-    assert set(AGGREGATE_KEYS) <= set(agg)
+    assert set(CORE_KEYS) <= set(agg) and not any(k.startswith("convergence") for k in agg)
     for stat in agg.values():
         assert stat["ci95"][0] <= stat["mean"] <= stat["ci95"][1]
     assert agg == b["results"]["idm"]["aggregate"]

@@ -33,6 +33,7 @@ COMMON_DEFAULTS: dict[str, Any] = {
     "observation_vehicles": 8,  # nearest vehicles in the observation array
     "collision_penalty": -1.0,  # reward terms (used by RL agents)
     "speeding_penalty": -0.5,
+    "red_light_penalty": -5.0,
     "screen_width": 900,
     "screen_height": 160,
     "scaling": 5.0,

@@ -38,10 +38,13 @@ MIN_SPAWN_GAP = 25.0  # m between vehicles of one lane when traffic is placed
 
 
 class LaneObservation(ObservationType):
-    """A cheap kinematics array: row 0 the ego, then the nearest vehicles, in the ego frame.
+    """A cheap kinematics array: row 0 the ego, row 1 the road, then the nearest vehicles.
 
-    Columns: presence, x/100, y/lane_width (left positive), vx/40, vy/40, lane speed limit/40.
-    The ego row holds its lane index share instead of x and its absolute speed.
+    Vehicle rows (ego frame): presence, x/100, y/lane_width (left positive), vx/40, vy/40, lane
+    speed limit/40. The ego row holds its lane index share instead of x and its absolute speed.
+    The road row: 1, the speed limits/40 of the left, current and right lane (0 where there is no
+    lane), the distance to the stop line/100 (5 where there is none), and 1 while the signal asks
+    to stop (red or amber).
     """
 
     def __init__(self, env: "LaneChangeEnv", vehicles: int = 8, **kwargs) -> None:
@@ -49,12 +52,12 @@ class LaneObservation(ObservationType):
         self.vehicles = vehicles
 
     def space(self) -> spaces.Space:
-        return spaces.Box(low=-5.0, high=5.0, shape=(self.vehicles + 1, 6), dtype=np.float32)
+        return spaces.Box(low=-5.0, high=5.0, shape=(self.vehicles + 2, 6), dtype=np.float32)
 
     def observe(self) -> np.ndarray:
         env: LaneChangeEnv = self.env
         ego = env.vehicle
-        obs = np.zeros((self.vehicles + 1, 6), dtype=np.float32)
+        obs = np.zeros((self.vehicles + 2, 6), dtype=np.float32)
         if ego is None or env.road is None:
             return obs
         net: StraightNetwork = env.road.network
@@ -68,11 +71,16 @@ class LaneObservation(ObservationType):
             -ego.heading,
             ego.lane.speed_limit / 40.0,
         )
+        limits = [net.get_lane(("0", "1", k)).speed_limit / 40.0 if 0 <= k < net.lanes_count else 0.0 for k in (lane - 1, lane, lane + 1)]
+        sig = env.road.signal
+        ahead = sig.x - ego.position[0] - ego.LENGTH / 2 if sig is not None else -1.0
+        stop = ahead / 100.0 if ahead >= 0 else 5.0
+        obs[1] = (1.0, *limits, stop, float(ahead >= 0 and env.road.stop_requested()))
         others = [v for v in env.road.vehicles if v is not ego]
         others.sort(key=lambda v: abs(v.position[0] - ego.position[0]))
         for i, v in enumerate(others[: self.vehicles]):
             vel = v.velocity - ego.velocity
-            obs[i + 1] = (
+            obs[i + 2] = (
                 1.0,
                 (v.position[0] - ego.position[0]) / 100.0,
                 -(v.position[1] - ego.position[1]) / w,
@@ -307,6 +315,7 @@ class LaneChangeEnv(AbstractEnv):
             "collision": float(ego.crashed),
             "speeding": float(ego.speed > limit + SPEEDING_MARGIN),
             "on_road": float(ego.on_road),
+            "red_light": float(getattr(self, "last_red_violation", False)),
         }
 
     def _reward(self, action) -> float:

@@ -46,7 +46,7 @@ def test_export_provenance_and_learning_curve(run):
     eps = _episodes(out)
     last = eps[-train_ppo.CURVE_WINDOW :]
     assert float(rows[-1]["mean_reward"]) == pytest.approx(np.mean([float(e["reward"]) for e in last]), rel=1e-4)
-    assert meta["final_mean_reward"] == pytest.approx(float(rows[-1]["mean_reward"]))
+    assert meta["final_mean_reward"] == pytest.approx(float(rows[-1]["mean_reward"]), abs=1e-3)  # the csv rounds to 4 decimals
     assert all(1 <= int(e["length"]) <= 20 for e in eps)  # duration 2 s at 10 Hz
     assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert list((out / "tb").rglob("events.out.tfevents.*"))

@@ -71,21 +71,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/eval", help="output directory; default results/eval")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes; default 1")
     p.add_argument("--scenario-config", default=None, help="JSON object overriding scenario config keys, e.g. '{\"lanes_count\": 4}'")
-    p.add_argument("--checkpoint", default=None, help="model file for the learned agents (default: their shipped model in models/)")
+    p.add_argument(
+        "--checkpoint",
+        default=None,
+        help="model file for the learned agents, or AGENT=PATH[,AGENT=PATH] per agent (default: each agent's shipped model in models/)",
+    )
     p.add_argument("--open-loop", action="store_true", help="evaluate plans against held-out expert data (--data) instead of driving")
     p.add_argument("--data", default="data/synth/val", help="held-out split for --open-loop; default data/synth/val")
     p.add_argument("--batch-size", type=int, default=32, help="batch size for --open-loop; default 32")
     return p
 
 
-def validate_inputs(agents: list[str], scenario: str, config: dict, checkpoint: str | None) -> None:
+def checkpoints_by_agent(spec: str | None, agents: list[str]) -> dict[str, str | None]:
+    """``--checkpoint`` as a map agent -> model file: one PATH for every agent, or AGENT=PATH pairs."""
+    if not spec:
+        return {a: None for a in agents}
+    if "=" not in spec:
+        return {a: spec for a in agents}
+    out: dict[str, str | None] = {a: None for a in agents}
+    for part in spec.split(","):
+        name, _, path = part.partition("=")
+        if name.strip() not in out or not path.strip():
+            raise UsageError(f"--checkpoint entry '{part}' must be AGENT=PATH with AGENT one of {', '.join(agents)}")
+        out[name.strip()] = path.strip()
+    return out
+
+
+def validate_inputs(agents: list[str], scenario: str, config: dict, checkpoints: dict[str, str | None]) -> None:
     """Fail fast, before any simulation: unknown names, config keys or models give a clear error."""
     from agents import make_agent
     from envs import make_env, scenario_id
 
     scenario_id(scenario)
     for name in agents:
-        make_agent(name, checkpoint=checkpoint)
+        make_agent(name, checkpoint=checkpoints[name])
     make_env(scenario, config).close()
 
 
@@ -136,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.open_loop:
         return open_loop_main(args, agents, argv)
     config = parse_json_object(args.scenario_config, "--scenario-config")
-    validate_inputs(agents, args.scenario, config, args.checkpoint)
+    checkpoints = checkpoints_by_agent(args.checkpoint, agents)
+    validate_inputs(agents, args.scenario, config, checkpoints)
     out = ensure_writable_dir(args.out)
 
     meta = {
@@ -168,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     done = {(r["agent"], r["seed"]) for r in records}
     config_json = json.dumps(config, sort_keys=True)
     tasks = [
-        (a, args.scenario, config_json, s, args.checkpoint)
+        (a, args.scenario, config_json, s, checkpoints[a])
         for a in agents
         for s in range(args.seed, args.seed + args.episodes)
         if (a, s) not in done
@@ -226,7 +246,8 @@ def open_loop_main(args: argparse.Namespace, agents: list[str], argv: list[str] 
     from lanechange.metrics import bootstrap_ci
     from lanechange.openloop import open_loop_metrics
 
-    built = {name: make_agent(name, checkpoint=args.checkpoint) for name in agents}
+    checkpoints = checkpoints_by_agent(args.checkpoint, agents)
+    built = {name: make_agent(name, checkpoint=checkpoints[name]) for name in agents}
     no_plan = [a for a, agent in built.items() if not hasattr(agent, "plan")]
     if no_plan:
         raise UsageError(

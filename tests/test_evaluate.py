@@ -108,3 +108,15 @@ def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
     assert bootstrap_ci([3.0, 3.0]) == (3.0, 3.0)
     agg = aggregate([{"seed": 1, "collision": 1.0, "custom_rate": 0.5}, {"seed": 2, "collision": 0.0, "custom_rate": 1.0}])
     assert agg["collision_rate"]["mean"] == 0.5 and agg["custom_rate"]["mean"] == 0.75 and "seed" not in agg
+
+
+def test_checkpoint_option_maps_models_to_agents():
+    assert evaluate.checkpoints_by_agent(None, ["idm", "difflane"]) == {"idm": None, "difflane": None}
+    assert evaluate.checkpoints_by_agent("m.pt", ["difflane", "il-opt"]) == {"difflane": "m.pt", "il-opt": "m.pt"}
+    assert evaluate.checkpoints_by_agent("ppo=p.zip,difflane=d.pt", ["idm", "ppo", "difflane"]) == {
+        "idm": None,
+        "ppo": "p.zip",
+        "difflane": "d.pt",
+    }
+    with pytest.raises(evaluate.UsageError, match="AGENT=PATH with AGENT one of idm"):
+        evaluate.checkpoints_by_agent("dipp=x.pt", ["idm"])

@@ -20,7 +20,10 @@ def plan(scene, b0=(1 / 3, 1 / 3, 1 / 3), **kw):
     return solve(scene, pred, torch.zeros(1, T, 2), torch.tensor([b0]), **kw)
 
 
-def test_gradcheck_through_the_solver_float64():
+@pytest.mark.parametrize("fast", [True, pytest.param(False, marks=pytest.mark.slow)])
+def test_gradcheck_through_the_solver_float64(fast):
+    # fast_mode checks the Jacobian along random projections (torch's fast gradcheck); the full
+    # element-wise check of the same problem runs with the slow tests
     Ts = 6
     scene = make_straight_scene(15.0, neighbors=[(12, 0.3, 10), (-9, 4.2, 20)]).to(dtype=torch.float64)
     pred0 = constant_velocity_prediction(scene, steps=Ts)
@@ -39,14 +42,16 @@ def test_gradcheck_through_the_solver_float64():
         res = solve(scene, predictions, u_init, b_init, w, mode="train")
         return res.controls, res.decisions
 
-    assert torch.autograd.gradcheck(f, (u0, b0, pred, logw), eps=1e-6, atol=1e-5, rtol=1e-4)
+    assert torch.autograd.gradcheck(f, (u0, b0, pred, logw), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=fast)
     # the gradient really reaches every input
     c, d = f(u0, b0, pred, logw)
     grads = torch.autograd.grad(c.sum() + d[..., 0].sum(), (u0, b0, pred, logw))
     assert all(gr.abs().sum() > 0 for gr in grads)
 
 
-def _scipy_cost(ctx, u0, s0, weights):
+def _scipy_cost(ctx, x0_u, x0_s, weights, **tol):
+    """What scipy's least_squares (trf, the analytic Jacobian) reaches on the same residuals from (u, s)."""
+
     def split(x):
         t = torch.from_numpy(x)
         return t[: 2 * T].reshape(1, T, 2), t[2 * T :].reshape(1, T, 3)
@@ -57,15 +62,12 @@ def _scipy_cost(ctx, u0, s0, weights):
     def jac(x):
         return dense_jacobian(*split(x), ctx, weights)[1].detach().numpy()[0]
 
-    x0 = np.concatenate([u0.flatten().numpy(), s0.flatten().numpy()])
-    sol = least_squares(fun, x0, jac=jac, method="trf", xtol=1e-10, ftol=1e-10, gtol=1e-10)
+    x0 = np.concatenate([x0_u.flatten().numpy(), x0_s.flatten().numpy()])
+    sol = least_squares(fun, x0, jac=jac, method="trf", **tol)
     return 2 * sol.cost
 
 
-@pytest.mark.parametrize(
-    "i", [0, 1, pytest.param(2, marks=pytest.mark.xfail(reason="ends in another local minimum, ~2% above scipy's", strict=False)), 3, 4]
-)
-def test_final_objective_within_one_percent_of_scipy(i):
+def _scipy_problem(i):
     scenes = random_batch(5, seed=11).to(dtype=torch.float64)
     scene = scenes[i]
     pred = constant_velocity_prediction(scene)
@@ -73,10 +75,44 @@ def test_final_objective_within_one_percent_of_scipy(i):
     b0 = random_b_init(scenes, seed=11, scale=3.0)[i : i + 1].double()
     u0 = torch.zeros(1, T, 2, dtype=torch.float64)
     weights = PlannerWeights().double()
-    ours = solve(scene, pred, u0, b0, weights, iterations=200, ftol=1e-9).final_cost.item()
-    s0 = initial_decisions(b0, ctx.lane_mask, T, 0.02).sqrt()
-    ref = _scipy_cost(ctx, u0, s0, weights)
+    res = solve(scene, pred, u0, b0, weights, iterations=200, ftol=1e-9)
+    return ctx, u0, b0, weights, res
+
+
+@pytest.mark.parametrize("i", range(5))
+def test_final_objective_is_a_minimum_scipy_cannot_improve(i):
+    # our solver minimises the same residuals as well as scipy: started from our result, scipy's
+    # least_squares lowers the objective by less than 1% (its lsmr trust-region solver: the exact one's
+    # SVD of the 1350 x 250 Jacobian takes seconds here with a multi-threaded BLAS next to torch's threads)
+    ctx, _, _, weights, res = _scipy_problem(i)
+    ours = res.final_cost.item()
+    ref = _scipy_cost(ctx, res.controls, res.decisions.sqrt(), weights, ftol=1e-8, tr_solver="lsmr")
     assert ours <= 1.01 * ref, (ours, ref)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "i",
+    [
+        0,
+        1,
+        pytest.param(
+            2,
+            marks=pytest.mark.xfail(
+                reason="scipy takes another decision from the same start (changes lane right: 215.3) where we keep the lane "
+                "(220.4, a minimum scipy cannot improve); see the report of the decision-step change",
+                strict=False,
+            ),
+        ),
+        3,
+        4,
+    ],
+)
+def test_final_objective_within_one_percent_of_scipy_from_the_same_start(i):
+    ctx, u0, b0, weights, res = _scipy_problem(i)
+    s0 = initial_decisions(b0, ctx.lane_mask, T, 0.02).sqrt()
+    ref = _scipy_cost(ctx, u0, s0, weights, xtol=1e-10, ftol=1e-10, gtol=1e-10)
+    assert res.final_cost.item() <= 1.01 * ref, (res.final_cost.item(), ref)
 
 
 def test_slow_leader_and_free_faster_left_lane_goes_left():

@@ -38,6 +38,9 @@ AGENTS: dict[str, Callable[..., Agent]] = {
     "difflane-no-action-init": _difflane(action_init=False, name="difflane-no-action-init"),
     "difflane-fixed-weights": _difflane(fixed_weights=True, name="difflane-fixed-weights"),
     "difflane-cv-prediction": _difflane(cv_prediction=True, name="difflane-cv-prediction"),
+    "dipp": _difflane(reference_lane=True, name="dipp"),
+    "difflane-wbi1-weq1000": _difflane(constraint_weights={"binary": 1.0, "equality": 1000.0}, name="difflane-wbi1-weq1000"),
+    "difflane-wbi10-weq100": _difflane(constraint_weights={"binary": 10.0, "equality": 100.0}, name="difflane-wbi10-weq100"),
     "il": _il,
     "il-opt": _il_opt,
     "ppo": lambda checkpoint=None: __import__("agents.ppo", fromlist=["PPOAgent"]).PPOAgent(checkpoint),  # lazy: SB3 loads on use

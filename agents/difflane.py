@@ -5,6 +5,11 @@ Variants (the paper's ablations and baselines share this loop):
     action_init=False    the optimizer starts from zero controls instead of the predicted ones
     fixed_weights=True   hand-set cost weights (the planner's defaults) instead of the learned ones
     cv_prediction=True   neighbours move at constant velocity instead of the predicted futures
+    constraint_weights   {"binary": w_bi, "equality": w_eq} instead of the paper's (10, 1000), the
+                         learned soft weights kept (the rows of the paper's Table V)
+    reference_lane=True  the DIPP baseline: no decision variables; the plan tracks one reference
+                         lane, the lane the expert (IDM/MOBIL, run on the ego's own state) would
+                         drive to at this step
 
 A solve that fails (non-finite step) falls back to braking along the current lane; fallbacks are
 counted and never end the episode.
@@ -43,6 +48,8 @@ class DiffLaneAgent:
         action_init: bool = True,
         fixed_weights: bool = False,
         cv_prediction: bool = False,
+        constraint_weights: dict[str, float] | None = None,
+        reference_lane: bool = False,
         iterations: int | None = None,
         name: str | None = None,
     ) -> None:
@@ -59,6 +66,10 @@ class DiffLaneAgent:
         self.model, self.weights = model_from_checkpoint(load_checkpoint(path))
         if fixed_weights:
             self.weights = PlannerWeights(learnable=False)
+        if constraint_weights:
+            learned = {k: float(v) for k, v in self.weights.values().items() if k in self.weights.soft_names}
+            self.weights = PlannerWeights(soft=learned, hard=constraint_weights, learnable=False)
+        self.reference_lane = reference_lane
         self.decision_init, self.action_init, self.cv_prediction = decision_init, action_init, cv_prediction
         self.iterations = iterations
         if name:
@@ -92,11 +103,19 @@ class DiffLaneAgent:
         from envs.scene_extraction import scene_from_env
 
         scene = scene_from_env(env)
-        result, preds, d0 = self.plan(scene)
         ego = env.unwrapped.vehicle
+        if self.reference_lane:
+            from lanechange.scene import only_lane
+
+            ego.decide()  # the expert's lane choice (MOBIL) for this step, on the ego's own state
+            reference = int(np.sign(ego.target_lane_index[2] - ego.lane_index[2]))
+            scene = only_lane(scene, torch.tensor([reference]))
+        result, preds, d0 = self.plan(scene)
         failed = bool(result.failed[0]) or not bool(torch.isfinite(result.controls).all())
         alpha_init = int(d0[0].argmax()) - 1
         alpha = int(result.alpha_star[0])
+        if self.reference_lane:
+            alpha_init = alpha = reference
         self.log.append((ego.lane_index[2], alpha_init, alpha, bool(result.converged[0]), bool(compliant(result.decisions)[0]), failed))
         valid = scene.neighbor_mask[0].numpy()
         self.plan_info = PlanInfo(

@@ -314,3 +314,23 @@ def ego_to_world(xy: np.ndarray, origin: np.ndarray, origin_heading: float) -> n
     c, s = np.cos(origin_heading), np.sin(origin_heading)
     p = np.asarray(xy, dtype=np.float64)
     return np.stack((c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]), axis=-1) + origin
+
+
+def only_lane(scene: Scene, alpha: torch.Tensor) -> Scene:
+    """The scene with a single candidate lane: slot ``alpha + 1`` of each element moved to the current
+    slot, the other slots masked. A planner then has no lane decision to make (the DIPP baseline)."""
+    idx = (alpha.long() + 1).clamp(0, LANE_SLOTS - 1)
+    rows = torch.arange(scene.batch_size)
+    if not scene.lane_mask[rows, idx].all():
+        raise SceneError("only_lane: the chosen lane does not exist in every scene")
+
+    def pick(t: torch.Tensor) -> torch.Tensor:
+        out = torch.zeros_like(t)
+        out[:, 1] = t[rows, idx]
+        return out
+
+    mask = torch.zeros_like(scene.lane_mask)
+    mask[:, 1] = True
+    return scene.replace(
+        lanes=pick(scene.lanes), lane_mask=mask, lane_speed_limit=pick(scene.lane_speed_limit), lane_width=pick(scene.lane_width)
+    )

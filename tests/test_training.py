@@ -209,3 +209,28 @@ def test_imitation_only_baseline_trains_without_the_optimizer_and_drives(data, t
         agent, env = make_agent_env(name, "slow-leader", {"duration": 0.5}, checkpoint=str(out / "il.pt"))
         record, _ = run_episode(agent, env, seed=1)
         assert record["steps"] == 5 and agent.plan_info.plan.shape == (50, 2), name
+
+
+def test_dipp_has_no_decision_and_tracks_the_experts_lane(run):
+    agent, env = make_agent_env(
+        "dipp", "slow-leader", {"duration": 3.0, "adjacent": "free", "traffic_density": 0.0}, checkpoint=str(run / "export.pt")
+    )
+    env.reset(seed=4)
+    agent.reset(env)
+    alphas = []
+    for _ in range(30):
+        env.step(agent.act(env, None))
+        alphas.append(agent.plan_info.alpha)
+        assert agent.plan_info.decision_final[[0, 2]].sum() == 0.0  # a single candidate lane
+    assert set(alphas) <= {-1, 0, 1}
+
+
+def test_only_lane_moves_the_reference_lane_into_the_current_slot():
+    from lanechange.scene import SceneError, make_straight_scene, only_lane
+
+    scene = make_straight_scene(speed_limits=(30.0, 25.0, 20.0), lanes_available=(True, True, False))
+    left = only_lane(scene, torch.tensor([-1]))
+    assert left.lane_mask.tolist() == [[False, True, False]]
+    assert left.lane_speed_limit[0, 1] == 30.0 and torch.allclose(left.lanes[0, 1], scene.lanes[0, 0])
+    with pytest.raises(SceneError, match="does not exist"):
+        only_lane(scene, torch.tensor([1]))

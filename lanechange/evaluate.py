@@ -5,6 +5,8 @@
 
 Writes ``OUT/results.json`` (schema below), ``OUT/report.md`` and ``OUT/episodes.jsonl`` (one line
 per finished episode; an interrupted run with the same arguments continues from it).
+The same loop as a function: ``run_closed_loop(agents, scenario, config, seed, episodes, out, ...)``;
+the open-loop metrics as ``open_loop(built_agents, dataset)`` (both used by lanechange.compare).
 
 results.json schema (version 1):
     {"schema": 1, "scenario", "scenario_config", "seed", "episodes", "agents": [names],
@@ -143,34 +145,44 @@ def render_report(doc: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    agents = [a.strip() for a in args.agents.split(",") if a.strip()]
-    if not agents:
-        raise UsageError("--agents needs at least one agent name")
-    if args.episodes < 1:
-        raise UsageError("--episodes must be at least 1")
-    if args.workers < 1:
-        raise UsageError("--workers must be at least 1")
-    if args.open_loop:
-        return open_loop_main(args, agents, argv)
-    config = parse_json_object(args.scenario_config, "--scenario-config")
-    checkpoints = checkpoints_by_agent(args.checkpoint, agents)
-    validate_inputs(agents, args.scenario, config, checkpoints)
-    out = ensure_writable_dir(args.out)
+def run_closed_loop(
+    agents: list[str],
+    scenario: str,
+    config: dict[str, Any],
+    seed: int,
+    episodes: int,
+    out: str | Path,
+    workers: int = 1,
+    checkpoints: dict[str, str | None] | None = None,
+    command: str | None = None,
+    checkpoint_spec: Any = None,
+    validate: bool = True,
+    progress: str = "episodes",
+) -> dict[str, Any]:
+    """Every agent on seeds ``seed .. seed+episodes-1`` of ``scenario``; writes ``out``'s results.json,
+    report.md and episodes.jsonl, and returns the results.json document.
 
+    The journal ``episodes.jsonl`` makes an interrupted run resumable: a run with the same agents,
+    scenario, config, seeds and ``checkpoint_spec`` continues from its finished episodes (failed ones
+    are retried). A failing episode does not stop the run: it is returned under ``errors`` with its
+    agent and seed, and every other episode is kept.
+    """
+    checkpoints = checkpoints if checkpoints is not None else {a: None for a in agents}
+    if validate:
+        validate_inputs(agents, scenario, config, checkpoints)
+    out = ensure_writable_dir(out)
     meta = {
         "schema": SCHEMA_VERSION,
-        "scenario": args.scenario,
+        "scenario": scenario,
         "scenario_config": config,
-        "seed": args.seed,
-        "episodes": args.episodes,
+        "seed": seed,
+        "episodes": episodes,
         "agents": agents,
         "lanechange_version": lanechange.__version__,
         "git_commit": git_commit(),
-        "command": "python -m lanechange.evaluate " + " ".join(sys.argv[1:] if argv is None else argv),
+        "command": command or "python -m lanechange.evaluate " + " ".join(sys.argv[1:]),
     }
-    meta["checkpoint"] = args.checkpoint
+    meta["checkpoint"] = checkpoint_spec
     run_key = {k: meta[k] for k in ("scenario", "scenario_config", "seed", "episodes", "agents", "checkpoint")}
     journal = out / "episodes.jsonl"
     key_file = out / "run.json"
@@ -187,13 +199,8 @@ def main(argv: list[str] | None = None) -> int:
 
     done = {(r["agent"], r["seed"]) for r in records}
     config_json = json.dumps(config, sort_keys=True)
-    tasks = [
-        (a, args.scenario, config_json, s, checkpoints[a])
-        for a in agents
-        for s in range(args.seed, args.seed + args.episodes)
-        if (a, s) not in done
-    ]
-    with open(journal, "a") as fh, tqdm(total=len(tasks), desc="episodes", unit="ep", disable=None) as bar:
+    tasks = [(a, scenario, config_json, s, checkpoints[a]) for a in agents for s in range(seed, seed + episodes) if (a, s) not in done]
+    with open(journal, "a") as fh, tqdm(total=len(tasks), desc=progress, unit="ep", disable=None) as bar:
 
         def collect(rec: dict[str, Any]) -> None:
             records.append(rec)
@@ -203,14 +210,46 @@ def main(argv: list[str] | None = None) -> int:
             if "error" in rec:
                 tqdm.write(f"episode failed: agent {rec['agent']} seed {rec['seed']}: {rec['error']}", file=sys.stderr)
 
-        if args.workers == 1:
+        if workers == 1:
             for t in tasks:
                 collect(_task(t))
         else:
-            with mp.get_context("spawn").Pool(args.workers) as pool:
+            with mp.get_context("spawn").Pool(workers) as pool:
                 for rec in pool.imap_unordered(_task, tasks):
                     collect(rec)
     doc = write_outputs(out, meta, records, agents)
+    doc["resumed_episodes"] = len(done)
+    return doc
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    agents = [a.strip() for a in args.agents.split(",") if a.strip()]
+    if not agents:
+        raise UsageError("--agents needs at least one agent name")
+    if args.episodes < 1:
+        raise UsageError("--episodes must be at least 1")
+    if args.workers < 1:
+        raise UsageError("--workers must be at least 1")
+    if args.open_loop:
+        return open_loop_main(args, agents, argv)
+    config = parse_json_object(args.scenario_config, "--scenario-config")
+    checkpoints = checkpoints_by_agent(args.checkpoint, agents)
+    validate_inputs(agents, args.scenario, config, checkpoints)
+    out = ensure_writable_dir(args.out)
+    doc = run_closed_loop(
+        agents,
+        args.scenario,
+        config,
+        args.seed,
+        args.episodes,
+        out,
+        workers=args.workers,
+        checkpoints=checkpoints,
+        command="python -m lanechange.evaluate " + " ".join(sys.argv[1:] if argv is None else argv),
+        checkpoint_spec=args.checkpoint,
+        validate=False,
+    )
     print((out / "report.md").read_text())
     if doc["errors"]:
         print(f"{len(doc['errors'])} episode(s) failed; see {out / 'results.json'}", file=sys.stderr)
@@ -237,43 +276,73 @@ _OPEN_LOOP_SOURCE = {
 }
 
 
-def open_loop_main(args: argparse.Namespace, agents: list[str], argv: list[str] | None) -> int:
-    """Plans of each learned agent on held-out samples, against the expert's futures."""
+def plans_on_scene_batch(agent) -> bool:
+    """Whether an agent can plan on a Scene batch (difflane and its variants, dipp, il, il-opt)."""
+    return hasattr(agent, "plan")
+
+
+def plan_batch(agent, batch):
+    """The agent's plan for a data Batch. dipp (``reference_lane``) tracks the lane the expert drove,
+    as in closed loop, so its scene keeps that lane only."""
+    scene = batch.scene
+    if getattr(agent, "reference_lane", False):
+        from lanechange.scene import only_lane
+
+        scene = only_lane(scene, batch.expert_alpha)
+    plan, _, _ = agent.plan(scene)
+    return plan
+
+
+def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: int | None = None) -> dict[str, Any]:
+    """Open-loop metrics (OPEN_LOOP_KEYS) of each agent's plans on a SceneDataset, as results
+    ``{agent: {"aggregate": {key: {"mean", "ci95", "n"}}}}``. Every agent must plan on a Scene batch."""
     import numpy as np
 
-    from agents import make_agent
-    from lanechange.data import DatasetError, SceneDataset
     from lanechange.metrics import bootstrap_ci
     from lanechange.openloop import open_loop_metrics
 
+    results: dict[str, Any] = {}
+    n_batches = -(-len(data) // batch_size)
+    if max_batches is not None:
+        n_batches = min(n_batches, max_batches)
+    for name, agent in built.items():
+        per_sample: dict[str, list] = {}
+        for i, batch in enumerate(tqdm(data.batches(batch_size), total=n_batches, desc=f"open loop {name}", unit="batch", disable=None)):
+            if i >= n_batches:
+                break
+            plan = plan_batch(agent, batch)
+            m = open_loop_metrics(plan.trajectory, plan.controls, plan.alpha_star, batch.scene, batch.expert_alpha)
+            for k, v in m.items():
+                per_sample.setdefault(k, []).extend(v.tolist())
+        agg = {}
+        for key in OPEN_LOOP_KEYS:
+            vals = np.asarray(per_sample.get(_OPEN_LOOP_SOURCE.get(key, key), []))
+            if len(vals) == 0:
+                continue
+            lo, hi = bootstrap_ci(vals)
+            agg[key] = {"mean": float(vals.mean()), "ci95": [lo, hi], "n": len(vals)}
+        results[name] = {"aggregate": agg}
+    return results
+
+
+def open_loop_main(args: argparse.Namespace, agents: list[str], argv: list[str] | None) -> int:
+    """Plans of each learned agent on held-out samples, against the expert's futures."""
+    from agents import make_agent
+    from lanechange.data import DatasetError, SceneDataset
+
     checkpoints = checkpoints_by_agent(args.checkpoint, agents)
     built = {name: make_agent(name, checkpoint=checkpoints[name]) for name in agents}
-    no_plan = [a for a, agent in built.items() if not hasattr(agent, "plan")]
+    no_plan = [a for a, agent in built.items() if not plans_on_scene_batch(agent)]
     if no_plan:
         raise UsageError(
-            f"--open-loop needs agents that plan on a Scene batch (difflane and its variants, il, il-opt); not: {', '.join(no_plan)}"
+            f"--open-loop needs agents that plan on a Scene batch (difflane and its variants, dipp, il, il-opt); not: {', '.join(no_plan)}"
         )
     try:
         data = SceneDataset(args.data)
     except DatasetError as exc:
         raise UsageError(str(exc)) from None
     out = ensure_writable_dir(args.out)
-    results: dict[str, Any] = {}
-    for name, agent in built.items():
-        per_sample: dict[str, list] = {}
-        for batch in tqdm(
-            data.batches(args.batch_size), total=-(-len(data) // args.batch_size), desc=f"open loop {name}", unit="batch", disable=None
-        ):
-            plan, _, _ = agent.plan(batch.scene)
-            m = open_loop_metrics(plan.trajectory, plan.controls, plan.alpha_star, batch.scene, batch.expert_alpha)
-            for k, v in m.items():
-                per_sample.setdefault(k, []).extend(v.tolist())
-        agg = {}
-        for key in OPEN_LOOP_KEYS:
-            vals = np.asarray(per_sample[_OPEN_LOOP_SOURCE.get(key, key)])
-            lo, hi = bootstrap_ci(vals)
-            agg[key] = {"mean": float(vals.mean()), "ci95": [lo, hi], "n": len(vals)}
-        results[name] = {"aggregate": agg}
+    results = open_loop(built, data, args.batch_size)
     doc = {
         "schema": SCHEMA_VERSION,
         "mode": "open_loop",
@@ -297,7 +366,7 @@ def open_loop_main(args: argparse.Namespace, agents: list[str], argv: list[str] 
     lines.append("| agent | " + " | ".join(OPEN_LOOP_KEYS) + " |")
     lines.append("|---" * (len(OPEN_LOOP_KEYS) + 1) + "|")
     for name, r in results.items():
-        lines.append(f"| {name} | " + " | ".join(format_cell(r["aggregate"][k]) for k in OPEN_LOOP_KEYS) + " |")
+        lines.append(f"| {name} | " + " | ".join(format_cell(r["aggregate"].get(k)) for k in OPEN_LOOP_KEYS) + " |")
     lines += ["", "Metrics: " + "; ".join(f"`{k}` {v}" for k, v in OPEN_LOOP_KEYS.items()) + "."]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     print((out / "report.md").read_text())

@@ -1,0 +1,529 @@
+"""The comparison report: every row (agent) on the same seeds, tables that mirror the paper, plots.
+
+    python -m lanechange.compare --preset paper --episodes N --seed S --out results/compare [--workers 2]
+        [--scenario mixed] [--scenario-config JSON] [--agents A,B] [--data data/synth/val]
+        [--checkpoint AGENT=PATH,...] [--video] [--video-agents difflane,dipp]
+
+Writes into OUT:
+    results.json      the closed-loop harness's document (lanechange.evaluate's schema, every row),
+                      plus "preset", "open_loop" (Table II: data, data_hash, per-row aggregates, or
+                      "skipped" with the reason), "timing" (wall seconds per phase) and "plots"
+    episodes.jsonl    the harness's journal: an interrupted compare with the same arguments resumes
+    report.md         Tables II-V, the per-family breakdown, failed episodes (agent, seed, error), timing
+    closed_loop.png   bar charts with 95% intervals of the closed-loop metrics
+    families.png      collision rate and progress per scenario family
+    fig3.png          the paper's Fig. 3: difflane and dipp planned on one testbed scene
+    video_seed<S>.mp4 with --video: the chosen agents side by side on seed S
+
+Every cell is "mean [lo, hi]" (95% bootstrap interval); the best mean of each column is bold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lanechange.cli import UsageError, ensure_writable_dir, parse_json_object, run_cli
+from lanechange.evaluate import OPEN_LOOP_KEYS, checkpoints_by_agent, open_loop, plans_on_scene_batch, run_closed_loop
+from lanechange.metrics import AGGREGATE_KEYS, OPTIMIZER_KEYS, format_cell
+
+PRESETS: dict[str, list[str]] = {
+    "paper": [
+        "idm",
+        "ppo",
+        "il",
+        "il-opt",
+        "dipp",
+        "difflane",
+        "difflane-no-decision-init",
+        "difflane-no-action-init",
+        "difflane-fixed-weights",
+        "difflane-cv-prediction",
+        "difflane-wbi1-weq1000",
+        "difflane-wbi10-weq100",
+    ],
+    "quick": ["idm", "dipp", "difflane"],
+}
+# the rows of the paper's Table V, (w_bi, w_eq); difflane itself is (10, 1000)
+TABLE_V_ROWS = {"difflane-wbi1-weq1000": "(1, 1000)", "difflane-wbi10-weq100": "(10, 100)", "difflane": "(10, 1000)"}
+FIG3_AGENTS = ("difflane", "dipp")
+LOWER, HIGHER = -1, 1
+
+# (key, header, better): the columns of each table
+TABLE_II = [
+    ("collision_rate", "collision", LOWER),
+    ("off_route_rate", "off-route", LOWER),
+    ("acc_mps2", "acc (m/s²)", LOWER),
+    ("lat_acc_mps2", "lat acc (m/s²)", LOWER),
+    ("plan_err_1s", "error 1 s (m)", LOWER),
+    ("plan_err_3s", "error 3 s (m)", LOWER),
+    ("plan_err_5s", "error 5 s (m)", LOWER),
+]
+TABLE_III = [
+    ("collision_rate", "collision", LOWER),
+    ("safety_index", "safety index (s)", HIGHER),
+    ("progress_m", "progress (m)", HIGHER),
+    ("speed_mps", "speed (m/s)", HIGHER),
+    ("acc_mps2", "acc (m/s²)", LOWER),
+    ("lat_acc_mps2", "lat acc (m/s²)", LOWER),
+    ("speeding_rate", "speeding", LOWER),
+]
+TABLE_IV = [
+    ("olc_rate", "OLC", HIGHER),
+    ("completion_rate", "completion", HIGHER),
+    ("convergence_rate", "convergence", HIGHER),
+    ("progress_m", "progress (m)", HIGHER),
+]
+TABLE_V = [
+    ("compliance_rate", "compliance", HIGHER),
+    ("completion_rate", "completion", HIGHER),
+    ("progress_m", "progress (m)", HIGHER),
+]
+FAMILY_METRICS = [("collision_rate", "collision rate", LOWER), ("progress_m", "progress (m)", HIGHER)]
+DATAGEN_COMMAND = "python -m lanechange.datagen --scenario mixed --episodes 300 --seed 0 --out data/synth --workers 2"
+
+
+# ---------------------------------------------------------------------------------------- rows
+def resolve_rows(preset: str | None, extra: str | None) -> list[str]:
+    """The preset's rows, then the extra agents not already in it; unknown names list the valid ones."""
+    from agents import AGENTS
+
+    rows: list[str] = []
+    if preset:
+        if preset not in PRESETS:
+            raise UsageError(f"unknown preset '{preset}'; valid: {', '.join(PRESETS)}")
+        rows = list(PRESETS[preset])
+    for name in [a.strip() for a in (extra or "").split(",") if a.strip()]:
+        if name not in AGENTS:
+            raise UsageError(f"unknown agent '{name}'; valid: {', '.join(AGENTS)}")
+        if name not in rows:
+            rows.append(name)
+    if not rows:
+        raise UsageError(f"no rows: give --preset ({', '.join(PRESETS)}) and/or --agents")
+    return rows
+
+
+def build_agents(names: list[str], checkpoints: dict[str, str | None]) -> dict[str, Any]:
+    """Every agent built once, before anything runs; all missing models are reported together, each
+    with the command that trains it (the agents' FileNotFoundError text)."""
+    from agents import make_agent
+
+    built, missing = {}, []
+    for name in names:
+        try:
+            built[name] = make_agent(name, checkpoint=checkpoints.get(name))
+        except FileNotFoundError as exc:
+            missing.append(f"  {name}: {exc}")
+    if missing:
+        raise UsageError(f"{len(missing)} row(s) have no model; nothing was run:\n" + "\n".join(missing))
+    return built
+
+
+# ---------------------------------------------------------------------------------------- tables
+def best_rows(stats: dict[str, dict | None], better: int) -> set[str]:
+    """The rows whose mean is the best of the column (ties all); none when fewer than two rows have a
+    value or when every row has the same mean (nothing to tell apart)."""
+    vals = {n: s["mean"] for n, s in stats.items() if s and np.isfinite(s["mean"])}
+    if len(vals) < 2:
+        return set()
+    best = max(vals.values()) if better == HIGHER else min(vals.values())
+    winners = {n for n, v in vals.items() if abs(v - best) <= 1e-9 * max(1.0, abs(best))}
+    return set() if len(winners) == len(vals) else winners
+
+
+TARGET_BASELINES = ("idm", "ppo", "il", "il-opt", "dipp")
+
+
+def target_lines(closed: dict[str, dict]) -> list[str]:
+    """The issue's target: difflane has the lowest collision rate and the highest progress among the
+    baselines present, within its speeding bound. Stated as measured, met or not."""
+    base = [n for n in TARGET_BASELINES if n in closed and closed[n]]
+    if "difflane" not in closed or not closed["difflane"] or not base:
+        return []
+    me = closed["difflane"]
+    out = []
+    for key, what, better in (("collision_rate", "lowest collision rate", LOWER), ("progress_m", "highest progress", HIGHER)):
+        if key not in me:
+            continue
+        others = {n: closed[n][key]["mean"] for n in base if key in closed[n]}
+        best_name = (min if better == LOWER else max)(others, key=others.get)
+        met = me[key]["mean"] <= others[best_name] if better == LOWER else me[key]["mean"] >= others[best_name]
+        out.append(
+            f"- difflane {what} among {', '.join(base)}: **{'met' if met else 'not met'}** "
+            f"(difflane {me[key]['mean']:.3f}; best baseline {best_name} {others[best_name]:.3f})"
+        )
+    if "speeding_rate" in me:
+        out.append(f"- difflane speeding rate: {format_cell(me['speeding_rate'], 3)} (share of time over its lane's limit + 1 m/s)")
+    return out
+
+
+def render_table(rows: dict[str, dict], columns: list[tuple[str, str, int]], labels: dict[str, str] | None = None) -> list[str]:
+    """A markdown table: one line per row (agent -> aggregate), "mean [lo, hi]" cells, the best bold."""
+    labels = labels or {}
+    bold = {key: best_rows({n: agg.get(key) for n, agg in rows.items()}, better) for key, _, better in columns}
+    arrows = {LOWER: "↓", HIGHER: "↑"}
+    lines = ["| row | " + " | ".join(f"{h} {arrows[b]}" for _, h, b in columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for name, agg in rows.items():
+        cells = []
+        for key, _, _ in columns:
+            cell = format_cell(agg.get(key))
+            cells.append(f"**{cell}**" if name in bold[key] else cell)
+        lines.append(f"| {labels.get(name, name)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def render_report(doc: dict[str, Any]) -> str:
+    from lanechange.plots import family_aggregates
+
+    results = doc["results"]
+    closed = {n: r["aggregate"] for n, r in results.items()}
+    n_err = len(doc["errors"])
+    lines = [
+        f"# Comparison: preset `{doc.get('preset')}` on `{doc['scenario']}`, {doc['episodes']} episodes per row from seed {doc['seed']}",
+        "",
+        f"Command: `{doc['command']}`  ",
+        f"Commit: `{doc['git_commit']}`, lanechange {doc['lanechange_version']}  ",
+        f"Wall time: {doc['timing']['total_s']:.1f} s ({_timing_line(doc['timing'])})",
+        "",
+        f"Rows: {', '.join(results)}. Every row ran on the same seeds and the same traffic. Each cell is the mean "
+        "[95% bootstrap interval]; **bold** is the best mean of its column (↓ lower is better, ↑ higher is better; "
+        "ties all bold; no mark when every row ties or fewer than two have a value).",
+    ]
+    if n_err:
+        lines += ["", f"**{n_err} episode(s) failed** (listed under *Failed episodes*); their rows keep every other episode."]
+
+    lines += ["", "## Table II: open loop (held-out expert data)", ""]
+    ol = doc.get("open_loop", {})
+    if ol.get("skipped"):
+        lines.append(f"Skipped: {ol['skipped']}")
+    else:
+        lines.append(f"On `{ol['data']}` ({ol['samples']} samples, data hash `{ol['data_hash']}`).")
+        lines.append("")
+        lines += render_table({n: r["aggregate"] for n, r in ol["results"].items()}, TABLE_II)
+        if ol.get("not_planning"):
+            lines += ["", f"Not in Table II (no plan on a Scene batch): {', '.join(ol['not_planning'])}."]
+        for name, err in ol.get("errors", {}).items():
+            lines += ["", f"Open loop failed for {name}: {err}"]
+        lines += ["", "dipp plans along the lane the expert drove (its reference lane); the others choose their lane."]
+
+    lines += ["", "## Table III: closed loop", ""]
+    lines += render_table(closed, TABLE_III)
+    lines += ["", "Episodes per row: " + ", ".join(f"{n} {len(r['episodes'])}" for n, r in results.items()) + "."]
+    targets = target_lines(closed)
+    if targets:
+        lines += ["", "Target check (issue 5; measured, not tuned for):", ""] + targets
+
+    opt_rows = {n: a for n, a in closed.items() if any(k in a for k in OPTIMIZER_KEYS)}
+    lines += ["", "## Table IV: optimizer (rows with an optimizer)", ""]
+    lines += render_table(opt_rows, TABLE_IV) if opt_rows else ["No row with an optimizer."]
+    lines += [
+        "",
+        "OLC: share of executed lane changes whose optimized decision differs from the initial one (n/a: no lane change).",
+    ]
+
+    v_rows = {n: closed[n] for n in TABLE_V_ROWS if n in closed}
+    lines += ["", "## Table V: constraint weights (w_bi, w_eq)", ""]
+    if v_rows:
+        lines += render_table(v_rows, TABLE_V, labels={n: f"{n} {TABLE_V_ROWS[n]}" for n in v_rows})
+    else:
+        lines.append("No constraint-weight row in this run.")
+
+    fams = family_aggregates(doc)
+    lines += ["", "## Per scenario family", ""]
+    if fams:
+        for key, title, better in FAMILY_METRICS:
+            per_row = {n: {f: fams[f][n].get(key) for f in fams} for n in results}
+            cols = [(f, f, better) for f in fams]
+            lines += [f"{title}:", ""] + render_table(per_row, cols) + [""]
+        counts = {f: len([e for e in results[next(iter(results))]["episodes"] if e.get("family") == f]) for f in fams}
+        lines.append("Episodes per family (first row): " + ", ".join(f"{f} {c}" for f, c in counts.items()) + ".")
+    else:
+        lines.append("No episodes.")
+
+    plots = doc.get("plots", {})
+    if plots:
+        lines += ["", "## Plots", ""]
+        for title, name in plots.items():
+            lines.append(f"![{title}]({name})" if name.endswith(".png") else f"- {title}: [{name}]({name})")
+    if doc.get("fig3"):
+        lines += ["", f"Fig. 3 scene: {doc['fig3']}."]
+
+    if doc["errors"]:
+        lines += ["", "## Failed episodes", ""] + [f"- {e['agent']} seed {e['seed']}: {e['error']}" for e in doc["errors"]]
+    keys = [k for k, _, _ in TABLE_III + TABLE_IV + TABLE_V]
+    lines += ["", "Metrics: " + "; ".join(f"`{k}` {AGGREGATE_KEYS[k][1]}" for k in dict.fromkeys(keys)) + "."]
+    lines += ["Open loop: " + "; ".join(f"`{k}` {v}" for k, v in OPEN_LOOP_KEYS.items()) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def _timing_line(timing: dict[str, float]) -> str:
+    parts = [f"{k.removesuffix('_s').replace('_', ' ')} {v:.1f} s" for k, v in timing.items() if k.endswith("_s") and k != "total_s"]
+    if timing.get("resumed_episodes"):
+        parts.append(f"{timing['resumed_episodes']} episodes resumed from the journal")
+    return "; ".join(parts)
+
+
+# ---------------------------------------------------------------------------------------- fig 3
+def scene_at(scenario: str, config: dict, seed: int, step: int):
+    """The env of ``scenario`` at ``seed`` after ``step`` policy steps driven by the idm expert (or the
+    last step before the episode ended), with its Scene."""
+    from envs.scene_extraction import scene_from_env
+    from lanechange.harness import make_agent_env
+
+    agent, env = make_agent_env("idm", scenario, config)
+    obs, _ = env.reset(seed=seed)
+    agent.reset(env)
+    taken = 0
+    for _ in range(step):
+        action = agent.act(env, obs)
+        obs, _, terminated, truncated, _ = env.step(action)
+        taken += 1
+        if terminated or truncated:
+            break
+    return env, scene_from_env(env), taken
+
+
+def plan_on_env(agent, env, scene):
+    """(trajectory (T, 4), controls (T, 2)) of ``agent``'s plan on this scene, as it would plan it in
+    closed loop (dipp: the expert's lane at this step as its one reference lane)."""
+    import torch
+
+    if getattr(agent, "reference_lane", False):
+        from lanechange.scene import only_lane
+
+        ego = env.unwrapped.vehicle
+        ego.decide()
+        scene = only_lane(scene, torch.tensor([int(np.sign(ego.target_lane_index[2] - ego.lane_index[2]))]))
+    result, _, _ = agent.plan(scene)
+    return result.trajectory[0].numpy(), result.controls[0].numpy()
+
+
+# ---------------------------------------------------------------------------------------- video
+def _label_strip(text: str, width: int) -> np.ndarray:
+    import pygame
+
+    pygame.font.init()
+    font = pygame.font.Font(None, 26)
+    surf = pygame.Surface((width, 28))
+    surf.fill((30, 30, 30))
+    surf.blit(font.render(text, True, (255, 255, 255)), (8, 5))
+    return np.ascontiguousarray(pygame.surfarray.array3d(surf).transpose(1, 0, 2))
+
+
+def side_by_side_video(
+    names: list[str], scenario: str, config: dict, seed: int, checkpoints: dict[str, str | None], path: Path, fps: int = 10
+) -> int:
+    """Each agent's episode of ``seed`` rendered by lanechange.play's Player/Renderer, in lockstep,
+    labelled and tiled (side by side; two columns beyond two agents); an agent whose episode ended
+    holds its last frame. Returns the number of frames."""
+    os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+    import imageio.v2 as imageio
+
+    from lanechange.harness import make_agent_env
+    from lanechange.play import Player
+
+    class _Player(Player):  # Player with a model file per agent
+        def __init__(self, agent: str, checkpoint: str | None) -> None:
+            self._checkpoint = checkpoint
+            super().__init__(agent, scenario, seed, config, agent_names=[agent])
+
+        def _build(self, agent_name: str) -> None:
+            agent, env = make_agent_env(agent_name, self.scenario, self.config, checkpoint=self._checkpoint)
+            self.agent_name, self.agent, self.env, self.renderer = agent_name, agent, env, None
+            self.restart(self.seed)
+
+    players = [_Player(n, checkpoints.get(n)) for n in names]
+    last: list[np.ndarray | None] = [None] * len(players)
+    labels: list[np.ndarray | None] = [None] * len(players)
+    frames = 0
+    cols = len(players) if len(players) <= 2 else 2
+    with imageio.get_writer(str(path), fps=fps, macro_block_size=1, codec="libx264", quality=6) as writer:
+        first = True
+        while first or not all(p.done for p in players):
+            tiles = []
+            for i, p in enumerate(players):
+                if first or not p.done:
+                    if not first:
+                        p.step()
+                    last[i] = p.render()
+                frame = last[i]
+                if labels[i] is None:
+                    labels[i] = _label_strip(f"{p.agent_name}  (seed {seed})", frame.shape[1])
+                tiles.append(np.vstack([labels[i], frame]))
+            first = False
+            while len(tiles) % cols:
+                tiles.append(np.zeros_like(tiles[0]))
+            grid = np.vstack([np.hstack(tiles[r : r + cols]) for r in range(0, len(tiles), cols)])
+            writer.append_data(grid)
+            frames += 1
+    for p in players:
+        p.env.close()
+    return frames
+
+
+# ---------------------------------------------------------------------------------------- CLI
+def build_parser() -> argparse.ArgumentParser:
+    from agents import AGENTS
+    from envs import SCENARIOS
+
+    p = argparse.ArgumentParser(
+        prog="python -m lanechange.compare",
+        description="Run every row on the same seeds; write results.json, report.md (Tables II-V), plots and optionally a video.",
+    )
+    p.add_argument(
+        "--preset", default="paper", help="row set (" + "; ".join(f"{k}: {', '.join(v)}" for k, v in PRESETS.items()) + "); default paper"
+    )
+    p.add_argument("--agents", default=None, help=f"extra rows after the preset's ({', '.join(AGENTS)})")
+    p.add_argument("--episodes", type=int, default=20, help="closed-loop episodes per row (seeds SEED .. SEED+EPISODES-1); default 20")
+    p.add_argument("--seed", type=int, default=100000, help="first episode seed; default 100000 (never used for training)")
+    p.add_argument("--out", default="results/compare", help="output directory; default results/compare")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes for the closed loop; default 1")
+    p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
+    p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides, e.g. '{\"duration\": 10.0}'")
+    p.add_argument("--checkpoint", default=None, help="model files: PATH for every learned row, or AGENT=PATH[,AGENT=PATH]")
+    p.add_argument("--data", default="data/synth/val", help="held-out split for Table II (skipped when missing); default data/synth/val")
+    p.add_argument("--batch-size", type=int, default=32, help="open-loop batch size; default 32")
+    p.add_argument("--max-open-loop-batches", type=int, default=None, help="cap on open-loop batches per row (default: all)")
+    p.add_argument("--fig3-seed", type=int, default=None, help="seed of the Fig. 3 scene; default --seed")
+    p.add_argument("--fig3-step", type=int, default=30, help="policy step (idm driving) of the Fig. 3 scene; default 30 (3 s)")
+    p.add_argument("--video", action="store_true", help="also write a side-by-side mp4 of one seed for --video-agents")
+    p.add_argument("--video-agents", default="difflane,dipp", help="agents of the video; default difflane,dipp")
+    p.add_argument("--video-seed", type=int, default=None, help="seed of the video; default --seed")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the main process (open loop, Fig. 3); default 1")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    t_start = time.perf_counter()
+    args = build_parser().parse_args(argv)
+    from agents import AGENTS
+    from envs import make_env, scenario_id
+
+    rows = resolve_rows(args.preset, args.agents)
+    if args.episodes < 1:
+        raise UsageError("--episodes must be at least 1")
+    if args.workers < 1:
+        raise UsageError("--workers must be at least 1")
+    video_agents = [a.strip() for a in args.video_agents.split(",") if a.strip()] if args.video else []
+    for name in video_agents:
+        if name not in AGENTS:
+            raise UsageError(f"unknown agent '{name}' in --video-agents; valid: {', '.join(AGENTS)}")
+    config = parse_json_object(args.scenario_config, "--scenario-config")
+    scenario_id(args.scenario)
+    make_env(args.scenario, config).close()
+    checkpoints = checkpoints_by_agent(args.checkpoint, list(dict.fromkeys(rows + video_agents)))
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
+    built = build_agents(list(dict.fromkeys(rows + video_agents)), checkpoints)
+    out = ensure_writable_dir(args.out)
+    if args.video and not video_agents:
+        raise UsageError("--video needs at least one agent in --video-agents")
+    command = "python -m lanechange.compare " + " ".join(sys.argv[1:] if argv is None else argv)
+    timing: dict[str, Any] = {}
+
+    # closed loop: the evaluate harness, the same seeds for every row, journal and resume
+    t = time.perf_counter()
+    doc = run_closed_loop(
+        rows,
+        args.scenario,
+        config,
+        args.seed,
+        args.episodes,
+        out,
+        workers=args.workers,
+        checkpoints={r: checkpoints[r] for r in rows},
+        command=command,
+        checkpoint_spec={r: checkpoints[r] for r in rows},
+        validate=False,
+        progress="closed loop",
+    )
+    timing["closed_loop_s"] = time.perf_counter() - t
+    timing["resumed_episodes"] = doc.pop("resumed_episodes", 0)
+    doc["preset"] = args.preset
+
+    # Table II: open loop on held-out data, for the rows that plan on a Scene batch
+    t = time.perf_counter()
+    doc["open_loop"] = open_loop_section(args, {r: built[r] for r in rows})
+    timing["open_loop_s"] = time.perf_counter() - t
+
+    # plots
+    from lanechange import plots
+
+    t = time.perf_counter()
+    doc["plots"] = {"closed-loop metrics": "closed_loop.png", "per family": "families.png"}
+    plots.closed_loop_bars(doc, out / "closed_loop.png")
+    plots.family_bars(doc, out / "families.png")
+    fig3_rows = [a for a in FIG3_AGENTS if a in rows]
+    if fig3_rows:
+        seed = args.seed if args.fig3_seed is None else args.fig3_seed
+        env, scene, taken = scene_at(args.scenario, config, seed, args.fig3_step)
+        planned = {a: plan_on_env(built[a], env, scene) for a in fig3_rows}
+        title = f"{' vs '.join(fig3_rows)}: {env.unwrapped.family} seed {seed}, step {taken} ({taken / 10:.1f} s)"
+        env.close()
+        plots.plan_figure(scene, planned, out / "fig3.png", title=title)
+        doc["plots"]["Fig. 3"] = "fig3.png"
+        doc["fig3"] = f"{args.scenario} seed {seed} at step {taken}, the ego driven by idm until then; {', '.join(fig3_rows)} planned on it"
+    timing["plots_s"] = time.perf_counter() - t
+
+    if args.video:
+        t = time.perf_counter()
+        seed = args.seed if args.video_seed is None else args.video_seed
+        name = f"video_seed{seed}.mp4"
+        frames = side_by_side_video(video_agents, args.scenario, config, seed, checkpoints, out / name)
+        doc["plots"][f"video ({', '.join(video_agents)}, seed {seed}, {frames} frames)"] = name
+        timing["video_s"] = time.perf_counter() - t
+
+    timing["total_s"] = time.perf_counter() - t_start
+    doc["timing"] = timing
+    (out / "results.json").write_text(json.dumps(doc, indent=1))
+    (out / "report.md").write_text(render_report(doc))
+    print((out / "report.md").read_text())
+    if doc["errors"]:
+        print(f"{len(doc['errors'])} episode(s) failed; see {out / 'report.md'}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def open_loop_section(args: argparse.Namespace, built: dict[str, Any]) -> dict[str, Any]:
+    """Table II's part of results.json; a missing or unreadable --data skips it with the reason."""
+    from lanechange.data import DatasetError, SceneDataset
+
+    planning = {n: a for n, a in built.items() if plans_on_scene_batch(a)}
+    not_planning = [n for n in built if n not in planning]
+    if not planning:
+        return {"skipped": "no row plans on a Scene batch (difflane and its variants, dipp, il, il-opt)"}
+    if not Path(args.data).exists():
+        return {"skipped": f"no held-out data at `{args.data}` (make it with `{DATAGEN_COMMAND}`, then pass --data data/synth/val)"}
+    try:
+        data = SceneDataset(args.data)
+    except DatasetError as exc:
+        return {"skipped": f"held-out data at `{args.data}` is not usable: {exc}"}
+    results, errors = {}, {}
+    for name, agent in planning.items():
+        try:
+            results.update(open_loop({name: agent}, data, args.batch_size, args.max_open_loop_batches))
+        except Exception as exc:  # noqa: BLE001 - one row's failure must not lose the others
+            errors[name] = f"{type(exc).__name__}: {exc}"
+    samples = len(data)
+    if args.max_open_loop_batches is not None:
+        samples = min(samples, args.max_open_loop_batches * args.batch_size)
+    return {
+        "data": str(args.data),
+        "data_hash": data.content_hash,
+        "samples": samples,
+        "results": results,
+        "not_planning": not_planning,
+        "errors": errors,
+    }
+
+
+if __name__ == "__main__":
+    run_cli(main)

@@ -1,0 +1,189 @@
+"""lanechange.compare: one run of the quick preset plus il / il-opt on tiny models trained here, with
+short episodes and one crashing episode; and the bad-input messages."""
+
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lanechange import compare, datagen, harness, train
+from lanechange.cli import UsageError
+
+QUICK = ["--config", "tiny", "--batch-size", "8", "--max-train-batches", "2", "--max-val-batches", "1", "--threads", "1"]
+SHORT = '{"duration": 2.0}'
+SEED = 100
+CRASH = ("il", SEED + 1)
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cmp")
+    data = root / "synth"
+    args = ["--scenario", "slow-leader", "--episodes", "4", "--seed", "7", "--episodes-per-shard", "2", "--val-fraction", "0.5"]
+    assert datagen.main([*args, "--scenario-config", '{"duration": 6.0}', "--out", str(data)]) == 0
+    dl, il = root / "difflane.pt", root / "il.pt"
+    base = [*QUICK, "--data", str(data)]
+    assert train.main([*base, "--out", str(root / "dl"), "--epochs", "1", "--pretrain-epochs", "0", "--export", str(dl)]) == 0
+    assert train.main([*base, "--out", str(root / "il"), "--epochs", "1", "--imitation-only", "--export", str(il)]) == 0
+    return {"data": data, "difflane": dl, "il": il}
+
+
+@pytest.fixture(scope="module")
+def report(models, tmp_path_factory):
+    out = tmp_path_factory.mktemp("compare")
+    real = harness.run_episode
+
+    def crashing(agent, env, seed, *rest, **kw):
+        if (agent.name, seed) == CRASH:
+            raise RuntimeError("boom in the worker")
+        return real(agent, env, seed, *rest, **kw)
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(harness, "run_episode", crashing)
+    dl, il = models["difflane"], models["il"]
+    try:
+        code = compare.main(
+            [
+                "--preset",
+                "quick",
+                "--agents",
+                "il,il-opt",
+                "--episodes",
+                "2",
+                "--seed",
+                str(SEED),
+                "--scenario",
+                "slow-leader",
+                "--scenario-config",
+                SHORT,
+                "--out",
+                str(out),
+                "--checkpoint",
+                f"difflane={dl},dipp={dl},il={il},il-opt={il}",
+                "--data",
+                str(models["data"] / "val"),
+                "--max-open-loop-batches",
+                "2",
+                "--fig3-step",
+                "5",
+                "--video",
+                "--video-agents",
+                "difflane,dipp",
+            ]
+        )
+    finally:
+        mp.undo()
+    assert code == 1  # one episode failed
+    return out, (out / "report.md").read_text(), json.loads((out / "results.json").read_text())
+
+
+ROWS = ["idm", "dipp", "difflane", "il", "il-opt"]
+
+
+def _table(md: str, title: str) -> list[list[str]]:
+    """The rows of the markdown table under the heading that starts with ``title``: cells split."""
+    section = md.split(f"## {title}")[1].split("\n## ")[0]
+    lines = [ln for ln in section.splitlines() if ln.startswith("| ") and not ln.startswith("| row")]
+    return [[c.strip() for c in ln.strip("|").split("|")] for ln in lines]
+
+
+def test_results_json_has_every_row_on_the_same_seeds_and_the_crash_with_its_seed(report):
+    _, md, doc = report
+    assert doc["agents"] == ROWS and list(doc["results"]) == ROWS and doc["schema"] == 1
+    for name in ROWS:
+        seeds = [e["seed"] for e in doc["results"][name]["episodes"]]
+        assert seeds == ([SEED] if name == CRASH[0] else [SEED, SEED + 1])
+        assert doc["results"][name]["aggregate"]["collision_rate"]["n"] == len(seeds)
+    assert [(e["agent"], e["seed"]) for e in doc["errors"]] == [CRASH]
+    assert "boom in the worker" in doc["errors"][0]["error"]
+    assert f"- il seed {SEED + 1}: RuntimeError: boom in the worker" in md
+    assert doc["timing"]["total_s"] > 0 and "Wall time:" in md
+
+
+def test_tables_contain_every_row_and_bold_marks_the_best_cell(report):
+    _, md, doc = report
+    table3 = _table(md, "Table III")
+    assert [r[0] for r in table3] == ROWS
+    for col, (key, _, better) in enumerate(compare.TABLE_III, start=1):
+        means = {n: doc["results"][n]["aggregate"][key]["mean"] for n in ROWS}
+        best = max(means.values()) if better == compare.HIGHER else min(means.values())
+        winners = {n for n, m in means.items() if abs(m - best) <= 1e-9 * max(1.0, abs(best))}
+        for row in table3:
+            is_best = row[0] in winners and len(winners) < len(means)  # no mark when every row ties
+            assert row[col].startswith("**") == is_best, (key, row)
+            assert re.fullmatch(r"\**-?\d+\.\d\d \[-?\d+\.\d\d, -?\d+\.\d\d\]\**", row[col])
+    table2 = _table(md, "Table II")
+    assert [r[0] for r in table2] == ["dipp", "difflane", "il", "il-opt"]  # the rows that plan on a Scene batch
+    assert "Not in Table II (no plan on a Scene batch): idm" in md
+    assert set(doc["open_loop"]["results"]["difflane"]["aggregate"]) >= {"plan_err_1s", "plan_err_5s", "collision_rate"}
+    table4 = _table(md, "Table IV")
+    assert {r[0] for r in table4} == {"dipp", "difflane", "il-opt"}
+    assert [r[0] for r in _table(md, "Table V")] == ["difflane (10, 1000)"]
+    assert "## Per scenario family" in md and "slow_leader" in md
+    assert "difflane highest progress among idm, il, il-opt, dipp" in md
+
+
+def test_best_cell_marking():
+    stat = lambda m: {"mean": m, "ci95": [m, m], "n": 1}  # noqa: E731
+    assert compare.best_rows({"a": stat(1.0), "b": stat(2.0), "c": None}, compare.LOWER) == {"a"}
+    assert compare.best_rows({"a": stat(1.0), "b": stat(2.0), "c": stat(2.0)}, compare.HIGHER) == {"b", "c"}
+    assert compare.best_rows({"a": stat(0.0), "b": stat(0.0)}, compare.LOWER) == set()
+    lines = compare.render_table({"a": {"x": stat(1.0)}, "b": {"x": stat(3.0)}}, [("x", "x", compare.HIGHER)])
+    assert lines[2] == "| a | 1.00 [1.00, 1.00] |" and lines[3] == "| b | **3.00 [3.00, 3.00]** |"
+
+
+def test_plots_and_video_are_written(report):
+    import imageio.v2 as imageio
+
+    out, md, doc = report
+    for name in ("closed_loop.png", "families.png", "fig3.png"):
+        img = imageio.imread(out / name)
+        assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 200 and np.std(img) > 5, name
+        assert f"]({name})" in md
+    video = out / f"video_seed{SEED}.mp4"
+    frames = imageio.mimread(video, memtest=False)
+    assert 2 <= len(frames) <= 21 and frames[0].shape[1] >= 2 * 600  # at most 20 steps + the reset frame; two tiles wide
+
+
+def test_interrupted_compare_resumes_from_the_journal(report, models, capsys):
+    out, _, doc = report
+    dl = models["difflane"]
+    args = ["--preset", "quick", "--episodes", "2", "--seed", str(SEED), "--scenario", "slow-leader", "--scenario-config", SHORT]
+    args += ["--out", str(out / "r"), "--checkpoint", f"difflane={dl},dipp={dl}", "--data", str(out / "nowhere")]
+    assert compare.main(args) == 0
+    (out / "r" / "episodes.jsonl").write_text("\n".join((out / "r" / "episodes.jsonl").read_text().splitlines()[:2]) + "\n")
+    assert compare.main(args) == 0
+    assert "resuming: 2 episodes" in capsys.readouterr().err
+    again = json.loads((out / "r" / "results.json").read_text())
+    for name in ("idm", "dipp", "difflane"):
+        assert again["results"][name]["aggregate"] == doc["results"][name]["aggregate"]
+    md = (out / "r" / "report.md").read_text()
+    assert "Skipped: no held-out data at" in md and "python -m lanechange.datagen" in md
+
+
+def test_unknown_preset_or_agent_lists_the_valid_ones():
+    with pytest.raises(UsageError, match="unknown preset 'nope'; valid: paper, quick"):
+        compare.main(["--preset", "nope"])
+    with pytest.raises(UsageError, match="unknown agent 'robot'; valid: idm, difflane"):
+        compare.main(["--preset", "quick", "--agents", "robot"])
+
+
+def test_every_missing_model_is_named_with_its_command_before_anything_runs(tmp_path):
+    nowhere = tmp_path / "none"
+    spec = ",".join(f"{a}={nowhere}/{a}.pt" for a in ("ppo", "il", "dipp", "difflane"))
+    with pytest.raises(UsageError) as err:
+        compare.main(["--preset", "quick", "--agents", "ppo,il", "--checkpoint", spec, "--out", str(tmp_path / "o")])
+    msg = str(err.value)
+    assert "4 row(s) have no model" in msg
+    for cmd in ("lanechange.train_ppo", "--imitation-only", "lanechange.train --config small"):
+        assert cmd in msg
+    assert all(f"  {a}: " in msg for a in ("ppo", "il", "dipp", "difflane"))
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_bad_input_is_one_clean_error():
+    res = subprocess.run([sys.executable, "-m", "lanechange.compare", "--preset", "huge"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "unknown preset 'huge'; valid: paper, quick" in res.stderr and "Traceback" not in res.stderr

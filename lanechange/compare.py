@@ -127,14 +127,14 @@ def build_agents(names: list[str], checkpoints: dict[str, str | None]) -> dict[s
 
 
 # ---------------------------------------------------------------------------------------- tables
-def best_rows(stats: dict[str, dict | None], better: int) -> set[str]:
+def best_rows(stats: dict[str, dict | None], better: int, digits: int = 2) -> set[str]:
     """The rows whose mean is the best of the column (ties all); none when fewer than two rows have a
     value or when every row has the same mean (nothing to tell apart)."""
-    vals = {n: s["mean"] for n, s in stats.items() if s and np.isfinite(s["mean"])}
+    vals = {n: round(s["mean"], digits) for n, s in stats.items() if s and np.isfinite(s["mean"])}  # as the table shows them
     if len(vals) < 2:
         return set()
     best = max(vals.values()) if better == HIGHER else min(vals.values())
-    winners = {n for n, v in vals.items() if abs(v - best) <= 1e-9 * max(1.0, abs(best))}
+    winners = {n for n, v in vals.items() if v == best}
     return set() if len(winners) == len(vals) else winners
 
 

@@ -108,9 +108,9 @@ def test_tables_contain_every_row_and_bold_marks_the_best_cell(report):
     table3 = _table(md, "Table III")
     assert [r[0] for r in table3] == ROWS
     for col, (key, _, better) in enumerate(compare.TABLE_III, start=1):
-        means = {n: doc["results"][n]["aggregate"][key]["mean"] for n in ROWS}
+        means = {n: round(doc["results"][n]["aggregate"][key]["mean"], 2) for n in ROWS}  # compared as shown
         best = max(means.values()) if better == compare.HIGHER else min(means.values())
-        winners = {n for n, m in means.items() if abs(m - best) <= 1e-9 * max(1.0, abs(best))}
+        winners = {n for n, m in means.items() if m == best}
         for row in table3:
             is_best = row[0] in winners and len(winners) < len(means)  # no mark when every row ties
             assert row[col].startswith("**") == is_best, (key, row)
@@ -131,6 +131,7 @@ def test_best_cell_marking():
     assert compare.best_rows({"a": stat(1.0), "b": stat(2.0), "c": None}, compare.LOWER) == {"a"}
     assert compare.best_rows({"a": stat(1.0), "b": stat(2.0), "c": stat(2.0)}, compare.HIGHER) == {"b", "c"}
     assert compare.best_rows({"a": stat(0.0), "b": stat(0.0)}, compare.LOWER) == set()
+    assert compare.best_rows({"a": stat(0.831), "b": stat(0.829), "c": stat(0.9)}, compare.LOWER) == {"a", "b"}  # equal as shown
     lines = compare.render_table({"a": {"x": stat(1.0)}, "b": {"x": stat(3.0)}}, [("x", "x", compare.HIGHER)])
     assert lines[2] == "| a | 1.00 [1.00, 1.00] |" and lines[3] == "| b | **3.00 [3.00, 3.00]** |"
 

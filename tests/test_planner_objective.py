@@ -149,3 +149,22 @@ def test_objective_rejects_bad_inputs():
         objective_residuals(u[:, :-1], s, ctx)
     with pytest.raises(PlannerInputError, match="b is torch.float32"):
         objective_residuals(u, s.float(), ctx)
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_road_edge_hinge_is_zero_on_the_lanes_and_its_jacobian_matches_autograd(side):
+    scene = make_straight_scene(20.0, lanes_available=(side < 0, True, side > 0)).to(dtype=torch.float64)
+    pred = constant_velocity_prediction(scene, steps=T)
+    ctx = PlannerContext.from_scene(scene, pred)
+    w = PlannerWeights()
+    s = torch.full((1, T, 3), 0.5, dtype=torch.float64)
+    straight = torch.zeros(1, T, 2, dtype=torch.float64)
+    assert objective_terms(straight, s * s, ctx, w)["road_edge"].item() == 0.0
+    # steer away from the side with the extra lane: off the road at the other edge
+    u = straight.clone()
+    u[..., 1] = -side * 0.05
+    assert objective_terms(u, s * s, ctx, w)["road_edge"].item() > 0.0
+    _, J = dense_jacobian(u, s, ctx, w)
+    Ju, Js = torch.autograd.functional.jacobian(lambda a, b: residuals_from_root(a, b, ctx, w), (u, s))
+    ref = torch.cat((Ju.reshape(1, -1, T * 2), Js.reshape(1, -1, T * 3)), -1)
+    assert torch.allclose(J, ref, atol=1e-8, rtol=1e-6), (J - ref).abs().max()

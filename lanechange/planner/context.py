@@ -83,6 +83,7 @@ class PlannerContext:
     ego_width       (B,)         m
     lanes           (B, 3, P, 3) centrelines (x, y, heading); slot 0/1/2 = alpha -1/0/+1
     lane_mask       (B, 3)       bool, the lane exists
+    lane_width      (B, 3)       m
     speed_limit     (B, 3)       m/s
     lv_pos          (B, 3, T, 2) predicted position of each lane's leading vehicle
     lv_vel          (B, 3, T)    its longitudinal velocity (finite differences)
@@ -102,6 +103,7 @@ class PlannerContext:
     ego_width: torch.Tensor
     lanes: torch.Tensor
     lane_mask: torch.Tensor
+    lane_width: torch.Tensor
     speed_limit: torch.Tensor
     lv_pos: torch.Tensor
     lv_vel: torch.Tensor
@@ -196,6 +198,7 @@ class PlannerContext:
             ego_width=scene.ego_size[:, 1],
             lanes=lanes,
             lane_mask=lane_mask,
+            lane_width=scene.lane_width,
             speed_limit=scene.lane_speed_limit,
             lv_pos=lv_pos,
             lv_vel=lv_vel,

@@ -4,7 +4,7 @@ The cost of a plan is ``sum(r ** 2)`` over the stacked residual vector ``r`` of
 :func:`objective_residuals`: every weight multiplies a *squared* residual (``cost = w * e ** 2``,
 the Theseus convention), so a residual is ``sqrt(w) * e``. Per time step ``t`` (the state
 ``x(t+1)`` that control ``u(t)`` leads to, the control ``u(t)`` and the decision ``b(t)``) the
-residuals are, in this order (27 per step, ``M = 27 T``):
+residuals are, in this order (28 per step, ``M = 28 T``):
 
 ====================  =====  ===========================================================
 term                  count  residual (lane k = slot 0/1/2 = alpha -1/0/+1)
@@ -21,6 +21,9 @@ comfort               2     sqrt(w_a) a, sqrt(w_delta) delta
 collision (Eq. 15-16) 1     sqrt(w_col) (L_x / 2) max(0, 1 - rho^2), rho = normalised distance to
                              the nearest interacting agent (ellipse L_x x L_y around it)
 red_light (Eq. 17)    1     sqrt(w_red) max(0, x + l/2 - (x_stop - margin)) when the signal is red
+road_edge             1     sqrt(w_edge) (max(0, d_L + w/2 - W_L/2) + max(0, W_R/2 - d_R + w/2)):
+                             the ego's sides beyond the outer edge of the leftmost (d_L, W_L) or
+                             rightmost (d_R, W_R) candidate lane (not in the paper: see below)
 binary                3     sqrt(2 w_bi) s_k s_j for the lane pairs k < j (s = sqrt(b)), i.e.
                              a cost w_bi sum_k b_k (1 - b_k) on the simplex
 equality              1     sqrt(w_eq) (b_-1 + b_0 + b_1 - 1)
@@ -92,13 +95,15 @@ SOFT_WEIGHTS: dict[str, float] = {
 HARD_WEIGHTS: dict[str, float] = {
     "collision": 200.0,  # w_safe
     "red_light": 200.0,  # w_stop
+    "road_edge": 200.0,  # not in the paper: keeps plans on the candidate lanes
     "binary": 10.0,  # w_bi (paper)
     "equality": 1000.0,  # w_eq (paper)
 }
-TERM_NAMES = ("tracking", "lv_safety", "efficiency", "nv_safety", "comfort", "collision", "red_light", "binary", "equality")
+TERM_NAMES = ("tracking", "lv_safety", "efficiency", "nv_safety", "comfort", "collision", "red_light", "road_edge", "binary", "equality")
 LANE_RESIDUALS = 5  # tracking x/y, lv speed/distance, efficiency: per lane
 NV_RESIDUALS = 2  # nv speed/distance: per adjacent lane
-RESIDUALS_PER_STEP = 3 * LANE_RESIDUALS + 2 * NV_RESIDUALS + 2 + 1 + 1 + 3 + 1  # 27
+HARD_RESIDUALS = 3  # collision, red light, road edge
+RESIDUALS_PER_STEP = 3 * LANE_RESIDUALS + 2 * NV_RESIDUALS + 2 + HARD_RESIDUALS + 3 + 1  # 28
 # slices of the per-step residual vector, by term
 TERM_SLICES: dict[str, list[int]] = {
     "tracking": [k * 5 + j for k in range(3) for j in (0, 1)],
@@ -108,8 +113,9 @@ TERM_SLICES: dict[str, list[int]] = {
     "comfort": [19, 20],
     "collision": [21],
     "red_light": [22],
-    "binary": [23, 24, 25],
-    "equality": [26],
+    "road_edge": [23],
+    "binary": [24, 25, 26],
+    "equality": [27],
 }
 
 
@@ -234,8 +240,8 @@ class StepTerms(NamedTuple):
 
     R (B, T, 3, 7): per lane k, the rows (tracking x, tracking y, LV speed, LV distance,
     efficiency, NV speed, NV distance) *without* the factor sqrt(b_k) (lane 1's NV rows are 0);
-    Q (B, T, 2): the unweighted collision and red-light hinges; dR (B, T, 3, 7, 4) and
-    dQ (B, T, 2, 4): their derivatives with respect to the step's state x(t+1) = (x, y, heading, v)
+    Q (B, T, 3): the unweighted collision, red-light and road-edge hinges; dR (B, T, 3, 7, 4) and
+    dQ (B, T, 3, 4): their derivatives with respect to the step's state x(t+1) = (x, y, heading, v)
     (None when ``jac=False``). The lane cost of step t is ``c_k(t) = |R_k(t)|^2``, so the lane part of
     the objective is exactly ``sum_t sum_k b_k(t) c_k(t)`` (linear in b).
     """
@@ -305,7 +311,18 @@ def step_terms(states: torch.Tensor, ctx: PlannerContext, sw, consts, jac: bool 
     over = p[..., 0] + (ctx.ego_length / 2 - ctx.stop_x + consts["stop_margin"])[:, None]
     act_r = (over > 0) & ctx.stop_active[:, None]
     r_red = torch.where(act_r, over, zero) * sw["red_light"]
-    Q = torch.stack((r_col, r_red), -1)
+    # road edges: the ego's sides stay inside the outer edges of the outermost candidate lanes. Not
+    # in the paper (lane tracking keeps its plans on the road); without it the collision hinge can
+    # push a plan sideways off the road, which the testbed showed at red lights with queues.
+    rows = torch.arange(B, device=states.device)
+    left = torch.where(ctx.lane_mask[:, 0], 0, 1)
+    right = torch.where(ctx.lane_mask[:, 2], 2, 1)
+    half_w = (ctx.ego_width / 2)[:, None]
+    e_left = off[rows, :, left] + half_w - (ctx.lane_width[rows, left] / 2)[:, None]  # (B,T) > 0: beyond the left edge
+    e_right = -off[rows, :, right] + half_w - (ctx.lane_width[rows, right] / 2)[:, None]
+    act_el, act_er = e_left > 0, e_right > 0
+    r_edge = (torch.where(act_el, e_left, zero) + torch.where(act_er, e_right, zero)) * sw["road_edge"]
+    Q = torch.stack((r_col, r_red, r_edge), -1)
     if not jac:
         return StepTerms(R, Q, None, None)
 
@@ -322,17 +339,19 @@ def step_terms(states: torch.Tensor, ctx: PlannerContext, sw, consts, jac: bool 
     dR[..., 3, 0:2] = gd[:, :, :3]
     dR[..., 6, 0:2] = gd[:, :, 3:]
     dR = dR * lane_m[..., None, None]
-    dQ = torch.zeros(B, T, 2, 4, dtype=dtype, device=states.device)
+    dQ = torch.zeros(B, T, HARD_RESIDUALS, 4, dtype=dtype, device=states.device)
     if N:
         grad_p = torch.stack((cdiff[..., 0] / lx[:, None, :], cdiff[..., 1] * lx[:, None, :] / (ly * ly)[:, None, :]), -1)
         g_sel = torch.gather(grad_p, 2, idx[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
         dQ[..., 0, 0:2] = torch.where(act_c[..., None], sw["collision"] * g_sel, zero)
     dQ[..., 1, 0] = torch.where(act_r, sw["red_light"], zero)
+    n_left, n_right = n[rows, :, left], n[rows, :, right]  # (B,T,2): d off / d p = n
+    dQ[..., 2, 0:2] = sw["road_edge"] * (torch.where(act_el[..., None], n_left, zero) - torch.where(act_er[..., None], n_right, zero))
     return StepTerms(R, Q, dR, dQ)
 
 
 def assemble_residuals(st: StepTerms, u: torch.Tensor, s: torch.Tensor, sw) -> torch.Tensor:
-    """The per-step residual vector (B, T, 27) in the documented layout, from the step terms, the
+    """The per-step residual vector (B, T, 28) in the documented layout, from the step terms, the
     controls and the decision roots s = sqrt(b)."""
     r_lane = (s[..., None] * st.R[..., :5]).flatten(2)  # (B,T,15)
     r_nv = (s[:, :, (0, 2), None] * st.R[:, :, (0, 2), 5:]).flatten(2)  # (B,T,4)
@@ -356,7 +375,7 @@ def local_terms(states: torch.Tensor, u: torch.Tensor, s: torch.Tensor, ctx: Pla
     Jx = torch.zeros(B, T, m, 4, dtype=dtype, device=dev)
     Jx[:, :, :15] = (s[..., None, None] * st.dR[:, :, :, :5]).flatten(2, 3)
     Jx[:, :, 15:19] = (s[:, :, (0, 2), None, None] * st.dR[:, :, (0, 2), 5:]).flatten(2, 3)
-    Jx[:, :, 21:23] = st.dQ
+    Jx[:, :, 21 : 21 + HARD_RESIDUALS] = st.dQ
     Js = torch.zeros(B, T, m, 3, dtype=dtype, device=dev)
     for k in range(3):
         Js[:, :, 5 * k : 5 * k + 5, k] = st.R[:, :, k, :5]
@@ -364,10 +383,10 @@ def local_terms(states: torch.Tensor, u: torch.Tensor, s: torch.Tensor, ctx: Pla
     Js[:, :, 17:19, 2] = st.R[:, :, 2, 5:]
     a = sw["binary"] * math.sqrt(2.0)
     s0, s1, s2 = s.unbind(-1)
-    Js[:, :, 23, 0], Js[:, :, 23, 1] = a * s1, a * s0
-    Js[:, :, 24, 0], Js[:, :, 24, 2] = a * s2, a * s0
-    Js[:, :, 25, 1], Js[:, :, 25, 2] = a * s2, a * s1
-    Js[:, :, 26] = 2 * sw["equality"] * s
+    Js[:, :, 24, 0], Js[:, :, 24, 1] = a * s1, a * s0
+    Js[:, :, 25, 0], Js[:, :, 25, 2] = a * s2, a * s0
+    Js[:, :, 26, 1], Js[:, :, 26, 2] = a * s2, a * s1
+    Js[:, :, 27] = 2 * sw["equality"] * s
     Ju = torch.zeros(m, 2, dtype=dtype, device=dev)
     Ju[19, 0] = sw["acceleration"]
     Ju[20, 1] = sw["steering"]
@@ -400,7 +419,7 @@ def objective_residuals(u: torch.Tensor, b: torch.Tensor, context: PlannerContex
         context: :class:`PlannerContext` (``PlannerContext.from_scene(scene, predictions)``).
         weights: :class:`PlannerWeights`, a name->value mapping, or None for the defaults.
     Returns:
-        (B, M) with M = 27 T, step-major: residual ``t * 27 + i`` is entry i of the table in this
+        (B, M) with M = 28 T, step-major: residual ``t * 28 + i`` is entry i of the table in this
         module's docstring at step t (``TERM_SLICES`` names the entries of each term).
 
     Pure: no state, no side effects; any least-squares solver can minimise it. The lane-weighted
@@ -414,7 +433,7 @@ def objective_residuals(u: torch.Tensor, b: torch.Tensor, context: PlannerContex
 
 
 def cost_terms_from_residuals(r: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Per-term cost (B,) from residuals (B, M) or (B, T, 27)."""
+    """Per-term cost (B,) from residuals (B, M) or (B, T, 28)."""
     r = r.reshape(r.shape[0], -1, RESIDUALS_PER_STEP)
     sq = r * r
     return {name: sq[..., idx].sum((1, 2)) for name, idx in TERM_SLICES.items()}

@@ -157,9 +157,15 @@ def model_from_checkpoint(state: dict, expect: PredictorConfig | None = None) ->
     if expect is not None and config != expect:
         raise UsageError("checkpoint config does not match: " + "; ".join(config.differences(expect)))
     model = Predictor(config)
-    model.load_state_dict(state["model"])
     weights = PlannerWeights()
-    weights.load_state_dict(state["weights"])
+    try:
+        model.load_state_dict(state["model"])
+        weights.load_state_dict(state["weights"])
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[-1].strip()
+        raise UsageError(
+            f"checkpoint does not fit this version of the model or planner ({first}); retrain it with `python -m lanechange.train`"
+        ) from None
     model.eval()
     return model, weights
 

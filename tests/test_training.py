@@ -234,3 +234,10 @@ def test_only_lane_moves_the_reference_lane_into_the_current_slot():
     assert left.lane_speed_limit[0, 1] == 30.0 and torch.allclose(left.lanes[0, 1], scene.lanes[0, 0])
     with pytest.raises(SceneError, match="does not exist"):
         only_lane(scene, torch.tensor([1]))
+
+
+def test_checkpoint_from_an_incompatible_version_gives_a_clear_error(run, tmp_path):
+    state = train.load_checkpoint(run / "export.pt")
+    state["weights"]["hard"] = state["weights"]["hard"][:-1]  # as saved before a hard term was added
+    with pytest.raises(UsageError, match="does not fit this version.*retrain"):
+        train.model_from_checkpoint(state)

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 from planner_scenes import random_b_init, random_batch
-from scipy.optimize import least_squares
 
-from lanechange.planner import PlannerContext, PlannerWeights, dense_jacobian, residuals_from_root, solve
+from lanechange.planner import PlannerContext, PlannerWeights, solve
+from lanechange.planner.reference import scipy_least_squares
 from lanechange.planner.solver import initial_decisions
 from lanechange.scene import constant_velocity_prediction, make_straight_scene
 
@@ -51,20 +50,7 @@ def test_gradcheck_through_the_solver_float64(fast):
 
 def _scipy_cost(ctx, x0_u, x0_s, weights, **tol):
     """What scipy's least_squares (trf, the analytic Jacobian) reaches on the same residuals from (u, s)."""
-
-    def split(x):
-        t = torch.from_numpy(x)
-        return t[: 2 * T].reshape(1, T, 2), t[2 * T :].reshape(1, T, 3)
-
-    def fun(x):
-        return residuals_from_root(*split(x), ctx, weights).detach().numpy()[0]
-
-    def jac(x):
-        return dense_jacobian(*split(x), ctx, weights)[1].detach().numpy()[0]
-
-    x0 = np.concatenate([x0_u.flatten().numpy(), x0_s.flatten().numpy()])
-    sol = least_squares(fun, x0, jac=jac, method="trf", **tol)
-    return 2 * sol.cost
+    return 2 * scipy_least_squares(ctx, x0_u, x0_s, weights, **tol).cost
 
 
 def _scipy_problem(i):

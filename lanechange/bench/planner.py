@@ -41,9 +41,8 @@ def _median_ms(fn, repeats: int) -> float:
 
 
 def run(args) -> dict:
-    from scipy.optimize import least_squares
-
-    from lanechange.planner import PlannerContext, PlannerWeights, dense_jacobian, residuals_from_root, solve
+    from lanechange.planner import RESIDUALS_PER_STEP, PlannerContext, PlannerWeights, solve
+    from lanechange.planner.reference import scipy_least_squares
     from lanechange.planner.solver import initial_decisions
 
     prev_threads = torch.get_num_threads()
@@ -78,22 +77,10 @@ def run(args) -> dict:
         # scipy reference: same residuals, same start, analytic Jacobian
         ctx = PlannerContext.from_scene(scene1.to(dtype=torch.float64), pred1.double())
         s0 = initial_decisions(b1.double(), ctx.lane_mask, T, 0.02).sqrt()
-        x0 = np.concatenate([u1.double().flatten().numpy(), s0.flatten().numpy()])
-
-        def split(x):
-            t = torch.from_numpy(x)
-            return t[: 2 * T].reshape(1, T, 2), t[2 * T :].reshape(1, T, 3)
-
-        def fun(x):
-            return residuals_from_root(*split(x), ctx, weights).detach().numpy()[0]
-
-        def jac(x):
-            return dense_jacobian(*split(x), ctx, weights)[1].detach().numpy()[0]
-
         sols = []
 
         def scipy_solve():
-            sols.append(least_squares(fun, x0, jac=jac, method="trf"))
+            sols.append(scipy_least_squares(ctx, u1.double(), s0, weights))
 
         scipy_ms = _median_ms(scipy_solve, args.scipy_repeats)
         sol = sols[-1]
@@ -105,7 +92,7 @@ def run(args) -> dict:
             "train_iterations": 2,
             "T": T,
             "variables": 5 * T,
-            "residuals": int(fun(x0).shape[0]),
+            "residuals": RESIDUALS_PER_STEP * T,
             "infer_final_cost": round(float(res1.final_cost[0]), 4),
             "scipy_final_cost": round(float(2 * sol.cost), 4),
             "scipy_nfev": int(sol.nfev),

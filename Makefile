@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 PYTHON ?= python3
 export SDL_AUDIODRIVER ?= dummy
 
-.PHONY: setup play test test-slow lint bench models clean
+.PHONY: setup play test test-slow lint bench models models-baselines clean
 
 # The shipped difflane model, rebuilt from scratch with the project's own commands (CPU; see README).
 DATA_EPISODES ?= 300
@@ -45,6 +45,12 @@ models: setup
 	$(PY) -m lanechange.datagen --scenario mixed --episodes $(DATA_EPISODES) --seed 0 --out data/synth --workers 2
 	$(PY) -m lanechange.train --config small --data data/synth --out runs/difflane-small --epochs $(EPOCHS) \
 		--pretrain-epochs $(PRETRAIN_EPOCHS) --seed 0 --threads 2 --export models/difflane-small.pt
+
+# The baselines' models: Vanilla IL (il, il-opt) on the same data, and PPO.
+models-baselines: setup
+	$(PY) -m lanechange.train --config small --data data/synth --out runs/il-small --epochs 5 --imitation-only \
+		--seed 0 --threads 2 --export models/il-small.pt
+	$(PY) -m lanechange.train_ppo --scenario mixed --timesteps 400000 --out runs/ppo --envs 2 --seed 0 --export models/ppo.zip
 
 clean:
 	rm -rf $(VENV) .pytest_cache

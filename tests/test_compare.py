@@ -8,22 +8,20 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import QUICK_TRAIN_ARGS as QUICK
 
-from lanechange import compare, datagen, harness, train
+from lanechange import compare, harness, train
 from lanechange.cli import UsageError
 
-QUICK = ["--config", "tiny", "--batch-size", "8", "--max-train-batches", "2", "--max-val-batches", "1", "--threads", "1"]
 SHORT = '{"duration": 2.0}'
 SEED = 100
 CRASH = ("il", SEED + 1)
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory):
+def models(tmp_path_factory, tiny_dataset):
     root = tmp_path_factory.mktemp("cmp")
-    data = root / "synth"
-    args = ["--scenario", "slow-leader", "--episodes", "4", "--seed", "7", "--episodes-per-shard", "2", "--val-fraction", "0.5"]
-    assert datagen.main([*args, "--scenario-config", '{"duration": 6.0}', "--out", str(data)]) == 0
+    data = tiny_dataset
     dl, il = root / "difflane.pt", root / "il.pt"
     base = [*QUICK, "--data", str(data)]
     assert train.main([*base, "--out", str(root / "dl"), "--epochs", "1", "--pretrain-epochs", "0", "--export", str(dl)]) == 0

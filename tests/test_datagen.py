@@ -3,32 +3,16 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_DATAGEN_ARGS as ARGS
 
 from lanechange import datagen, dynamics
 from lanechange.cli import UsageError
 from lanechange.data import DatasetError, SceneDataset, read_shard
 
-ARGS = [
-    "--scenario",
-    "slow-leader",
-    "--episodes",
-    "4",
-    "--seed",
-    "50",
-    "--episodes-per-shard",
-    "2",
-    "--val-fraction",
-    "0.5",
-    "--scenario-config",
-    '{"duration": 8.0}',
-]
 
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("synth")
-    assert datagen.main([*ARGS, "--out", str(out)]) == 0
-    return out
+@pytest.fixture
+def dataset(tiny_dataset):
+    return tiny_dataset
 
 
 def test_manifest_splits_by_episode_seed(dataset):

@@ -3,45 +3,24 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import QUICK_TRAIN_ARGS as QUICK
 
 from agents.difflane import DiffLaneAgent, compliant
-from lanechange import datagen, evaluate, train
+from lanechange import evaluate, train
 from lanechange.cli import UsageError
 from lanechange.harness import make_agent_env, run_episode
 
-QUICK = ["--config", "tiny", "--batch-size", "8", "--max-train-batches", "2", "--max-val-batches", "1", "--threads", "1"]
+
+@pytest.fixture
+def data(tiny_dataset):
+    return tiny_dataset
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("synth")
-    args = [
-        "--scenario",
-        "slow-leader",
-        "--episodes",
-        "4",
-        "--seed",
-        "7",
-        "--episodes-per-shard",
-        "2",
-        "--val-fraction",
-        "0.5",
-        "--scenario-config",
-        '{"duration": 8.0}',
-    ]
-    assert datagen.main([*args, "--out", str(out)]) == 0
-    return out
-
-
-@pytest.fixture(scope="module")
-def run(data, tmp_path_factory):
+def run(tiny_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    assert (
-        train.main(
-            [*QUICK, "--data", str(data), "--out", str(out), "--epochs", "2", "--pretrain-epochs", "1", "--export", str(out / "export.pt")]
-        )
-        == 0
-    )
+    args = ["--data", str(tiny_dataset), "--out", str(out), "--epochs", "2", "--pretrain-epochs", "1", "--export", str(out / "export.pt")]
+    assert train.main([*QUICK, *args]) == 0
     return out
 
 

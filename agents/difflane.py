@@ -67,7 +67,7 @@ class DiffLaneAgent:
         if fixed_weights:
             self.weights = PlannerWeights(learnable=False)
         if constraint_weights:
-            learned = {k: float(v) for k, v in self.weights.values().items() if k in self.weights.soft_names}
+            learned = {k: float(v.detach()) for k, v in self.weights.values().items() if k in self.weights.soft_names}
             self.weights = PlannerWeights(soft=learned, hard=constraint_weights, learnable=False)
         self.reference_lane = reference_lane
         self.decision_init, self.action_init, self.cv_prediction = decision_init, action_init, cv_prediction

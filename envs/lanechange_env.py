@@ -18,7 +18,7 @@ from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.envs.common.observation import ObservationType
 from highway_env.vehicle.kinematics import Vehicle
 
-from envs.config import COMMON_DEFAULTS, IDM_KEYS, ConfigError, validate_config
+from envs.config import COMMON_DEFAULTS, ConfigError, validate_config
 from envs.road import StraightNetwork, StraightRoad, TrafficSignal
 from envs.vehicles import EgoMDPVehicle, EgoVehicle, TrafficVehicle
 from lanechange.scene import HISTORY_STEPS
@@ -369,5 +369,4 @@ class LaneChangeEnv(AbstractEnv):
         return v
 
 
-IDM_PARAMETERS = IDM_KEYS
-__all__ = ["LaneChangeEnv", "LaneObservation", "ConfigError", "IDM_PARAMETERS"]
+__all__ = ["LaneChangeEnv", "LaneObservation", "ConfigError"]

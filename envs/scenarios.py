@@ -24,11 +24,11 @@ def _u(rng: Rng, r) -> float:
     return float(rng.uniform(r[0], r[1])) if r[1] > r[0] else float(r[0])
 
 
-def _ego_lane(cfg: dict, rng: Rng, need_left: bool = False) -> int:
+def _ego_lane(cfg: dict, rng: Rng) -> int:
     n = cfg["lanes_count"]
     if cfg["ego_lane"] is not None:
         return cfg["ego_lane"]
-    return int(rng.integers(1 if need_left else 0, n))
+    return int(rng.integers(0, n))
 
 
 def _adjacent(cfg: dict, lane: int) -> list[int]:

@@ -12,7 +12,8 @@ neighbour trajectories (B, N, T, 3) into the tensors the objective reads:
 * their future positions, taken from the predictions (this is where prediction meets planning),
   and their longitudinal velocities, by finite differences of the predicted positions (the first
   difference starts from the neighbour's current position in the scene);
-* every neighbour's predicted position and size, for the collision hinge;
+* every neighbour's predicted position and size, for the collision hinge, and which side of the
+  ego it is on now (ahead or behind: a plan may not pass *through* it, see the objective);
 * the stop line, active only where the signal is red and the line lies ahead.
 
 A neighbour belongs to lane k when its lateral distance to the lane's centreline is at most half
@@ -94,6 +95,7 @@ class PlannerContext:
     obs_pos         (B, N, T, 2) every neighbour's predicted position (collision hinge)
     obs_size        (B, N, 2)    length, width
     obs_mask        (B, N)       bool
+    obs_ahead       (B, N)       bool: the neighbour's centre is ahead of the ego's (x >= 0) now
     stop_x          (B,)         x of the stop line
     stop_active     (B,)         bool: red signal and the line ahead of the ego
     """
@@ -116,6 +118,7 @@ class PlannerContext:
     obs_pos: torch.Tensor
     obs_size: torch.Tensor
     obs_mask: torch.Tensor
+    obs_ahead: torch.Tensor
     stop_x: torch.Tensor
     stop_active: torch.Tensor
 
@@ -211,6 +214,7 @@ class PlannerContext:
             obs_pos=predictions[..., :2],
             obs_size=scene.neighbor_size,
             obs_mask=present,
+            obs_ahead=now[..., 0] >= 0,
             stop_x=scene.stop_line[:, 0],
             stop_active=stop_active,
         )

@@ -13,13 +13,16 @@ per lane k, x3:
   tracking (Eq. 5-6)   2     lateral offset d_k to lane k's centreline along its normal n:
                              sqrt(w_tr_x) d n_x, sqrt(w_tr_y) d n_y
   lv_safety (Eq. 7-10) 2     sqrt(w_v_lon) min(0, v_LV - v_x)  (= xi * (v_LV - v_x)),
-                             sqrt(w_d_lon) / sqrt(dd^2 + eps^2), dd = max(0, |p_LV - p| - l)
+                             sqrt(w_d_lon) (1 / sqrt(dd^2 + eps^2) + o / eps^2),
+                             dd = max(0, |p_LV - p| - l), o = max(0, l - (p_LV - p) . t_k)
   efficiency (Eq. 16)  1     sqrt(w_velo) (v_x - v_limit_k)
 adjacent lanes k=0,2:
-  nv_safety (Eq.11-14) 2     sqrt(w_v_lat) max(0, v_NV - v_x),  sqrt(w_d_lat) / sqrt(dd^2+eps^2)
+  nv_safety (Eq.11-14) 2     sqrt(w_v_lat) max(0, v_NV - v_x),
+                             sqrt(w_d_lat) (1 / sqrt(dd^2 + eps^2) + o / eps^2), o = max(0, l - (p - p_NV) . t_k)
 comfort               2     sqrt(w_a) a, sqrt(w_delta) delta
 collision (Eq. 15-16) 1     sqrt(w_col) (L_x / 2) max(0, 1 - rho^2), rho = normalised distance to
-                             the nearest interacting agent (ellipse L_x x L_y around it)
+                             the nearest interacting agent (ellipse L_x x L_y around it), its
+                             longitudinal part clamped to the side of the agent the ego is on now
 red_light (Eq. 17)    1     sqrt(w_red) max(0, x + l/2 - (x_stop - margin)) when the signal is red
 road_edge             1     sqrt(w_edge) (max(0, d_L + w/2 - W_L/2) + max(0, W_R/2 - d_R + w/2)):
                              the ego's sides beyond the outer edge of the leftmost (d_L, W_L) or
@@ -57,8 +60,18 @@ residual is 0 along its iterates; it matters for generic solvers of the residual
 
 Other choices, documented: the LV/NV velocity indicators xi of Eq. (9), (13) times the velocity
 difference are written as the equivalent hinges ``min(0, .)`` / ``max(0, .)`` (continuous); the
-distance gap dd is clamped at 0 (an overlap is the collision hinge's business, while the printed
-``1 / (dd^2 + eps^2)`` would *decrease* as vehicles overlap more); the ego's longitudinal velocity
+distance gap dd is clamped at 0 (the printed ``1 / (dd^2 + eps^2)`` would *decrease* as vehicles
+overlap more).
+
+No passing through a vehicle (not in the paper, added after closed-loop failures on the testbed's
+tuning seeds): the paper's distance terms and the collision hinge are symmetric, so a plan whose
+initial guess runs *through* a slow leader is pushed out in front of it by the Gauss-Newton step
+(accelerating into the leader) rather than back behind it. Two changes break the symmetry, both
+zero whenever the ego stays on its side: the LV / NV distance residuals add ``o / eps^2``, linear
+in the overlap o of the signed gap along lane k's tangent t_k at the ego (l the sum of the two
+half-lengths); the collision hinge clamps the longitudinal offset to an agent at 0 once the plan
+is past it (its sign is fixed by the agent being ahead or behind now, ``PlannerContext.obs_ahead``),
+so inside the ellipse it pushes back or sideways, never through. The ego's longitudinal velocity
 is ``v_x = v cos(theta)``, the neighbours' is the x component of the finite-difference velocity of
 their predicted positions; tracking uses the perpendicular offset to the nearest centreline
 segment (the paper's x and y errors to the lane centre, with the reference point the foot of the
@@ -281,11 +294,17 @@ def step_terms(states: torch.Tensor, ctx: PlannerContext, sw, consts, jac: bool 
     dist = torch.sqrt((diff * diff).sum(-1) + 1e-12)
     half = (ctx.ego_length[:, None] + torch.cat((ctx.lv_length, ctx.nv_length), 1)) / 2  # (B,6)
     dd = (dist - half[:, None, :]).clamp_min(0.0)
-    q = dd * dd + consts["eps"] * consts["eps"]
+    eps2 = consts["eps"] * consts["eps"]
+    q = dd * dd + eps2
     inv = torch.rsqrt(q)
+    # the plan past its leader (or behind its follower) along the lane: a linear penalty on the
+    # overlap of the signed gap, measured along the lane's tangent at the ego (see the docstring)
+    tan = torch.stack((n[..., 1], -n[..., 0]), -1)  # (B,T,3,2) unit tangent of each lane
+    tan6 = torch.cat((tan, -tan), 2)  # LV gap = (p_LV - p) . t, NV gap = (p - p_NV) . t
+    overlap = (half[:, None, :] - (diff * tan6).sum(-1)).clamp_min(0.0)  # (B,T,6)
     swd = torch.cat((sw["lv_distance"].expand(3), sw["nv_distance"].expand(3)))
     m_d = torch.cat((ctx.lv_mask, ctx.nv_mask), 1)[:, None, :].to(dtype) * swd  # (B,1,6)
-    Rd = inv * m_d  # (B,T,6)
+    Rd = (inv + overlap / eps2) * m_d  # (B,T,6)
     eff = (vx - ctx.speed_limit[:, None, :]) * sw["efficiency"]
     R = torch.stack(
         (off * ntr[..., 0], off * ntr[..., 1], lvv, Rd[..., :3], eff, nvv, Rd[..., 3:]), -1
@@ -295,6 +314,11 @@ def step_terms(states: torch.Tensor, ctx: PlannerContext, sw, consts, jac: bool 
     N = ctx.obs_pos.shape[1]
     if N:
         cdiff = ctx.obs_pos.transpose(1, 2) - p[:, :, None, :]  # (B,T,N,2)
+        # no passing *through* an agent: the longitudinal offset keeps the side it has now (clamped
+        # at 0), so inside the ellipse the hinge pushes the plan back (or sideways), never through
+        dx = cdiff[..., 0]
+        dx = torch.where(ctx.obs_ahead[:, None, :], dx.clamp_min(0.0), dx.clamp_max(0.0))
+        cdiff = torch.stack((dx, cdiff[..., 1]), -1)
         lx = (ctx.ego_length[:, None] + ctx.obs_size[..., 0]) / 2 + consts["gap_lon"]  # (B,N)
         ly = (ctx.ego_width[:, None] + ctx.obs_size[..., 1]) / 2 + consts["gap_lat"]
         inv_l = torch.stack((1 / lx, 1 / ly), -1)[:, None]  # (B,1,N,2)
@@ -336,6 +360,7 @@ def step_terms(states: torch.Tensor, ctx: PlannerContext, sw, consts, jac: bool 
     dR[..., 4, 2:] = sw["efficiency"] * dvx
     # distance rows: dR/dp = (-sw dd / q^1.5) * (-diff / dist); zero where dd = 0
     gd = (m_d * dd * inv / q / dist)[..., None] * diff  # (B,T,6,2)
+    gd = gd + (m_d * (overlap > 0).to(dtype) / eps2)[..., None] * tan6  # d overlap / dp = t (LV), -t (NV)
     dR[..., 3, 0:2] = gd[:, :, :3]
     dR[..., 6, 0:2] = gd[:, :, 3:]
     dR = dR * lane_m[..., None, None]

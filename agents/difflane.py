@@ -51,6 +51,7 @@ class DiffLaneAgent:
         constraint_weights: dict[str, float] | None = None,
         reference_lane: bool = False,
         iterations: int | None = None,
+        beta: float | None = None,
         name: str | None = None,
     ) -> None:
         from lanechange.planner import PlannerWeights
@@ -71,7 +72,7 @@ class DiffLaneAgent:
             self.weights = PlannerWeights(soft=learned, hard=constraint_weights, learnable=False)
         self.reference_lane = reference_lane
         self.decision_init, self.action_init, self.cv_prediction = decision_init, action_init, cv_prediction
-        self.iterations = iterations
+        self.iterations, self.beta = iterations, beta
         if name:
             self.name = name
         self.plan_info: PlanInfo | None = None
@@ -96,7 +97,7 @@ class DiffLaneAgent:
         if not self.decision_init:
             d0 = torch.zeros_like(d0)
             d0[:, 1] = 1.0
-        result = solve(scene, preds, u0, d0, self.weights, mode="infer", iterations=self.iterations)
+        result = solve(scene, preds, u0, d0, self.weights, mode="infer", iterations=self.iterations, beta=self.beta)
         return result, preds, d0
 
     def act(self, env, obs) -> np.ndarray:

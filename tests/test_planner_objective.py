@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -18,7 +20,7 @@ from lanechange.planner import (
     residuals_from_root,
     rollout_jacobian,
 )
-from lanechange.planner.objective import _constants, sqrt_weights, step_terms
+from lanechange.planner.objective import _constants, _nearest_segment, sqrt_weights, step_constants, step_terms
 from lanechange.planner.solver import damped_step, normal_equations, total_cost
 from lanechange.scene import constant_velocity_prediction, make_straight_scene
 
@@ -106,15 +108,15 @@ def test_structured_control_step_equals_dense_normal_equations():
     damped = N + torch.diag_embed(lam * (torch.diagonal(N, dim1=-2, dim2=-1) + 1e-6))
     ref = -torch.linalg.solve(damped, Ju.mT @ r[..., None]).squeeze(-1)
     states = rollout(ctx.x0, u)
-    sw = sqrt_weights(w, torch.float64)
-    st = step_terms(states, ctx, sw, _constants(w))
-    A, g = normal_equations(rollout_jacobian(ctx.x0, u, states), st, s * s, u, sw)
+    sc = step_constants(ctx, sqrt_weights(w, torch.float64), _constants(w))
+    st = step_terms(states, sc)
+    A, g = normal_equations(rollout_jacobian(ctx.x0, u, states), st, s * s, u, sc)
     assert torch.allclose(A, N, atol=1e-8 * float(N.detach().abs().max()))
     assert torch.allclose(g, (Ju.mT @ r[..., None]).squeeze(-1), atol=1e-8 * float(g.detach().abs().max()))
     du, ok = damped_step(A, g, lam)
     assert bool(ok.all())
     assert torch.allclose(du, ref, atol=1e-7 * float(ref.abs().max()))
-    assert torch.allclose(total_cost(st, u, s * s, sw), (r * r).sum(-1), rtol=1e-10)
+    assert torch.allclose(total_cost(st, u, s * s, sc), (r * r).sum(-1), rtol=1e-10)
 
 
 def test_weights_positive_configurable_and_learnable():
@@ -168,3 +170,32 @@ def test_road_edge_hinge_is_zero_on_the_lanes_and_its_jacobian_matches_autograd(
     Ju, Js = torch.autograd.functional.jacobian(lambda a, b: residuals_from_root(a, b, ctx, w), (u, s))
     ref = torch.cat((Ju.reshape(1, -1, T * 2), Js.reshape(1, -1, T * 3)), -1)
     assert torch.allclose(J, ref, atol=1e-8, rtol=1e-6), (J - ref).abs().max()
+
+
+def test_nearest_segment_on_curved_lanes_is_a_nearest_segment():
+    # the solver's segment search (one matmul over the precomputed segment geometry) picks a segment
+    # at the smallest distance (ties, e.g. at a kink's vertex, may go either way) and reports the
+    # offset along that segment's unit left normal, on curved lanes and points around them
+    _, _, ctx = busy_context()
+    g = torch.Generator().manual_seed(3)
+    s = torch.linspace(0, 1, ctx.lanes.shape[2], dtype=torch.float64)
+    lanes = ctx.lanes.clone()
+    for k, y0 in enumerate((4.0, 0.0, -4.0)):
+        lanes[0, k, :, 0] = 120 * s
+        lanes[0, k, :, 1] = y0 + 6 * torch.sin(3 * s) + 0.3 * torch.randn(s.shape, generator=g, dtype=torch.float64)
+    ctx = dataclasses.replace(ctx, lanes=lanes)
+    sc = step_constants(ctx, sqrt_weights(None, torch.float64), _constants(None))
+    p = torch.rand(1, T, 2, generator=g, dtype=torch.float64) * 16 - 8
+    p[..., 0] = p[..., 0] * 7.5 + 60  # x in [0, 120], y in [-8, 8]
+    off, n = _nearest_segment(p, sc)
+    # brute force over every segment: distance, offset along its normal, normal
+    a = lanes[:, None, :, :-1, :2]
+    d = lanes[:, None, :, 1:, :2] - a
+    rel = p[:, :, None, None, :] - a  # (1,T,3,S,2)
+    tt = ((rel * d).sum(-1) / (d * d).sum(-1)).clamp(0, 1)
+    dist = torch.linalg.vector_norm(rel - tt[..., None] * d, dim=-1)
+    n_s = torch.stack((-d[..., 1], d[..., 0]), -1) / torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+    off_s = (rel * n_s).sum(-1)
+    chosen = ((n_s - n[:, :, :, None]).abs().amax(-1) < 1e-12) & ((off_s - off[..., None]).abs() < 1e-9)
+    at_min = (dist - dist.amin(-1, keepdim=True)) < 1e-9
+    assert (chosen & at_min).any(-1).all()

@@ -82,11 +82,13 @@ margin. A lane that does not exist contributes zeros (its b is held at 0 by the 
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from lanechange.dynamics import rollout
@@ -202,8 +204,10 @@ def sqrt_weights(weights, dtype: torch.dtype) -> dict[str, torch.Tensor]:
     A map may give any subset of the weights; the rest take their defaults.
     """
     if isinstance(weights, PlannerWeights):
-        vals = weights.values()
-    elif weights is None or isinstance(weights, Mapping):
+        soft = weights.log_soft.exp().to(dtype).sqrt()
+        hard = weights.hard.to(dtype).sqrt()
+        return dict(zip(weights.soft_names + weights.hard_names, soft.unbind() + hard.unbind(), strict=True))
+    if weights is None or isinstance(weights, Mapping):
         vals = {**SOFT_WEIGHTS, **HARD_WEIGHTS}
         for k, v in (weights or {}).items():
             if k not in vals:
@@ -229,157 +233,317 @@ class Local(NamedTuple):
     Ju: torch.Tensor | None
 
 
-def _nearest_segment(p: torch.Tensor, lanes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+@functools.lru_cache(maxsize=32)
+def _const(values: tuple[float, ...], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """A small constant tensor, made once per dtype and device."""
+    return torch.tensor(values, dtype=dtype, device=device)
+
+
+class StepConstants(NamedTuple):
+    """What :func:`step_terms` and the solver's cost and normal equations read that does not change
+    during a solve, prepared once by :func:`step_constants`: the weights as ready tensors (already
+    multiplied by the lane / vehicle masks), the lane segment geometry and the neighbours' futures
+    in step-major layout. B batch, T horizon, S segments per lane, N neighbours; the (LV, NV) pair
+    of each lane is the last axis of the ``pair_*`` fields and of ``w_speed*``, ``half``, ``w_dist*``.
+    """
+
+    sw: dict[str, torch.Tensor]  # sqrt of every weight, 0-dim (see sqrt_weights)
+    eps2: float  # eps^2 of the LV / NV distance terms
+    # lanes: (p_x, p_y, 1) @ seg_mat = (p . d - a . d | |a|^2 - 2 p . a) per segment (start a, direction d)
+    seg_mat: torch.Tensor  # (B, 3, 2 * 3 * S)
+    seg2: torch.Tensor  # (B, 1, 3, S) squared segment lengths (clamped)
+    seg_table: torch.Tensor  # (B, 3 * S, 4): a_x, a_y and the unit left normal n of every segment
+    seg_base: torch.Tensor  # (3,) index of each lane's first segment in seg_table
+    one: torch.Tensor  # (B, T, 1) ones
+    w_track: torch.Tensor  # (B, 1, 3, 2) sqrt(w_tr_x), sqrt(w_tr_y) where the lane exists
+    pair_vel: torch.Tensor  # (B, T, 3, 2) longitudinal velocities of each lane's LV and NV
+    pair_pos: torch.Tensor  # (B, T, 3, 2, 2) their positions
+    pair_sign: torch.Tensor  # (2,) -1 (LV: min(0, .)), +1 (NV: max(0, .))
+    w_speed: torch.Tensor  # (B, 1, 3, 2) sign * sqrt(w_v) where the vehicle (and lane) exists
+    w_speed_grad: torch.Tensor  # (B, 1, 3, 2) -sqrt(w_v) there: d hinge / d v_x where active
+    half: torch.Tensor  # (B, 1, 3, 2) sum of the half-lengths of ego and vehicle
+    w_dist: torch.Tensor  # (B, 1, 3, 2) sqrt(w_d) where the vehicle (and lane) exists
+    w_dist_eps: torch.Tensor  # (B, 1, 3, 2) w_dist / eps^2
+    tangent: torch.Tensor  # (2, 2): (n_y, n_x) * tangent = (t, -t), t the lane's unit tangent (LV, NV gaps)
+    w_eff: torch.Tensor  # (B, 1, 3) sqrt(w_velo) where the lane exists
+    w_eff_col: torch.Tensor  # (B, T, 3, 1) the same, expanded
+    speed_limit: torch.Tensor  # (B, 1, 3)
+    obs_pos: torch.Tensor  # (B, T, N, 2) every neighbour (N may be 0), for the collision hinge
+    obs_lo: torch.Tensor  # (B, 1, N, 2) bounds of the offset: the longitudinal one keeps its side
+    obs_hi: torch.Tensor  # (B, 1, N, 2)
+    obs_inv_l: torch.Tensor  # (B, 1, N, 2) 1 / L_x, 1 / L_y
+    obs_mask: torch.Tensor  # (B, 1, N) bool
+    obs_grad: torch.Tensor  # (B, 1, N, 2) sqrt(w_col) (1 / L_x, L_x / L_y^2): d r_col / d p per offset
+    obs_w: torch.Tensor  # (B, N) sqrt(w_col) L_x / 2
+    red_offset: torch.Tensor  # (B, 1) l / 2 - (x_stop - margin)
+    w_red: torch.Tensor  # (B, 1) sqrt(w_red) where the light is red and ahead
+    w_red_grad: torch.Tensor  # (B, 1, 2) (w_red, 0)
+    edge_lanes: torch.Tensor  # (B, 1, 2) the leftmost and rightmost existing lane
+    edge_offset: torch.Tensor  # (B, 1, 2) w / 2 - W / 2 of those lanes
+    edge_sign: torch.Tensor  # (2,) (1, -1): the left edge is crossed at d > 0, the right at d < 0
+    w_comfort: torch.Tensor  # (2,) sqrt(w_a), sqrt(w_delta)
+    w_comfort2: torch.Tensor  # (2,) w_a, w_delta
+    comfort_diag: torch.Tensor  # (2T, 2T) the comfort rows' J_u^T J_u
+    w_binary2: torch.Tensor  # 2 w_bi: the binary cost per pair of lanes
+    w_equality2: torch.Tensor  # w_eq
+    hard_ones: torch.Tensor  # (B, T, 3) ones: the weight of the hard rows in the normal equations
+
+
+def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: Mapping[str, float]) -> StepConstants:
+    """Prepare the :class:`StepConstants` of a solve (differentiable in the weights and the
+    predicted futures)."""
+    B, T = ctx.batch_size, ctx.horizon
+    dtype, dev = ctx.dtype, ctx.x0.device
+    sw = {k: v.to(dev) for k, v in sw.items()}
+    lane_m = ctx.lane_mask.to(dtype)  # (B,3)
+    # lane segments: start a, direction d, squared length and unit left normal
+    a = ctx.lanes[:, :, :-1, :2]  # (B,3,S,2)
+    d = ctx.lanes[:, :, 1:, :2] - a
+    S = a.shape[2]
+    seg2 = (d * d).sum(-1).clamp_min(1e-9)
+    n = torch.stack((-d[..., 1], d[..., 0]), -1)
+    n = n / torch.linalg.vector_norm(n, dim=-1, keepdim=True).clamp_min(1e-9)
+    proj_coef = torch.cat((d, -(a * d).sum(-1, keepdim=True)), -1)  # (B,3,S,3)
+    dist_coef = torch.cat((-2 * a, (a * a).sum(-1, keepdim=True)), -1)
+    seg_mat = torch.stack((proj_coef, dist_coef), 1).reshape(B, 2 * 3 * S, 3).transpose(1, 2)
+    # LV / NV of each lane
+    pair_mask = torch.stack((ctx.lv_mask, ctx.nv_mask), -1).to(dtype) * lane_m[..., None]  # (B,3,2)
+    w_v = torch.stack((sw["lv_speed"], sw["nv_speed"]))
+    pair_sign = _const((-1.0, 1.0), dtype, dev)
+    w_dist = (pair_mask * torch.stack((sw["lv_distance"], sw["nv_distance"])))[:, None]
+    lengths = torch.stack((ctx.lv_length, ctx.nv_length), -1)  # (B,3,2)
+    eps2 = consts["eps"] * consts["eps"]
+    w_eff = (lane_m * sw["efficiency"])[:, None]
+    # collision
+    lx = (ctx.ego_length[:, None] + ctx.obs_size[..., 0]) / 2 + consts["gap_lon"]  # (B,N)
+    ly = (ctx.ego_width[:, None] + ctx.obs_size[..., 1]) / 2 + consts["gap_lat"]
+    inf = torch.full_like(lx, float("inf"))
+    zero = torch.zeros_like(lx)
+    ahead = ctx.obs_ahead
+    # red light and road edges
+    w_red = (sw["red_light"] * ctx.stop_active.to(dtype))[:, None]
+    edge_lanes = torch.stack((torch.where(ctx.lane_mask[:, 0], 0, 1), torch.where(ctx.lane_mask[:, 2], 2, 1)), -1)  # (B,2)
+    w_c = torch.stack((sw["acceleration"], sw["steering"]))
+    return StepConstants(
+        sw=sw,
+        eps2=eps2,
+        seg_mat=seg_mat,
+        seg2=seg2[:, None],
+        seg_table=torch.cat((a, n), -1).reshape(B, 3 * S, 4),
+        seg_base=torch.arange(3, device=dev) * S,
+        one=torch.ones(B, T, 1, dtype=dtype, device=dev),
+        w_track=(lane_m[..., None] * torch.stack((sw["tracking_x"], sw["tracking_y"])))[:, None],
+        pair_vel=torch.stack((ctx.lv_vel, ctx.nv_vel), -1).transpose(1, 2),
+        pair_pos=torch.stack((ctx.lv_pos, ctx.nv_pos), 2).permute(0, 3, 1, 2, 4),
+        pair_sign=pair_sign,
+        w_speed=(pair_mask * w_v * pair_sign)[:, None],
+        w_speed_grad=(pair_mask * -w_v)[:, None],
+        half=((ctx.ego_length[:, None, None] + lengths) / 2)[:, None],
+        w_dist=w_dist,
+        w_dist_eps=w_dist / eps2,
+        tangent=_const(((1.0, -1.0), (-1.0, 1.0)), dtype, dev),
+        w_eff=w_eff,
+        w_eff_col=w_eff[..., None].expand(B, T, 3, 1),
+        speed_limit=ctx.speed_limit[:, None],
+        obs_pos=ctx.obs_pos.transpose(1, 2),
+        obs_lo=torch.stack((torch.where(ahead, zero, -inf), -inf), -1)[:, None],
+        obs_hi=torch.stack((torch.where(ahead, inf, zero), inf), -1)[:, None],
+        obs_inv_l=torch.stack((1 / lx, 1 / ly), -1)[:, None],
+        obs_mask=ctx.obs_mask[:, None],
+        obs_grad=(sw["collision"] * torch.stack((1 / lx, lx / (ly * ly)), -1))[:, None],
+        obs_w=sw["collision"] * lx / 2,
+        red_offset=(ctx.ego_length / 2 - ctx.stop_x + consts["stop_margin"])[:, None],
+        w_red=w_red,
+        w_red_grad=torch.stack((w_red, torch.zeros_like(w_red)), -1),
+        edge_lanes=edge_lanes[:, None],
+        edge_offset=((ctx.ego_width / 2)[:, None] - torch.gather(ctx.lane_width, 1, edge_lanes) / 2)[:, None],
+        edge_sign=_const((1.0, -1.0), dtype, dev),
+        w_comfort=w_c,
+        w_comfort2=w_c * w_c,
+        comfort_diag=torch.diag_embed((w_c * w_c).repeat(T)),
+        w_binary2=2 * sw["binary"] ** 2,
+        w_equality2=sw["equality"] ** 2,
+        hard_ones=torch.ones(B, T, HARD_RESIDUALS, dtype=dtype, device=dev),
+    )
+
+
+def _nearest_segment(p: torch.Tensor, sc: StepConstants) -> tuple[torch.Tensor, torch.Tensor]:
     """Signed lateral offset d (B,T,3) of points p (B,T,2) to each lane and the unit left normal
     n (B,T,3,2) of the nearest segment (the segment choice is piecewise constant)."""
-    a = lanes[:, None, :, :-1, :2]  # (B,1,3,S,2)
-    d = lanes[:, None, :, 1:, :2] - a
-    rel = p[:, :, None, None, :] - a  # (B,T,3,S,2)
-    seg2 = (d * d).sum(-1).clamp_min(1e-9)
-    proj = (rel * d).sum(-1)
-    tt = (proj / seg2).clamp(0.0, 1.0)
-    dist2 = (rel * rel).sum(-1) - 2 * tt * proj + tt * tt * seg2  # |rel - tt d|^2
-    idx = dist2.argmin(dim=-1, keepdim=True)  # (B,T,3,1)
-    d_sel = torch.gather(d.expand(rel.shape), 3, idx[..., None].expand(-1, -1, -1, -1, 2)).squeeze(3)
-    a_sel = torch.gather(a.expand(rel.shape), 3, idx[..., None].expand(-1, -1, -1, -1, 2)).squeeze(3)
-    n = torch.stack((-d_sel[..., 1], d_sel[..., 0]), -1)
-    n = n / torch.linalg.vector_norm(n, dim=-1, keepdim=True).clamp_min(1e-9)
-    off = ((p[:, :, None, :] - a_sel) * n).sum(-1)
+    B, T = p.shape[:2]
+    # p . d - a . d and |p - a|^2 - |p|^2 for every segment, by one matmul
+    proj, rel2 = (torch.cat((p, sc.one), -1) @ sc.seg_mat).view(B, T, 2, 3, -1).unbind(2)  # (B,T,3,S)
+    tt = (proj / sc.seg2).clamp(0.0, 1.0)
+    dist2 = rel2 + tt * (tt * sc.seg2 - 2 * proj)  # |p - a - tt d|^2 - |p|^2
+    idx = dist2.argmin(dim=-1) + sc.seg_base  # (B,T,3)
+    sel = torch.gather(sc.seg_table, 1, idx.view(B, T * 3, 1).expand(-1, -1, 4)).view(B, T, 3, 4)
+    n = sel[..., 2:]
+    off = ((p[:, :, None, :] - sel[..., :2]) * n).sum(-1)
     return off, n
 
 
-class StepTerms(NamedTuple):
+LANE_ROWS = 7  # rows of StepTerms.R per lane
+# StepTerms.R's rows per lane: tracking x, tracking y, LV distance, NV distance (these depend on the
+# position only), LV speed, NV speed, efficiency (on heading and speed only, through v_x);
+# the rows of the documented layout: lane rows (tracking x/y, LV speed/distance, efficiency), NV rows
+LAYOUT_LANE_ROWS = (0, 1, 4, 2, 6)
+LAYOUT_NV_ROWS = (5, 3)
+
+
+class StepTerms:
     """The residuals of every step before the decision weighting, and their state derivatives.
 
-    R (B, T, 3, 7): per lane k, the rows (tracking x, tracking y, LV speed, LV distance,
-    efficiency, NV speed, NV distance) *without* the factor sqrt(b_k) (lane 1's NV rows are 0);
-    Q (B, T, 3): the unweighted collision, red-light and road-edge hinges; dR (B, T, 3, 7, 4) and
-    dQ (B, T, 3, 4): their derivatives with respect to the step's state x(t+1) = (x, y, heading, v)
-    (None when ``jac=False``). The lane cost of step t is ``c_k(t) = |R_k(t)|^2``, so the lane part of
-    the objective is exactly ``sum_t sum_k b_k(t) c_k(t)`` (linear in b).
+    r (B, T, 24): per lane k (7 rows each, k-major), the rows (tracking x, tracking y, LV distance,
+    NV distance, LV speed, NV speed, efficiency) *without* the factor sqrt(b_k) (lane 1's NV rows are
+    0), then the unweighted collision, red-light and road-edge hinges; J (B, T, 24, 4): their
+    derivatives with respect to the step's state x(t+1) = (x, y, heading, v), or None. Views:
+    R (B, T, 3, 7), Q (B, T, 3), dR (B, T, 3, 7, 4), dQ (B, T, 3, 4). The lane cost of step t is
+    ``c_k(t) = |R_k(t)|^2``, so the lane part of the objective is exactly
+    ``sum_t sum_k b_k(t) c_k(t)`` (linear in b).
+
+    J may be given as a function that computes it: it is then evaluated on first use (a rejected
+    solver step never needs it).
     """
 
-    R: torch.Tensor
-    Q: torch.Tensor
-    dR: torch.Tensor | None
-    dQ: torch.Tensor | None
+    __slots__ = ("r", "_J", "_lane_cost", "_hard_cost")
+
+    def __init__(self, r: torch.Tensor, J: torch.Tensor | Callable[[], torch.Tensor] | None):
+        self.r = r
+        self._J = J
+        self._lane_cost: torch.Tensor | None = None
+        self._hard_cost: torch.Tensor | None = None
+
+    @property
+    def lane_cost(self) -> torch.Tensor:
+        """c_k(t) = |R_k(t)|^2 (B, T, 3), computed once."""
+        if self._lane_cost is None:
+            R = self.R
+            self._lane_cost = (R * R).sum(-1)
+        return self._lane_cost
+
+    @property
+    def hard_cost(self) -> torch.Tensor:
+        """sum_t |Q(t)|^2 (B,), computed once."""
+        if self._hard_cost is None:
+            Q = self.Q
+            self._hard_cost = (Q * Q).sum((1, 2))
+        return self._hard_cost
+
+    @property
+    def has_jacobian(self) -> bool:
+        return self._J is not None
+
+    @property
+    def J(self) -> torch.Tensor | None:
+        if callable(self._J):
+            self._J = self._J()
+        return self._J
+
+    @property
+    def R(self) -> torch.Tensor:
+        return self.r[..., : 3 * LANE_ROWS].unflatten(-1, (3, LANE_ROWS))
+
+    @property
+    def Q(self) -> torch.Tensor:
+        return self.r[..., 3 * LANE_ROWS :]
+
+    @property
+    def dR(self) -> torch.Tensor | None:
+        J = self.J
+        return None if J is None else J[:, :, : 3 * LANE_ROWS].unflatten(2, (3, LANE_ROWS))
+
+    @property
+    def dQ(self) -> torch.Tensor | None:
+        J = self.J
+        return None if J is None else J[:, :, 3 * LANE_ROWS :]
 
 
-def step_terms(states: torch.Tensor, ctx: PlannerContext, sw, consts, jac: bool = True) -> StepTerms:
-    """All decision-independent pieces of the residuals of every step (see :class:`StepTerms`)."""
+def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> StepTerms:
+    """All decision-independent pieces of the residuals of every step (see :class:`StepTerms`),
+    from the states (B, T, 4) and the solve's :class:`StepConstants`. With ``jac`` the state
+    derivatives come as a function, evaluated on first use of ``J``."""
     B, T = states.shape[:2]
-    dtype = states.dtype
     p = states[..., :2]
-    th = states[..., 2]
-    v = states[..., 3]
-    cos, sin = torch.cos(th), torch.sin(th)
+    th, v = states[..., 2], states[..., 3]
+    cos = torch.cos(th)
     vx = (v * cos)[..., None]  # (B,T,1)
-    lane_m = ctx.lane_mask[:, None, :].to(dtype)  # (B,1,3)
+    pp = p[:, :, None, None, :]  # (B,T,1,1,2)
 
     # tracking (Eq. 5): offset to the nearest segment of each lane along its unit left normal
-    off, n = _nearest_segment(p, ctx.lanes)  # (B,T,3), (B,T,3,2)
-    wtr = torch.stack((sw["tracking_x"], sw["tracking_y"]))
-    ntr = n * wtr  # (B,T,3,2)
-    # LV speed hinge min(0, v_LV - v_x) and NV speed hinge max(0, v_NV - v_x)
-    dv_lv = ctx.lv_vel.transpose(1, 2) - vx
-    act_lv = (dv_lv < 0) & ctx.lv_mask[:, None, :]
-    dv_nv = ctx.nv_vel.transpose(1, 2) - vx
-    act_nv = (dv_nv > 0) & ctx.nv_mask[:, None, :]
-    zero = torch.zeros((), dtype=dtype, device=states.device)
-    lvv = torch.where(act_lv, dv_lv, zero) * sw["lv_speed"]
-    nvv = torch.where(act_nv, dv_nv, zero) * sw["nv_speed"]
-    # LV / NV distance terms sqrt(w) / sqrt(dd^2 + eps^2), one pass for both (B,T,6,.)
-    other = torch.cat((ctx.lv_pos, ctx.nv_pos), 1).transpose(1, 2)  # (B,T,6,2)
-    diff = other - p[:, :, None, :]
+    off, n = _nearest_segment(p, sc)  # (B,T,3), (B,T,3,2)
+    ntr = n * sc.w_track  # (B,T,3,2)
+    # LV / NV distance terms sqrt(w) / sqrt(dd^2 + eps^2), (B,T,3,2)
+    diff = sc.pair_pos - pp  # (B,T,3,2,2)
     dist = torch.sqrt((diff * diff).sum(-1) + 1e-12)
-    half = (ctx.ego_length[:, None] + torch.cat((ctx.lv_length, ctx.nv_length), 1)) / 2  # (B,6)
-    dd = (dist - half[:, None, :]).clamp_min(0.0)
-    eps2 = consts["eps"] * consts["eps"]
-    q = dd * dd + eps2
+    dd = (dist - sc.half).clamp_min(0.0)
+    q = dd * dd + sc.eps2
     inv = torch.rsqrt(q)
     # the plan past its leader (or behind its follower) along the lane: a linear penalty on the
-    # overlap of the signed gap, measured along the lane's tangent at the ego (see the docstring)
-    tan = torch.stack((n[..., 1], -n[..., 0]), -1)  # (B,T,3,2) unit tangent of each lane
-    tan6 = torch.cat((tan, -tan), 2)  # LV gap = (p_LV - p) . t, NV gap = (p - p_NV) . t
-    overlap = (half[:, None, :] - (diff * tan6).sum(-1)).clamp_min(0.0)  # (B,T,6)
-    swd = torch.cat((sw["lv_distance"].expand(3), sw["nv_distance"].expand(3)))
-    m_d = torch.cat((ctx.lv_mask, ctx.nv_mask), 1)[:, None, :].to(dtype) * swd  # (B,1,6)
-    Rd = (inv + overlap / eps2) * m_d  # (B,T,6)
-    eff = (vx - ctx.speed_limit[:, None, :]) * sw["efficiency"]
-    R = torch.stack(
-        (off * ntr[..., 0], off * ntr[..., 1], lvv, Rd[..., :3], eff, nvv, Rd[..., 3:]), -1
-    ) * lane_m[..., None]  # (B,T,3,7)
+    # overlap of the signed gap, measured along the lane's tangent t at the ego (see the docstring)
+    tan = n.flip(-1)[:, :, :, None, :] * sc.tangent  # (B,T,3,2,2): LV t, NV -t
+    overlap = (sc.half - (diff * tan).sum(-1)).clamp_min(0.0)
+    Rd = (inv + overlap / sc.eps2) * sc.w_dist
+    # LV speed hinge min(0, v_LV - v_x) and NV speed hinge max(0, v_NV - v_x), (B,T,3,2)
+    dv = (sc.pair_vel - vx[..., None]) * sc.pair_sign  # > 0: the hinge is active
+    hinge = dv.clamp_min(0.0) * sc.w_speed
+    eff = (vx - sc.speed_limit) * sc.w_eff  # (B,T,3)
+    R = torch.cat((off[..., None] * ntr, Rd, hinge, eff[..., None]), -1)  # (B,T,3,7)
 
     # collision hinge to the nearest interacting agent
-    N = ctx.obs_pos.shape[1]
+    N = sc.obs_pos.shape[2]
     if N:
-        cdiff = ctx.obs_pos.transpose(1, 2) - p[:, :, None, :]  # (B,T,N,2)
         # no passing *through* an agent: the longitudinal offset keeps the side it has now (clamped
         # at 0), so inside the ellipse the hinge pushes the plan back (or sideways), never through
-        dx = cdiff[..., 0]
-        dx = torch.where(ctx.obs_ahead[:, None, :], dx.clamp_min(0.0), dx.clamp_max(0.0))
-        cdiff = torch.stack((dx, cdiff[..., 1]), -1)
-        lx = (ctx.ego_length[:, None] + ctx.obs_size[..., 0]) / 2 + consts["gap_lon"]  # (B,N)
-        ly = (ctx.ego_width[:, None] + ctx.obs_size[..., 1]) / 2 + consts["gap_lat"]
-        inv_l = torch.stack((1 / lx, 1 / ly), -1)[:, None]  # (B,1,N,2)
-        z = cdiff * inv_l
-        rho2 = (z * z).sum(-1)
-        rho2 = torch.where(ctx.obs_mask[:, None, :], rho2, torch.full_like(rho2, 1e6))
+        cdiff = torch.clamp(sc.obs_pos - pp[:, :, 0], sc.obs_lo, sc.obs_hi)  # (B,T,N,2)
+        z = cdiff * sc.obs_inv_l
+        rho2 = torch.where(sc.obs_mask, (z * z).sum(-1), 1e6)
         rho2_min, idx = rho2.min(dim=-1)  # (B,T)
-        lx_sel = torch.gather(lx, 1, idx)  # (B,T)
-        act_c = rho2_min < 1
-        r_col = sw["collision"] * lx_sel / 2 * (1 - rho2_min).clamp_min(0.0)
+        r_col = torch.gather(sc.obs_w, 1, idx) * (1 - rho2_min).clamp_min(0.0)
     else:
-        r_col = torch.zeros(B, T, dtype=dtype, device=states.device)
+        r_col = sc.one[..., 0] * 0
     # red-light hinge
-    over = p[..., 0] + (ctx.ego_length / 2 - ctx.stop_x + consts["stop_margin"])[:, None]
-    act_r = (over > 0) & ctx.stop_active[:, None]
-    r_red = torch.where(act_r, over, zero) * sw["red_light"]
+    over = p[..., 0] + sc.red_offset
+    r_red = over.clamp_min(0.0) * sc.w_red
     # road edges: the ego's sides stay inside the outer edges of the outermost candidate lanes. Not
     # in the paper (lane tracking keeps its plans on the road); without it the collision hinge can
     # push a plan sideways off the road, which the testbed showed at red lights with queues.
-    rows = torch.arange(B, device=states.device)
-    left = torch.where(ctx.lane_mask[:, 0], 0, 1)
-    right = torch.where(ctx.lane_mask[:, 2], 2, 1)
-    half_w = (ctx.ego_width / 2)[:, None]
-    e_left = off[rows, :, left] + half_w - (ctx.lane_width[rows, left] / 2)[:, None]  # (B,T) > 0: beyond the left edge
-    e_right = -off[rows, :, right] + half_w - (ctx.lane_width[rows, right] / 2)[:, None]
-    act_el, act_er = e_left > 0, e_right > 0
-    r_edge = (torch.where(act_el, e_left, zero) + torch.where(act_er, e_right, zero)) * sw["road_edge"]
-    Q = torch.stack((r_col, r_red, r_edge), -1)
+    edge_idx = sc.edge_lanes.expand(B, T, 2)
+    e = torch.gather(off, 2, edge_idx) * sc.edge_sign + sc.edge_offset  # (B,T,2) > 0: beyond the edge
+    r_edge = e.clamp_min(0.0).sum(-1) * sc.sw["road_edge"]
+    r = torch.cat((R.flatten(2), torch.stack((r_col, r_red, r_edge), -1)), -1)
     if not jac:
-        return StepTerms(R, Q, None, None)
+        return StepTerms(r, None)
 
-    # ---- analytic derivatives with respect to the state (x, y, heading, v)
-    dR = torch.zeros(B, T, 3, 7, 4, dtype=dtype, device=states.device)
-    dR[..., 0:2, 0:2] = ntr[..., :, None] * n[..., None, :]  # d(off n_i w_i)/dp = w_i n_i n^T
-    # d vx / d(heading, v) = (-v sin, cos); the speed hinges carry -sqrt(w) * that where active
-    dvx = torch.stack((-v * sin, cos), -1)[:, :, None, :]  # (B,T,1,2)
-    dR[..., 2, 2:] = torch.where(act_lv[..., None], -sw["lv_speed"] * dvx, zero)
-    dR[..., 5, 2:] = torch.where(act_nv[..., None], -sw["nv_speed"] * dvx, zero)
-    dR[..., 4, 2:] = sw["efficiency"] * dvx
-    # distance rows: dR/dp = (-sw dd / q^1.5) * (-diff / dist); zero where dd = 0
-    gd = (m_d * dd * inv / q / dist)[..., None] * diff  # (B,T,6,2)
-    gd = gd + (m_d * (overlap > 0).to(dtype) / eps2)[..., None] * tan6  # d overlap / dp = t (LV), -t (NV)
-    dR[..., 3, 0:2] = gd[:, :, :3]
-    dR[..., 6, 0:2] = gd[:, :, 3:]
-    dR = dR * lane_m[..., None, None]
-    dQ = torch.zeros(B, T, HARD_RESIDUALS, 4, dtype=dtype, device=states.device)
-    if N:
-        grad_p = torch.stack((cdiff[..., 0] / lx[:, None, :], cdiff[..., 1] * lx[:, None, :] / (ly * ly)[:, None, :]), -1)
-        g_sel = torch.gather(grad_p, 2, idx[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
-        dQ[..., 0, 0:2] = torch.where(act_c[..., None], sw["collision"] * g_sel, zero)
-    dQ[..., 1, 0] = torch.where(act_r, sw["red_light"], zero)
-    n_left, n_right = n[rows, :, left], n[rows, :, right]  # (B,T,2): d off / d p = n
-    dQ[..., 2, 0:2] = sw["road_edge"] * (torch.where(act_el[..., None], n_left, zero) - torch.where(act_er[..., None], n_right, zero))
-    return StepTerms(R, Q, dR, dQ)
+    def jacobian() -> torch.Tensor:
+        """The analytic derivatives of r with respect to the state (x, y, heading, v)."""
+        nn_ = ntr[..., :, None] * n[..., None, :]  # d(off n_i w_i)/dp = w_i n_i n^T, (B,T,3,2,2)
+        # distance rows: dR/dp = (-sw dd / q^1.5) * (-diff / dist); zero where dd = 0
+        gd = (sc.w_dist * dd * inv / q / dist)[..., None] * diff
+        gd = gd + ((overlap > 0) * sc.w_dist_eps)[..., None] * tan  # d overlap / dp = t (LV), -t (NV)
+        # d vx / d(heading, v) = (-v sin, cos); the speed hinges carry -sqrt(w) * that where active
+        dvx = torch.stack((-v * torch.sin(th), cos), -1)[:, :, None, None, :]  # (B,T,1,1,2)
+        c_vel = torch.cat(((dv > 0) * sc.w_speed_grad, sc.w_eff_col), -1)  # (B,T,3,3)
+        J_lane = torch.cat((F.pad(torch.cat((nn_, gd), 3), (0, 2)), F.pad(c_vel[..., None] * dvx, (2, 0))), 3)
+        if N:
+            g_sel = torch.gather(cdiff * sc.obs_grad, 2, idx[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
+            d_col = torch.where((rho2_min < 1)[..., None], g_sel, 0.0)
+        else:
+            d_col = torch.zeros_like(p)
+        d_red = (over > 0)[..., None] * sc.w_red_grad  # (B,T,2)
+        n_edge = torch.gather(n, 2, edge_idx[..., None].expand(-1, -1, -1, 2))  # (B,T,2,2): d off / d p = n
+        d_edge = (((e > 0) * sc.edge_sign)[..., None] * n_edge).sum(-2) * sc.sw["road_edge"]
+        dQ = F.pad(torch.stack((d_col, d_red, d_edge), -2), (0, 2))  # (B,T,3,4)
+        return torch.cat((J_lane.flatten(2, 3), dQ), 2)  # (B,T,24,4)
+
+    return StepTerms(r, jacobian)
 
 
 def assemble_residuals(st: StepTerms, u: torch.Tensor, s: torch.Tensor, sw) -> torch.Tensor:
     """The per-step residual vector (B, T, 28) in the documented layout, from the step terms, the
     controls and the decision roots s = sqrt(b)."""
-    r_lane = (s[..., None] * st.R[..., :5]).flatten(2)  # (B,T,15)
-    r_nv = (s[:, :, (0, 2), None] * st.R[:, :, (0, 2), 5:]).flatten(2)  # (B,T,4)
+    R = st.R
+    r_lane = (s[..., None] * R[..., LAYOUT_LANE_ROWS]).flatten(2)  # (B,T,15)
+    r_nv = (s[:, :, (0, 2), None] * R[:, :, (0, 2)][..., LAYOUT_NV_ROWS]).flatten(2)  # (B,T,4)
     r_comf = u * torch.stack((sw["acceleration"], sw["steering"]))
     s0, s1, s2 = s.unbind(-1)
     r_bin = (sw["binary"] * math.sqrt(2.0)) * torch.stack((s0 * s1, s0 * s2, s1 * s2), -1)
@@ -391,21 +555,22 @@ def local_terms(states: torch.Tensor, u: torch.Tensor, s: torch.Tensor, ctx: Pla
     """All residuals of every step, and (``jac=True``) their analytic local derivatives."""
     B, T = states.shape[:2]
     dtype = states.dtype
-    st = step_terms(states, ctx, sw, consts, jac=jac)
+    st = step_terms(states, step_constants(ctx, sw, consts), jac=jac)
     r = assemble_residuals(st, u, s, sw)
     if not jac:
         return Local(r, None, None, None)
     m = RESIDUALS_PER_STEP
     dev = states.device
+    R, dR = st.R, st.dR
     Jx = torch.zeros(B, T, m, 4, dtype=dtype, device=dev)
-    Jx[:, :, :15] = (s[..., None, None] * st.dR[:, :, :, :5]).flatten(2, 3)
-    Jx[:, :, 15:19] = (s[:, :, (0, 2), None, None] * st.dR[:, :, (0, 2), 5:]).flatten(2, 3)
+    Jx[:, :, :15] = (s[..., None, None] * dR[:, :, :, LAYOUT_LANE_ROWS]).flatten(2, 3)
+    Jx[:, :, 15:19] = (s[:, :, (0, 2), None, None] * dR[:, :, (0, 2)][:, :, :, LAYOUT_NV_ROWS]).flatten(2, 3)
     Jx[:, :, 21 : 21 + HARD_RESIDUALS] = st.dQ
     Js = torch.zeros(B, T, m, 3, dtype=dtype, device=dev)
     for k in range(3):
-        Js[:, :, 5 * k : 5 * k + 5, k] = st.R[:, :, k, :5]
-    Js[:, :, 15:17, 0] = st.R[:, :, 0, 5:]
-    Js[:, :, 17:19, 2] = st.R[:, :, 2, 5:]
+        Js[:, :, 5 * k : 5 * k + 5, k] = R[:, :, k, LAYOUT_LANE_ROWS]
+    Js[:, :, 15:17, 0] = R[:, :, 0, LAYOUT_NV_ROWS]
+    Js[:, :, 17:19, 2] = R[:, :, 2, LAYOUT_NV_ROWS]
     a = sw["binary"] * math.sqrt(2.0)
     s0, s1, s2 = s.unbind(-1)
     Js[:, :, 24, 0], Js[:, :, 24, 1] = a * s1, a * s0

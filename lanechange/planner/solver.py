@@ -44,6 +44,7 @@ cost decrease below ``ftol`` and every b(t) within 0.01 of its vertex).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -53,14 +54,18 @@ from lanechange.scene import Scene
 
 from .context import PlannerContext, PlannerInputError, check_tensor
 from .objective import (
+    LANE_ROWS,
     RESIDUALS_PER_STEP,
     PlannerWeights,
+    StepConstants,
     StepTerms,
+    _const,
     _constants,
     assemble_residuals,
     cost_terms_from_residuals,
     local_terms,
     sqrt_weights,
+    step_constants,
     step_terms,
 )
 
@@ -116,38 +121,44 @@ def rollout_jacobian(x0: torch.Tensor, u: torch.Tensor, states: torch.Tensor, dt
     raises every later speed by dt, hence dv(t)/da_j = dt, d theta(t)/da_j = dt (K_t - K_j) and
     dp(t)/da_j = dt^2 (c_t - c_j) + dt R90 [(Q_t - Q_j) - K_j (p(t) - p(j))], with c the cumulative
     sum of (cos, sin) theta_b and Q that of the displacements times K_{i-1}.
+
+    Every entry is a sum of products of a function of t and a function of j, so the lower triangle
+    is one matmul: ``G[t, :, j, :] = U(t) V(j)`` (U (4 x 4), V (4 x 2)) with, for
+    ``r(t) = -R90 p(t) = (p_y, -p_x)`` and ``A(t) = dt^2 c_t - dt R90 Q_t``,
+    ``U = [[1, 0, r_x, A_x], [0, 1, r_y, A_y], [0, 0, -1, dt K], [0, 0, 0, dt]]`` and
+    ``V = [[-A_x - dt K r_x, g r_x], [-A_y - dt K r_y, g r_y], [dt K, -g], [1, 0]]``.
     """
     B, T = u.shape[:2]
     tan = torch.tan(u[..., 1])
-    v_b = torch.cat((x0[:, 3:4], states[:, :-1, 3]), 1)
-    th_b = torch.cat((x0[:, 2:3], states[:, :-1, 2]), 1)
+    before = torch.cat((x0[:, None], states[:, :-1]), 1)  # the state before each step
     pos = states[..., :2]
-    dpos = pos - torch.cat((x0[:, None, :2], pos[:, :-1]), 1)
-    K = torch.cumsum(tan * (dt / wheelbase), 1)
-    Kprev = torch.cat((torch.zeros_like(K[:, :1]), K[:, :-1]), 1)
+    Kfull = torch.cumsum(torch.cat((torch.zeros_like(tan[:, :1]), tan * (dt / wheelbase)), 1), 1)
+    K, Kprev = Kfull[:, 1:], Kfull[:, :-1]
+    th_b = before[..., 2]
     cs = torch.cumsum(torch.stack((torch.cos(th_b), torch.sin(th_b)), -1), 1)
-    Q = torch.cumsum(dpos * Kprev[..., None], 1)
-    g = v_b * (dt / wheelbase) * (1 + tan * tan)  # (B,T)
+    Q = torch.cumsum((pos - before[..., :2]) * Kprev[..., None], 1)
+    g = before[..., 3] * (dt / wheelbase) * (1 + tan * tan)  # (B,T)
+    r, rQ = (torch.stack((pos, Q), 2).flip(-1) * _const((1.0, -1.0), u.dtype, u.device)).unbind(2)  # (p_y, -p_x), (Q_y, -Q_x)
+    A = (dt * dt) * cs - dt * rQ  # (B,T,2)
+    dtK = dt * K
+    one, zero = torch.ones_like(dtK), torch.zeros_like(dtK)
+    (r_x, r_y), (A_x, A_y) = r.unbind(-1), A.unbind(-1)
+    U = torch.stack((one, zero, r_x, A_x, zero, one, r_y, A_y, zero, zero, -one, dtK, zero, zero, zero, one * dt), -1)
+    Vp = torch.stack((-A - dtK[..., None] * r, g[..., None] * r), -1)  # (B,T,2,2): rows x, y
+    Vr = torch.stack((dtK, -g, one, zero), -1).view(B, T, 2, 2)
+    V = torch.cat((Vp, Vr), 2).transpose(1, 2).reshape(B, 4, T * 2)
+    G = (U.view(B, T * 4, 4) @ V).view(B, T, 4, T, 2)
+    return G * _tril(T, u.dtype, u.device)
 
-    def diff(x):  # x(t) - x(j) -> (B, T, T, ...)
-        return x[:, :, None] - x[:, None, :]
 
-    dP = diff(pos)  # (B,T,T,2)
-    W = diff(Q) - K[:, None, :, None] * dP
-    dpa = (dt * dt) * diff(cs) + dt * torch.stack((-W[..., 1], W[..., 0]), -1)
-    dpd = g[:, None, :, None] * torch.stack((-dP[..., 1], dP[..., 0]), -1)
-    tril = torch.ones(T, T, dtype=torch.bool, device=u.device).tril()
-    dth_a = dt * diff(K)
-    dth_d = g[:, None, :].expand(B, T, T)
-    dv_a = torch.full_like(dth_a, dt)
-    ga = torch.stack((dpa[..., 0], dpa[..., 1], dth_a, dv_a), 2)  # (B,T,4,T)
-    gd = torch.stack((dpd[..., 0], dpd[..., 1], dth_d, torch.zeros_like(dth_d)), 2)
-    G = torch.stack((ga, gd), -1)
-    return G * tril[None, :, None, :, None]
+@functools.lru_cache(maxsize=16)
+def _tril(T: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(T, 1, T, 1): 1 where t >= j (a control acts on later states only)."""
+    return torch.ones(T, T, dtype=dtype, device=device).tril()[:, None, :, None]
 
 
 # ---------------------------------------------------------------------- linear algebra
-def normal_equations(G: torch.Tensor, st: StepTerms, b: torch.Tensor, u: torch.Tensor, sw):
+def normal_equations(G: torch.Tensor, st: StepTerms, b: torch.Tensor, u: torch.Tensor, sc: StepConstants):
     """J_u^T J_u and J_u^T r of the controls at fixed decisions b, without building J (M x 2T).
 
     The residuals of step t depend on the controls only through the state x(t+1) (and, for
@@ -157,15 +168,15 @@ def normal_equations(G: torch.Tensor, st: StepTerms, b: torch.Tensor, u: torch.T
     Returns A (B, 2T, 2T), g (B, 2T).
     """
     B, T = G.shape[:2]
-    dRt = st.dR.transpose(-1, -2)  # (B,T,3,4,7)
-    H = (b[..., None, None] * (dRt @ st.dR)).sum(2) + st.dQ.transpose(-1, -2) @ st.dQ  # (B,T,4,4)
-    gx = (b[..., None] * (dRt @ st.R[..., None]).squeeze(-1)).sum(2) + (st.dQ.transpose(-1, -2) @ st.Q[..., None]).squeeze(-1)
+    J = st.J  # (B,T,24,4)
+    w = torch.cat((b[..., None].expand(B, T, 3, LANE_ROWS).reshape(B, T, -1), sc.hard_ones), -1)  # row weights
+    Jw = (J * w[..., None]).mT
+    H = Jw @ J  # (B,T,4,4)
+    gx = (Jw @ st.r[..., None]).view(B, T * 4, 1)
     Gf = G.reshape(B, T * 4, 2 * T)
-    HG = (H @ G.reshape(B, T, 4, 2 * T)).reshape(B, T * 4, 2 * T)
-    GfT = Gf.transpose(1, 2)
-    wc2 = torch.stack((sw["acceleration"], sw["steering"])) ** 2
-    A = GfT @ HG + torch.diag_embed(wc2.repeat(T))
-    g = (GfT @ gx.reshape(B, T * 4, 1)).squeeze(-1) + (u * wc2).reshape(B, 2 * T)
+    GfT = Gf.mT
+    A = GfT @ (H @ G.reshape(B, T, 4, 2 * T)).view(B, T * 4, 2 * T) + sc.comfort_diag
+    g = (GfT @ gx).view(B, 2 * T) + (u * sc.w_comfort2).reshape(B, 2 * T)
     return A, g
 
 
@@ -227,15 +238,13 @@ def decision_step(b: torch.Tensor, lane_cost: torch.Tensor, lane_mask: torch.Ten
     return b_new, gap
 
 
-def total_cost(st: StepTerms, u: torch.Tensor, b: torch.Tensor, sw) -> torch.Tensor:
+def total_cost(st: StepTerms, u: torch.Tensor, b: torch.Tensor, sc: StepConstants) -> torch.Tensor:
     """sum(r^2) (B,) from the step terms, the controls and the decisions (equal to the squared norm
     of :func:`lanechange.planner.objective.assemble_residuals`, computed without the layout)."""
-    wc2 = torch.stack((sw["acceleration"], sw["steering"])) ** 2
-    lane = (b * (st.R * st.R).sum(-1)).sum((1, 2))
-    other = (st.Q * st.Q).sum((1, 2)) + (u * u * wc2).sum((1, 2))
-    b0, b1, b2 = b.unbind(-1)
-    binary = 2 * sw["binary"] ** 2 * (b0 * b1 + b0 * b2 + b1 * b2).sum(1)
-    equality = sw["equality"] ** 2 * ((b.sum(-1) - 1) ** 2).sum(1)
+    lane = (b * st.lane_cost).sum((1, 2))
+    other = st.hard_cost + (u * u * sc.w_comfort2).sum((1, 2))
+    binary = sc.w_binary2 * (b * b.roll(-1, -1)).sum((1, 2))  # b0 b1 + b1 b2 + b2 b0 per step
+    equality = sc.w_equality2 * ((b.sum(-1) - 1) ** 2).sum(1)
     return lane + other + binary + equality
 
 
@@ -325,12 +334,23 @@ def solve(
     return _solve(context, u_init, b_init, weights, beta, iterations, ftol, damping, b_floor, train=True)
 
 
-def _where(mask, a, b):
+def _where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a where the batch mask (B,) holds, else b (a itself when it holds everywhere)."""
+    if bool(mask.all()):
+        return a
     return torch.where(mask.view(-1, *([1] * (a.dim() - 1))), a, b)
 
 
-def _select_terms(mask, new: StepTerms, old: StepTerms) -> StepTerms:
-    return StepTerms(*(None if n is None or o is None else _where(mask, n, o) for n, o in zip(new, old, strict=True)))
+def _select_terms(mask: torch.Tensor, new: StepTerms, old: StepTerms) -> StepTerms:
+    """The step terms of ``new`` where the batch mask (B,) holds, else those of ``old`` (without a
+    Jacobian if ``new`` has none)."""
+    if bool(mask.all()):
+        return new
+    if not new.has_jacobian:
+        return StepTerms(_where(mask, new.r, old.r), None)
+    if not bool(mask.any()):
+        return old
+    return StepTerms(torch.where(mask[:, None, None], new.r, old.r), torch.where(mask[:, None, None, None], new.J, old.J))
 
 
 def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damping, b_floor, train, b_tol=0.01):
@@ -338,14 +358,15 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
     dtype = ctx.dtype
     sw = sqrt_weights(weights, dtype)
     consts = _constants(weights)
+    sc = step_constants(ctx, sw, consts)
     w_bi = sw["binary"] ** 2
     lane_mask = ctx.lane_mask
     b = initial_decisions(b_init, lane_mask, T, b_floor)
     b0 = b
     u = u + 0  # a fresh tensor (in train mode still connected to u_init)
     states = rollout(ctx.x0, u)
-    st = step_terms(states, ctx, sw, consts, jac=iterations > 0)
-    cost = total_cost(st, u, b, sw)
+    st = step_terms(states, sc, jac=iterations > 0)
+    cost = total_cost(st, u, b, sc)
     failed = ~torch.isfinite(cost)
     lam = torch.full((B,), damping, dtype=dtype, device=u.device)
     done = torch.zeros(B, dtype=torch.bool, device=u.device)
@@ -355,17 +376,17 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
         # 1. decisions: a conditional-gradient step at the current controls (never raises the cost)
         b_new, gap = decision_step(b, (st.R * st.R).sum(-1), lane_mask, w_bi, beta)
         b = _where(active, b_new, b)
-        cost_b = total_cost(st, u, b, sw)
+        cost_b = total_cost(st, u, b, sc)
         # 2. controls: a damped Gauss-Newton step at the new decisions, kept only if it lowers the cost
         G = rollout_jacobian(ctx.x0, u, states)
-        A, g = normal_equations(G, st, b, u, sw)
+        A, g = normal_equations(G, st, b, u, sc)
         du, ok = damped_step(A, g, lam)
         du = torch.where(ok[:, None], du, torch.zeros_like(du))
         u_new = u + beta * du.reshape(B, T, 2)
         states_new = rollout(ctx.x0, u_new)
         last = it == iterations - 1
-        st_new = step_terms(states_new, ctx, sw, consts, jac=not last)
-        cost_new = total_cost(st_new, u_new, b, sw)
+        st_new = step_terms(states_new, sc, jac=not last)
+        cost_new = total_cost(st_new, u_new, b, sc)
         accept = ok & torch.isfinite(cost_new) & (cost_new <= cost_b) & active
         # converged: the whole iteration lowered the cost by at most ftol (relative), the control
         # step was accepted and every b(t) is within b_tol of its vertex

@@ -113,7 +113,11 @@ def test_fast_vehicle_close_behind_on_the_left_blocks_the_change():
     scene = make_straight_scene(20.0, neighbors=[(20, 0, 12), (-8, 4, 28)], speed_limits=(28, 25, 25), lanes_available=(True, True, False))
     res = plan(scene)
     assert res.alpha_star.item() != -1
-    assert res.trajectory[0, -1, 1].item() < 2.0  # does not end in the left lane
+    # it may change left once the fast vehicle has gone by (merging behind it), never beside it
+    x_fast = -8 + 28 * 0.1 * torch.arange(1, T + 1)
+    beside = (x_fast - res.trajectory[0, :, 0]).abs() < 15.0
+    assert beside.any()
+    assert res.trajectory[0, beside, 1].max().item() < 1.0
 
 
 @pytest.mark.parametrize("b0", [(1 / 3, 1 / 3, 1 / 3), (0.4, 0.2, 0.4)])

@@ -13,20 +13,21 @@ per lane k, x3:
   tracking (Eq. 5-6)   2     lateral offset d_k to lane k's centreline along its normal n:
                              sqrt(w_tr_x) d n_x, sqrt(w_tr_y) d n_y
   lv_safety (Eq. 7-10) 2     sqrt(w_v_lon) min(0, v_LV - v_x)  (= xi * (v_LV - v_x)),
-                             sqrt(w_d_lon) (1 / sqrt(dd^2 + eps^2) + o / eps^2),
-                             dd = max(0, |p_LV - p| - l), o = max(0, l - (p_LV - p) . t_k)
+                             sqrt(w_d_lon) (1 / sqrt(dd^2 + eps^2) + o / eps^2), dd = max(0,
+                             |p_LV - p| - l), o = max(0, l - (p_LV - p) . t_k) for the current lane only
   efficiency (Eq. 16)  1     sqrt(w_velo) (v_x - v_limit_k)
 adjacent lanes k=0,2:
-  nv_safety (Eq.11-14) 2     sqrt(w_v_lat) max(0, v_NV - v_x),
-                             sqrt(w_d_lat) (1 / sqrt(dd^2 + eps^2) + o / eps^2), o = max(0, l - (p - p_NV) . t_k)
+  nv_safety (Eq.11-14) 2     sqrt(w_v_lat) max(0, v_NV - v_x),  sqrt(w_d_lat) / sqrt(dd^2+eps^2)
 comfort               2     sqrt(w_a) a, sqrt(w_delta) delta
 collision (Eq. 15-16) 1     sqrt(w_col) (L_x / 2) max(0, 1 - rho^2), rho = normalised distance to
                              the nearest interacting agent (ellipse L_x x L_y around it), its
-                             longitudinal part clamped to the side of the agent the ego is on now
+                             longitudinal part clamped to the side the ego is on now for an agent
+                             in the ego's path now
 red_light (Eq. 17)    1     sqrt(w_red) max(0, x + l/2 - (x_stop - margin)) when the signal is red
-road_edge             1     sqrt(w_edge) (max(0, d_L + w/2 - W_L/2) + max(0, W_R/2 - d_R + w/2)):
+road_edge             1     sqrt(w_edge) (max(0, d_L + w/2 - W_L/2 - s_L) + max(0, W_R/2 - d_R + w/2 - s_R)):
                              the ego's sides beyond the outer edge of the leftmost (d_L, W_L) or
-                             rightmost (d_R, W_R) candidate lane (not in the paper: see below)
+                             rightmost (d_R, W_R) candidate lane, by more than the ego is now
+                             (s_L, s_R; not in the paper: see below)
 binary                3     sqrt(2 w_bi) s_k s_j for the lane pairs k < j (s = sqrt(b)), i.e.
                              a cost w_bi sum_k b_k (1 - b_k) on the simplex
 equality              1     sqrt(w_eq) (b_-1 + b_0 + b_1 - 1)
@@ -67,11 +68,14 @@ No passing through a vehicle (not in the paper, added after closed-loop failures
 tuning seeds): the paper's distance terms and the collision hinge are symmetric, so a plan whose
 initial guess runs *through* a slow leader is pushed out in front of it by the Gauss-Newton step
 (accelerating into the leader) rather than back behind it. Two changes break the symmetry, both
-zero whenever the ego stays on its side: the LV / NV distance residuals add ``o / eps^2``, linear
-in the overlap o of the signed gap along lane k's tangent t_k at the ego (l the sum of the two
-half-lengths); the collision hinge clamps the longitudinal offset to an agent at 0 once the plan
-is past it (its sign is fixed by the agent being ahead or behind now, ``PlannerContext.obs_ahead``),
-so inside the ellipse it pushes back or sideways, never through. The ego's longitudinal velocity
+zero whenever the ego stays on its side: the current lane's LV distance residual adds
+``o / eps^2``, linear in the overlap o of the signed gap along the lane's tangent t at the ego (l
+the sum of the two half-lengths); the collision hinge clamps the longitudinal offset to an agent in
+the ego's path now at 0 once the plan is past it (the side is ``PlannerContext.obs_side``), so
+inside the ellipse it pushes back or sideways, never through. Both are limited to what is in the
+ego's lane now: a first version applied them to the adjacent lanes' LV / NV and to every agent,
+which forbade merging behind a vehicle that passes the ego and overtaking one before merging in
+front of it, and measurably cut lane changes on the tuning seeds. The ego's longitudinal velocity
 is ``v_x = v cos(theta)``, the neighbours' is the x component of the finite-difference velocity of
 their predicted positions; tracking uses the perpendicular offset to the nearest centreline
 segment (the paper's x and y errors to the lane centre, with the reference point the foot of the
@@ -319,7 +323,7 @@ def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: 
     ly = (ctx.ego_width[:, None] + ctx.obs_size[..., 1]) / 2 + consts["gap_lat"]
     inf = torch.full_like(lx, float("inf"))
     zero = torch.zeros_like(lx)
-    ahead = ctx.obs_ahead
+    side = ctx.obs_side  # +1 / -1: in the ego's path now, ahead / behind; 0: elsewhere
     # red light and road edges
     w_red = (sw["red_light"] * ctx.stop_active.to(dtype))[:, None]
     edge_lanes = torch.stack((torch.where(ctx.lane_mask[:, 0], 0, 1), torch.where(ctx.lane_mask[:, 2], 2, 1)), -1)  # (B,2)
@@ -340,14 +344,14 @@ def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: 
         w_speed_grad=(pair_mask * -w_v)[:, None],
         half=((ctx.ego_length[:, None, None] + lengths) / 2)[:, None],
         w_dist=w_dist,
-        w_dist_eps=w_dist / eps2,
+        w_dist_eps=w_dist / eps2 * OVERLAP_PAIRS.to(dtype=dtype, device=dev),
         tangent=_const(((1.0, -1.0), (-1.0, 1.0)), dtype, dev),
         w_eff=w_eff,
         w_eff_col=w_eff[..., None].expand(B, T, 3, 1),
         speed_limit=ctx.speed_limit[:, None],
         obs_pos=ctx.obs_pos.transpose(1, 2),
-        obs_lo=torch.stack((torch.where(ahead, zero, -inf), -inf), -1)[:, None],
-        obs_hi=torch.stack((torch.where(ahead, inf, zero), inf), -1)[:, None],
+        obs_lo=torch.stack((torch.where(side > 0, zero, -inf), -inf), -1)[:, None],
+        obs_hi=torch.stack((torch.where(side < 0, zero, inf), inf), -1)[:, None],
         obs_inv_l=torch.stack((1 / lx, 1 / ly), -1)[:, None],
         obs_mask=ctx.obs_mask[:, None],
         obs_grad=(sw["collision"] * torch.stack((1 / lx, lx / (ly * ly)), -1))[:, None],
@@ -356,7 +360,8 @@ def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: 
         w_red=w_red,
         w_red_grad=torch.stack((w_red, torch.zeros_like(w_red)), -1),
         edge_lanes=edge_lanes[:, None],
-        edge_offset=((ctx.ego_width / 2)[:, None] - torch.gather(ctx.lane_width, 1, edge_lanes) / 2)[:, None],
+        # as far beyond an edge as the ego is now is allowed (ctx.edge_slack, usually 0)
+        edge_offset=((ctx.ego_width / 2)[:, None] - torch.gather(ctx.lane_width, 1, edge_lanes) / 2 - ctx.edge_slack)[:, None],
         edge_sign=_const((1.0, -1.0), dtype, dev),
         w_comfort=w_c,
         w_comfort2=w_c * w_c,
@@ -383,6 +388,8 @@ def _nearest_segment(p: torch.Tensor, sc: StepConstants) -> tuple[torch.Tensor, 
 
 
 LANE_ROWS = 7  # rows of StepTerms.R per lane
+# (lane, LV / NV) pairs with the overlap penalty: the current lane's leader only
+OVERLAP_PAIRS = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0]])
 # StepTerms.R's rows per lane: tracking x, tracking y, LV distance, NV distance (these depend on the
 # position only), LV speed, NV speed, efficiency (on heading and speed only, through v_x);
 # the rows of the documented layout: lane rows (tracking x/y, LV speed/distance, efficiency), NV rows
@@ -478,11 +485,12 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
     dd = (dist - sc.half).clamp_min(0.0)
     q = dd * dd + sc.eps2
     inv = torch.rsqrt(q)
-    # the plan past its leader (or behind its follower) along the lane: a linear penalty on the
-    # overlap of the signed gap, measured along the lane's tangent t at the ego (see the docstring)
+    # the plan past the current lane's leader: a linear penalty on the overlap of the signed gap,
+    # measured along the lane's tangent t at the ego (see the docstring; the adjacent lanes' LV and
+    # NV may be passed or let by from the current lane, so w_dist_eps is 0 for them)
     tan = n.flip(-1)[:, :, :, None, :] * sc.tangent  # (B,T,3,2,2): LV t, NV -t
     overlap = (sc.half - (diff * tan).sum(-1)).clamp_min(0.0)
-    Rd = (inv + overlap / sc.eps2) * sc.w_dist
+    Rd = inv * sc.w_dist + overlap * sc.w_dist_eps
     # LV speed hinge min(0, v_LV - v_x) and NV speed hinge max(0, v_NV - v_x), (B,T,3,2)
     dv = (sc.pair_vel - vx[..., None]) * sc.pair_sign  # > 0: the hinge is active
     hinge = dv.clamp_min(0.0) * sc.w_speed
@@ -492,8 +500,9 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
     # collision hinge to the nearest interacting agent
     N = sc.obs_pos.shape[2]
     if N:
-        # no passing *through* an agent: the longitudinal offset keeps the side it has now (clamped
-        # at 0), so inside the ellipse the hinge pushes the plan back (or sideways), never through
+        # no passing *through* an agent in the ego's path now: the longitudinal offset keeps the side
+        # it has now (clamped at 0), so inside the ellipse the hinge pushes the plan back (or
+        # sideways), never through; agents in other lanes may be passed, and merged behind or before
         cdiff = torch.clamp(sc.obs_pos - pp[:, :, 0], sc.obs_lo, sc.obs_hi)  # (B,T,N,2)
         z = cdiff * sc.obs_inv_l
         rho2 = torch.where(sc.obs_mask, (z * z).sum(-1), 1e6)

@@ -374,7 +374,7 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
     for it in range(iterations):
         active = ~done
         # 1. decisions: a conditional-gradient step at the current controls (never raises the cost)
-        b_new, gap = decision_step(b, (st.R * st.R).sum(-1), lane_mask, w_bi, beta)
+        b_new, gap = decision_step(b, st.lane_cost, lane_mask, w_bi, beta)
         b = _where(active, b_new, b)
         cost_b = total_cost(st, u, b, sc)
         # 2. controls: a damped Gauss-Newton step at the new decisions, kept only if it lowers the cost
@@ -388,9 +388,13 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
         st_new = step_terms(states_new, sc, jac=not last)
         cost_new = total_cost(st_new, u_new, b, sc)
         accept = ok & torch.isfinite(cost_new) & (cost_new <= cost_b) & active
-        # converged: the whole iteration lowered the cost by at most ftol (relative), the control
-        # step was accepted and every b(t) is within b_tol of its vertex
-        conv_now = accept & ((cost - cost_new) <= ftol * cost) & (gap <= b_tol)
+        # converged: every b(t) is within b_tol of its vertex and either the accepted iteration
+        # lowered the cost by at most ftol (relative), or the step was rejected and the Gauss-Newton
+        # model itself promises at most that much (the damped step's predicted decrease, scaled by
+        # (1 + lambda) to bound the undamped one's): a stationary point of the controls' problem
+        pred = -beta * (g * du).sum(-1) - 0.5 * beta * beta * (du * (A @ du[..., None]).squeeze(-1)).sum(-1)
+        stationary = ok & active & ~accept & ((1 + lam) * pred <= ftol * cost_b)
+        conv_now = (gap <= b_tol) & ((accept & ((cost - cost_new) <= ftol * cost)) | stationary)
         u = _where(accept, u_new, u)
         states = _where(accept, states_new, states)
         st = _select_terms(accept, st_new, st)  # (the last iteration keeps R and Q only)
@@ -401,6 +405,15 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
         done = done | conv_now
         if not train and bool(done.all()):
             break
+    if not train and iterations > 0:
+        # inference: an exact line search along the last decision step. At fixed controls the decision
+        # cost is concave along any segment of the simplex, so the better end point is optimal, and
+        # the target sequence is no worse than b under the linearisation: take it unless it costs more
+        b_v, _ = decision_step(b, st.lane_cost, lane_mask, w_bi, 1.0)
+        cost_v = total_cost(st, u, b_v, sc)
+        take = torch.isfinite(cost_v) & (cost_v <= cost)
+        b = _where(take, b_v, b)
+        cost = torch.where(take, cost_v, cost)
     r = assemble_residuals(st, u, _safe_sqrt(b), sw)
     return PlanResult(
         controls=u,

@@ -86,12 +86,14 @@ class DiffLaneAgent:
     def plan(self, scene):
         """Predict and optimize for a Scene batch; returns (plan result, predictions, initial decision)."""
         from lanechange.planner import solve
-        from lanechange.scene import constant_velocity_prediction
+        from lanechange.scene import anchor_predictions, constant_velocity_prediction
 
         ml = self.model(scene).most_likely()
         preds, u0, d0 = ml.neighbor_futures, ml.ego_controls, ml.decision_probs
         if self.cv_prediction:
             preds = constant_velocity_prediction(scene, steps=preds.shape[2])
+        else:
+            preds = anchor_predictions(scene, preds)
         if not self.action_init:
             u0 = torch.zeros_like(u0)
         if not self.decision_init:

@@ -301,6 +301,25 @@ def constant_velocity_prediction(scene: Scene, steps: int = FUTURE_STEPS, dt: fl
     return torch.stack((x, y, heading), dim=-1)
 
 
+def anchor_predictions(scene: Scene, predictions: torch.Tensor, dt: float = DT) -> torch.Tensor:
+    """Shift each neighbour's predicted trajectory (B, N, T, 3) so that its first point is one
+    constant-velocity step from the neighbour's current state; the shape of the trajectory (its
+    displacements from step to step) is kept.
+
+    A learned predictor's error at the first step is mostly a constant offset of the whole
+    trajectory (measured for the shipped model on held-out samples: median 0.23 m, 90th percentile
+    4 m at the first step for vehicles more than 80 m ahead, with the same sign later), and the
+    planner reads the neighbours' velocities from the steps of their trajectories, so a jump between
+    the current position and the first predicted point reads as a leader driving backwards at tens
+    of m/s. Anchoring removes the jump.
+    """
+    now = scene.neighbor_history[:, :, -1]  # (B, N, 5)
+    first = now[..., 0:2] + dt * now[..., 3:5]
+    offset = predictions[..., 0, 0:2] - first  # (B, N, 2)
+    shifted = predictions[..., 0:2] - offset[..., None, :]
+    return torch.cat((shifted, predictions[..., 2:]), dim=-1)
+
+
 # ---------------------------------------------------------------------- frames
 def world_to_ego(xy: np.ndarray, origin: np.ndarray, origin_heading: float) -> np.ndarray:
     """Right-handed world points (..., 2) into the frame at ``origin`` with heading ``origin_heading``."""

@@ -3,7 +3,15 @@ import pytest
 import torch
 
 from lanechange import dynamics
-from lanechange.scene import Scene, SceneError, constant_velocity_prediction, ego_to_world, make_straight_scene, world_to_ego
+from lanechange.scene import (
+    Scene,
+    SceneError,
+    anchor_predictions,
+    constant_velocity_prediction,
+    ego_to_world,
+    make_straight_scene,
+    world_to_ego,
+)
 
 
 def test_rollout_matches_stepwise_eq2_and_inverts():
@@ -66,3 +74,20 @@ def test_frame_transforms_invert_each_other():
     assert np.allclose(ego_to_world(world_to_ego(pts, origin, heading), origin, heading), pts)
     ahead = world_to_ego(origin + 5 * np.array([np.cos(heading), np.sin(heading)]), origin, heading)
     assert np.allclose(ahead, [5.0, 0.0])
+
+
+def test_anchor_predictions_removes_the_first_step_jump_and_keeps_the_shape():
+    scene = make_straight_scene(20.0, neighbors=[(60.0, 0.0, 10.0), (-20.0, 4.0, 25.0)])
+    cv = constant_velocity_prediction(scene)
+    assert torch.allclose(anchor_predictions(scene, cv), cv, atol=1e-5)  # already anchored
+    # a prediction 3 m behind where the vehicle can be after 0.1 s, with a bend later on
+    bent = cv.clone()
+    bent[..., 20:, 1] += torch.linspace(0.0, 2.0, 30)
+    off = bent.clone()
+    off[..., :2] += torch.tensor([-3.0, 0.5])
+    anchored = anchor_predictions(scene, off)
+    assert torch.allclose(anchored, bent, atol=1e-5)
+    # the planner reads the first velocity from (first point - now) / dt: back to the true 10 m/s
+    now_x = scene.neighbor_history[0, 0, -1, 0]
+    assert abs(float((anchored[0, 0, 0, 0] - now_x) / dynamics.DT) - 10.0) < 1e-3
+    assert float((off[0, 0, 0, 0] - now_x) / dynamics.DT) < -15.0

@@ -21,8 +21,8 @@ adjacent lanes k=0,2:
 comfort               2     sqrt(w_a) a, sqrt(w_delta) delta
 collision (Eq. 15-16) 1     sqrt(w_col) (L_x / 2) max(0, 1 - rho^2), rho = normalised distance to
                              the nearest interacting agent (ellipse L_x x L_y around it), its
-                             longitudinal part clamped to the side the ego is on now for an agent
-                             in the ego's path now
+                             longitudinal part clamped at >= 0 for a vehicle ahead in the ego's
+                             path now; a vehicle behind in the ego's path is left out
 red_light (Eq. 17)    1     sqrt(w_red) max(0, x + l/2 - (x_stop - margin)) when the signal is red
 road_edge             1     sqrt(w_edge) (max(0, d_L + w/2 - W_L/2 - s_L) + max(0, W_R/2 - d_R + w/2 - s_R)):
                              the ego's sides beyond the outer edge of the leftmost (d_L, W_L) or
@@ -71,8 +71,11 @@ initial guess runs *through* a slow leader is pushed out in front of it by the G
 zero whenever the ego stays on its side: the current lane's LV distance residual adds
 ``o / eps^2``, linear in the overlap o of the signed gap along the lane's tangent t at the ego (l
 the sum of the two half-lengths); the collision hinge clamps the longitudinal offset to an agent in
-the ego's path now at 0 once the plan is past it (the side is ``PlannerContext.obs_side``), so
-inside the ellipse it pushes back or sideways, never through. Both are limited to what is in the
+the ego's path now (ahead of it: ``PlannerContext.obs_side``) at 0 once the plan is past it, so
+inside the ellipse it pushes back or sideways, never through. A vehicle *behind* the ego in its
+path is left out of the collision hinge: it follows the ego and brakes for it, and its predicted
+future running into a braking ego made the plan dodge sideways off the road at red lights
+(tuning seed 5015). Both are limited to what is in the
 ego's lane now: a first version applied them to the adjacent lanes' LV / NV and to every agent,
 which forbade merging behind a vehicle that passes the ego and overtaking one before merging in
 front of it, and measurably cut lane changes on the tuning seeds. The ego's longitudinal velocity
@@ -351,9 +354,11 @@ def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: 
         speed_limit=ctx.speed_limit[:, None],
         obs_pos=ctx.obs_pos.transpose(1, 2),
         obs_lo=torch.stack((torch.where(side > 0, zero, -inf), -inf), -1)[:, None],
-        obs_hi=torch.stack((torch.where(side < 0, zero, inf), inf), -1)[:, None],
+        obs_hi=torch.stack((inf, inf), -1)[:, None],
         obs_inv_l=torch.stack((1 / lx, 1 / ly), -1)[:, None],
-        obs_mask=ctx.obs_mask[:, None],
+        # a vehicle behind the ego in its path is left out: it follows the ego (and brakes for it);
+        # its predicted future running into the ego made the plan dodge sideways, off the road
+        obs_mask=(ctx.obs_mask & (side >= 0))[:, None],
         obs_grad=(sw["collision"] * torch.stack((1 / lx, lx / (ly * ly)), -1))[:, None],
         obs_w=sw["collision"] * lx / 2,
         red_offset=(ctx.ego_length / 2 - ctx.stop_x + consts["stop_margin"])[:, None],
@@ -500,9 +505,9 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
     # collision hinge to the nearest interacting agent
     N = sc.obs_pos.shape[2]
     if N:
-        # no passing *through* an agent in the ego's path now: the longitudinal offset keeps the side
-        # it has now (clamped at 0), so inside the ellipse the hinge pushes the plan back (or
-        # sideways), never through; agents in other lanes may be passed, and merged behind or before
+        # no passing *through* a vehicle ahead in the ego's path now: the longitudinal offset stays
+        # >= 0, so inside the ellipse the hinge pushes the plan back (or sideways), never through;
+        # vehicles in other lanes may be passed, and merged behind or before
         cdiff = torch.clamp(sc.obs_pos - pp[:, :, 0], sc.obs_lo, sc.obs_hi)  # (B,T,N,2)
         z = cdiff * sc.obs_inv_l
         rho2 = torch.where(sc.obs_mask, (z * z).sum(-1), 1e6)

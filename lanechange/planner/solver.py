@@ -4,10 +4,10 @@ Variables per batch element: the controls u (T x 2) and the decisions b (T x 3).
 one block Gauss-Seidel sweep, decisions first, with the paper's step size beta for both blocks:
 
 1. **decisions** -- a conditional-gradient (Frank-Wolfe) step at the current controls,
-   :func:`decision_step`: b moves by beta towards the decision sequence (at most one lane change)
-   that minimises the linearised objective. At fixed controls the decision part of the objective is exactly linear
+   :func:`decision_step`: b(t) moves by beta towards the vertex that minimises the linearised
+   objective of step t. At fixed controls the decision part of the objective is exactly linear
    lane costs plus the concave binary term, so the step never raises the cost and b reaches a
-   vertex as (1 - beta)^n;
+   vertex as (1 - beta)^n (in inference the last step is an exact line search, see ``_solve``);
 2. **controls** -- a damped Gauss-Newton step at the new decisions: roll the bicycle model out
    (:func:`lanechange.dynamics.rollout`), take its Jacobian ``G = dx(t)/du(j)`` in closed form
    (:func:`rollout_jacobian`; lower triangular in time: a control acts on later states only),
@@ -199,40 +199,22 @@ def decision_step(b: torch.Tensor, lane_cost: torch.Tensor, lane_mask: torch.Ten
     At fixed controls the decision part of the objective is, per step t and exactly,
     ``f_t(b) = sum_k b_k c_k(t) + 2 w_bi sum_{k<j} b_k b_j`` (+ the equality term, 0 on the simplex):
     linear lane costs plus the concave binary term, so its minimisers over the simplex are vertices.
-    The step moves b by ``gamma`` towards the decision sequence e(t) that minimises the
-    linearisation ``sum_t sum_k key_k(t) e_k(t)``, ``key_k(t) = c_k(t) - 2 w_bi b_k(t)`` (the
-    binary term's hysteresis: the current majority lane is kept unless another is cheaper by more
-    than ``2 w_bi (b_k - b_j)``), over the sequences with **at most one lane change**: the current
-    lane up to a switch step s, then lane k (s = 0: lane k from the start; no switch: lane keeping).
-    b(t) itself stays per step (Eq. 4); the restriction only keeps the target from alternating
-    between the left and the right lane from one step to the next, which a per-step argmin does when
-    their costs are nearly equal (measured on 200 random scenes at the inference defaults: 97.5%
-    compliance with the per-step argmin, 99.5% with this one).
-    Because every f_t is concave, ``f(b + gamma (e - b)) <= f(b) + gamma grad f . (e - b)``, which
-    is <= f(b) whenever e is no worse than b under the linearisation. That holds for the best
-    sequence whenever b lies in their convex hull (it does from a time-constant b_init, and every
-    step stays in it); otherwise the per-step argmin, which always qualifies, is the target. So the
-    step never raises the cost, needs no acceptance test, keeps b an exact convex combination (sum
-    1, in [0, 1], unavailable lanes at 0), and reaches the target geometrically, as
-    ``(1 - gamma)^n``.
+    The step moves b(t) by ``gamma`` towards the vertex e_k* that minimises the linearisation,
+    ``k* = argmin_k (c_k(t) - 2 w_bi b_k(t))`` over the available lanes (the binary term's
+    hysteresis: the current majority lane is kept unless another is cheaper by more than
+    ``2 w_bi (b_k - b_j)``). Because f_t is concave, ``f_t(b + gamma (e - b)) <= f_t(b) +
+    gamma grad f_t . (e - b) <= f_t(b)``: the step never raises the cost, needs no acceptance test,
+    keeps b an exact convex combination (sum 1, in [0, 1], unavailable lanes at 0), and reaches
+    the vertex geometrically, as ``(1 - gamma)^n``.
+
+    (A variant that restricted the targets to sequences with at most one lane change over the
+    horizon raised compliance on random scenes but cost progress in closed loop, around stalled
+    vehicles above all: tuning seeds 5000-5039, 491 vs 532 m; it was dropped.)
     Returns the new b and the largest distance (B,) of any b(t) to its target vertex.
     """
-    key = (lane_cost - 2 * w_bi * b).detach()
-    key = torch.where(lane_mask[:, None, :], key, torch.full_like(key, 1e12))  # (B,T,3)
-    B, T = key.shape[:2]
-    # cost of "current lane before step s, lane k from s on", for s = 0..T (s = T: lane keeping)
-    zero = torch.zeros_like(key[:, :1, 0])
-    prefix_keep = torch.cat((zero, torch.cumsum(key[..., 1], 1)), 1)  # (B,T+1): sum_{t<s} key_1
-    suffix = torch.cat((torch.flip(torch.cumsum(torch.flip(key, (1,)), 1), (1,)), torch.zeros_like(key[:, :1])), 1)  # (B,T+1,3)
-    cand = prefix_keep[..., None] + suffix  # (B,T+1,3): lane k from step s
-    best = cand.flatten(1).argmin(-1)  # over (s, k); k = 1 at any s is lane keeping
-    s_star, k_star = best // 3, best % 3
-    steps = torch.arange(T, device=b.device)[None, :]
-    lane = torch.where(steps >= s_star[:, None], k_star[:, None], torch.ones_like(k_star)[:, None])  # (B,T)
-    target = torch.nn.functional.one_hot(lane, 3).to(b.dtype)
-    per_step = torch.nn.functional.one_hot(key.argmin(-1), 3).to(b.dtype)
-    worse = ((target - b.detach()) * key).sum((1, 2)) > 0  # b outside the sequences' hull
-    target = torch.where(worse[:, None, None], per_step, target)
+    key = lane_cost - 2 * w_bi * b
+    key = torch.where(lane_mask[:, None, :], key, torch.full_like(key, float("inf")))
+    target = torch.nn.functional.one_hot(key.detach().argmin(-1), 3).to(b.dtype)
     b_new = b + gamma * (target - b)
     gap = (1 - (b_new * target).sum(-1)).amax(-1)
     return b_new, gap

@@ -41,6 +41,8 @@ AGENTS: dict[str, Callable[..., Agent]] = {
     "dipp": _difflane(reference_lane=True, name="dipp"),
     "difflane-wbi1-weq1000": _difflane(constraint_weights={"binary": 1.0, "equality": 1000.0}, name="difflane-wbi1-weq1000"),
     "difflane-wbi10-weq100": _difflane(constraint_weights={"binary": 10.0, "equality": 100.0}, name="difflane-wbi10-weq100"),
+    # not in the paper: beta 1 and pure pursuit of the planned path instead of the first control
+    "difflane-track": _difflane(execute="track", beta=1.0, name="difflane-track"),
     "il": _il,
     "il-opt": _il_opt,
     "ppo": lambda checkpoint=None: __import__("agents.ppo", fromlist=["PPOAgent"]).PPOAgent(checkpoint),  # lazy: SB3 loads on use

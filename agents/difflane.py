@@ -10,6 +10,18 @@ Variants (the paper's ablations and baselines share this loop):
     reference_lane=True  the DIPP baseline: no decision variables; the plan tracks one reference
                          lane, the lane the expert (IDM/MOBIL, run on the ego's own state) would
                          drive to at this step
+    execute="track"      not in the paper: instead of the first planned control, pure pursuit of the
+                         planned path 1.5 s ahead and the acceleration that reaches the planned speed
+                         0.5 s ahead (the first control is poorly determined when the solve stops
+                         before converging: with the learned weights lateral offsets are cheap, so
+                         it keeps the predictor's initial steering, and the ego drifted off the road
+                         on tuning seed 5015). With beta 1 (registered as ``difflane-track``) it
+                         converged in 95.7% of the solves on tuning seeds 5000-5039 and left the
+                         road in none, but made less progress around stalled vehicles and
+                         collided once (seed 5007: the plan changes lane faster than the pursuit).
+
+The neighbours' predicted futures are anchored at their current state
+(:func:`lanechange.scene.anchor_predictions`) before they reach the optimizer.
 
 A solve that fails (non-finite step) falls back to braking along the current lane; fallbacks are
 counted and never end the episode.
@@ -28,6 +40,31 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "diffla
 FALLBACK_DECEL = -3.0  # m/s^2
 COMPLIANCE_TOL_BINARY = 0.05
 COMPLIANCE_TOL_SUM = 0.01
+
+
+EXECUTE_MODES = ("first-control", "track")
+TRACK_LOOKAHEAD_S = 1.5  # pure pursuit of the planned path at this preview time...
+TRACK_MIN_LOOKAHEAD_M = 10.0  # ...but at least this far ahead
+TRACK_SPEED_S = 0.5  # acceleration: reach the planned speed at this preview time
+
+
+def tracking_control(plan: torch.Tensor, speed: float, dt: float = 0.1) -> tuple[float, float]:
+    """(acceleration, steering) that follow a planned trajectory (T, 4) in the ego frame: pure
+    pursuit of the planned position ``TRACK_LOOKAHEAD_S`` ahead (at least ``TRACK_MIN_LOOKAHEAD_M``),
+    and the acceleration that reaches the planned speed ``TRACK_SPEED_S`` ahead."""
+    from lanechange.dynamics import WHEELBASE
+
+    T = plan.shape[0]
+    k_v = min(T, max(1, round(TRACK_SPEED_S / dt))) - 1
+    acceleration = (float(plan[k_v, 3]) - speed) / ((k_v + 1) * dt)
+    dist = torch.linalg.vector_norm(plan[:, :2], dim=-1)
+    k = min(T - 1, max(0, round(TRACK_LOOKAHEAD_S / dt) - 1))
+    while k < T - 1 and float(dist[k]) < TRACK_MIN_LOOKAHEAD_M:
+        k += 1
+    x, y = float(plan[k, 0]), float(plan[k, 1])
+    d2 = max(x * x + y * y, 1e-6)
+    steering = float(np.arctan(2.0 * WHEELBASE * y / d2))  # the circle through the ego and the point
+    return acceleration, steering
 
 
 def compliant(decisions: torch.Tensor) -> torch.Tensor:
@@ -52,11 +89,14 @@ class DiffLaneAgent:
         reference_lane: bool = False,
         iterations: int | None = None,
         beta: float | None = None,
+        execute: str = "first-control",
         name: str | None = None,
     ) -> None:
         from lanechange.planner import PlannerWeights
         from lanechange.train import load_checkpoint, model_from_checkpoint
 
+        if execute not in EXECUTE_MODES:
+            raise ValueError(f"execute must be one of {EXECUTE_MODES}, got {execute!r}")
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not path.exists():
             raise FileNotFoundError(
@@ -72,7 +112,7 @@ class DiffLaneAgent:
             self.weights = PlannerWeights(soft=learned, hard=constraint_weights, learnable=False)
         self.reference_lane = reference_lane
         self.decision_init, self.action_init, self.cv_prediction = decision_init, action_init, cv_prediction
-        self.iterations, self.beta = iterations, beta
+        self.iterations, self.beta, self.execute = iterations, beta, execute
         if name:
             self.name = name
         self.plan_info: PlanInfo | None = None
@@ -137,7 +177,10 @@ class DiffLaneAgent:
         if failed:  # brake along the current lane
             steering = ego.steering_control(ego.lane_index)
             return normalize_continuous(env, FALLBACK_DECEL, steering)
-        a, delta = result.controls[0, 0].tolist()
+        if self.execute == "track":
+            a, delta = tracking_control(result.trajectory[0], float(scene.ego_state[0, 3]))
+        else:
+            a, delta = result.controls[0, 0].tolist()
         # the planner steers in the ego frame (y left); highway-env's positive steering turns right
         return normalize_continuous(env, a, -delta)
 

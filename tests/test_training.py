@@ -220,3 +220,30 @@ def test_checkpoint_from_an_incompatible_version_gives_a_clear_error(run, tmp_pa
     state["weights"]["hard"] = state["weights"]["hard"][:-1]  # as saved before a hard term was added
     with pytest.raises(UsageError, match="does not fit this version.*retrain"):
         train.model_from_checkpoint(state)
+
+
+def test_tracking_control_follows_the_planned_path_not_its_first_wiggle():
+    from agents.difflane import tracking_control
+    from lanechange.dynamics import rollout
+
+    T, v = 50, 20.0
+    x0 = torch.tensor([[0.0, 0.0, 0.0, v]])
+    straight = rollout(x0, torch.zeros(1, T, 2))[0]
+    a, delta = tracking_control(straight, v)
+    assert abs(a) < 1e-4 and abs(delta) < 1e-6
+    # a plan that steers left for 0.3 s, then right for the rest: it ends to the right, so follow it right
+    u = torch.zeros(1, T, 2)
+    u[0, :3, 1], u[0, 3:15, 1] = 0.02, -0.02
+    wiggle = rollout(x0, u)[0]
+    assert wiggle[14, 1] < 0
+    a, delta = tracking_control(wiggle, v)
+    assert delta < 0 < float(u[0, 0, 1])
+    # speed: the acceleration that reaches the planned speed 0.5 s ahead
+    faster = rollout(x0, torch.tensor([[1.5, 0.0]]).expand(1, T, 2))[0]
+    a, _ = tracking_control(faster, v)
+    assert abs(a - 1.5) < 1e-4
+
+
+def test_difflane_rejects_an_unknown_execution_mode():
+    with pytest.raises(ValueError, match="execute must be one of"):
+        DiffLaneAgent(execute="teleport")

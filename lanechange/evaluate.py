@@ -183,7 +183,8 @@ def run_closed_loop(
         "command": command or "python -m lanechange.evaluate " + " ".join(sys.argv[1:]),
     }
     meta["checkpoint"] = checkpoint_spec
-    run_key = {k: meta[k] for k in ("scenario", "scenario_config", "seed", "episodes", "agents", "checkpoint")}
+    # the code's commit is part of the key: episodes driven by other code are never mixed in
+    run_key = {k: meta[k] for k in ("scenario", "scenario_config", "seed", "episodes", "agents", "checkpoint", "git_commit")}
     journal = out / "episodes.jsonl"
     key_file = out / "run.json"
     records: list[dict[str, Any]] = []
@@ -193,6 +194,8 @@ def run_closed_loop(
         if records:
             print(f"resuming: {len(records)} episodes already done in {journal}", file=sys.stderr)
     else:
+        if journal.exists() and journal.read_text().strip():
+            print(f"starting afresh: {journal} holds another run (other agents, seeds, config or commit)", file=sys.stderr)
         journal.write_text("")
     key_file.write_text(json.dumps(run_key))
     journal.write_text("".join(json.dumps(r) + "\n" for r in records))

@@ -57,6 +57,16 @@ def test_interrupted_run_resumes_from_its_journal(tmp_path, capsys):
     assert again["results"]["idm"]["aggregate"] == first["results"]["idm"]["aggregate"]
 
 
+def test_a_journal_from_other_code_is_not_resumed(tmp_path, capsys, monkeypatch):
+    import lanechange.evaluate as ev
+
+    _, out = _run(tmp_path, "r")
+    monkeypatch.setattr(ev, "git_commit", lambda: "another-commit")
+    _run(tmp_path, "r")
+    err = capsys.readouterr().err
+    assert "resuming" not in err and "starting afresh" in err
+
+
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "lanechange.evaluate", *args], capture_output=True, text=True, timeout=120)
 

@@ -70,6 +70,7 @@ from .objective import (
 )
 
 TRAIN_DEFAULTS = {"beta": 0.4, "iterations": 2}
+BACKTRACKS = 2  # inference: halvings of a rejected control step tried within an iteration
 INFER_DEFAULTS = {"beta": 0.5, "iterations": 10}
 
 
@@ -364,12 +365,29 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
         A, g = normal_equations(G, st, b, u, sc)
         du, ok = damped_step(A, g, lam)
         du = torch.where(ok[:, None], du, torch.zeros_like(du))
-        u_new = u + beta * du.reshape(B, T, 2)
+        step = beta * du.reshape(B, T, 2)
+        u_new = u + step
         states_new = rollout(ctx.x0, u_new)
         last = it == iterations - 1
         st_new = step_terms(states_new, sc, jac=not last)
         cost_new = total_cost(st_new, u_new, b, sc)
         accept = ok & torch.isfinite(cost_new) & (cost_new <= cost_b) & active
+        backtracked = torch.zeros_like(accept)
+        for _ in range(0 if train else BACKTRACKS):
+            # inference: a rejected step is halved and retried within the iteration (a hinge that is
+            # inactive at the iterate, e.g. the red light's, makes the full step overshoot)
+            retry = ok & active & ~accept
+            if not bool(retry.any()):
+                break
+            step = 0.5 * step
+            u_try = u + step
+            states_try = rollout(ctx.x0, u_try)
+            st_try = step_terms(states_try, sc, jac=not last)
+            cost_try = total_cost(st_try, u_try, b, sc)
+            good = retry & torch.isfinite(cost_try) & (cost_try <= cost_b)
+            u_new, states_new = _where(good, u_try, u_new), _where(good, states_try, states_new)
+            st_new, cost_new = _select_terms(good, st_try, st_new), torch.where(good, cost_try, cost_new)
+            accept, backtracked = accept | good, backtracked | good
         # converged: every b(t) is within b_tol of its vertex and either the accepted iteration
         # lowered the cost by at most ftol (relative), or the step was rejected and the Gauss-Newton
         # model itself promises at most that much (the damped step's predicted decrease, scaled by
@@ -381,7 +399,8 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
         states = _where(accept, states_new, states)
         st = _select_terms(accept, st_new, st)  # (the last iteration keeps R and Q only)
         cost = torch.where(accept, cost_new, torch.where(active, cost_b, cost))
-        lam = torch.where(accept, (lam * 0.3).clamp_min(1e-6), torch.where(active, (lam * 10).clamp_max(1e6), lam))
+        lam_up = torch.where(accept, 2.0, 10.0)  # a step that had to be halved: the model was optimistic
+        lam = torch.where(accept & ~backtracked, (lam * 0.3).clamp_min(1e-6), torch.where(active, (lam * lam_up).clamp_max(1e6), lam))
         failed = failed | (active & ~ok)
         iters = iters + active.long()
         done = done | conv_now

@@ -141,7 +141,10 @@ def test_red_light_stops_before_the_line():
     res = plan(scene, b0=(0.1, 0.8, 0.1))
     front = res.trajectory[0, :, 0] + 2.5
     assert front.max().item() <= stop_x
-    assert res.trajectory[0, -1, 3].item() < 1.0  # (nearly) standing at the end
+    # and it can still stop before the line when the horizon ends (braking at 4 m/s^2)
+    v_end = res.trajectory[0, -1, 3].item()
+    assert front[-1].item() + v_end**2 / (2 * 4.0) <= stop_x
+    assert v_end < 3.0
     green = plan(make_straight_scene(10.0, neighbors=[], stop_line_x=stop_x, signal_red=False), b0=(0.1, 0.8, 0.1))
     assert green.trajectory[0, -1, 0].item() > stop_x + 20  # the hinge, not something else, stops it
 

@@ -23,7 +23,9 @@ collision (Eq. 15-16) 1     sqrt(w_col) (L_x / 2) max(0, 1 - rho^2), rho = norma
                              the nearest interacting agent (ellipse L_x x L_y around it), its
                              longitudinal part clamped at >= 0 for a vehicle ahead in the ego's
                              path now; a vehicle behind in the ego's path is left out
-red_light (Eq. 17)    1     sqrt(w_red) max(0, x + l/2 - (x_stop - margin)) when the signal is red
+red_light (Eq. 17)    1     sqrt(w_red) s softplus((x + l/2 + v^2 / (2 d) - (x_stop - margin)) / s)
+                             when the signal is red: the hinge max(0, .) on the point where the ego
+                             would stop braking at d = 4 m/s^2, its corner smoothed over s = 0.5 m
 road_edge             1     sqrt(w_edge) (max(0, d_L + w/2 - W_L/2 - s_L) + max(0, W_R/2 - d_R + w/2 - s_R)):
                              the ego's sides beyond the outer edge of the leftmost (d_L, W_L) or
                              rightmost (d_R, W_R) candidate lane, by more than the ego is now
@@ -79,12 +81,19 @@ future running into a braking ego made the plan dodge sideways off the road at r
 ego's lane now: a first version applied them to the adjacent lanes' LV / NV and to every agent,
 which forbade merging behind a vehicle that passes the ego and overtaking one before merging in
 front of it, and measurably cut lane changes on the tuning seeds. The ego's longitudinal velocity
-is ``v_x = v cos(theta)``, the neighbours' is the x component of the finite-difference velocity of
-their predicted positions; tracking uses the perpendicular offset to the nearest centreline
-segment (the paper's x and y errors to the lane centre, with the reference point the foot of the
-perpendicular); the collision distance is measured in the ego frame's axes (the Frenet frame of a
-straight road), the red-light distance as the ego's front bumper x against the stop line minus a
-margin. A lane that does not exist contributes zeros (its b is held at 0 by the solver).
+for lane k is its velocity along the lane's tangent at the ego, ``v_x = v cos(theta - theta_k)`` (an
+earlier ``v cos(theta)``, along the ego frame's x axis, made the speed terms hold the ego's current
+heading: with the small learned tracking weights the ego drifted off the road on tuning seed 5015),
+the neighbours' is the x component of the finite-difference velocity of their predicted
+positions; tracking uses the perpendicular offset to the nearest centreline segment (the paper's x
+and y errors to the lane centre, with the reference point the foot of the perpendicular); the
+collision distance is measured in the ego frame's axes (the Frenet frame of a straight road); the
+red-light hinge is on the ego's front bumper x *plus its braking distance at 4 m/s^2* against the
+stop line minus a margin (on the position alone, the optimum of the 5 s horizon reached the line
+at 7.6 m/s as the horizon ended, from 10 m/s and 40 m out), with its corner smoothed over 0.5 m
+(a sharp hinge is blind until entered: the speed terms' full Gauss-Newton steps ran the plan far
+over the line, were rejected, and the solve stalled on tuning seed 5015). A lane that does not
+exist contributes zeros (its b is held at 0 by the solver).
 """
 
 from __future__ import annotations
@@ -284,7 +293,6 @@ class StepConstants(NamedTuple):
     obs_w: torch.Tensor  # (B, N) sqrt(w_col) L_x / 2
     red_offset: torch.Tensor  # (B, 1) l / 2 - (x_stop - margin)
     w_red: torch.Tensor  # (B, 1) sqrt(w_red) where the light is red and ahead
-    w_red_grad: torch.Tensor  # (B, 1, 2) (w_red, 0)
     edge_lanes: torch.Tensor  # (B, 1, 2) the leftmost and rightmost existing lane
     edge_offset: torch.Tensor  # (B, 1, 2) w / 2 - W / 2 of those lanes
     edge_sign: torch.Tensor  # (2,) (1, -1): the left edge is crossed at d > 0, the right at d < 0
@@ -363,7 +371,6 @@ def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: 
         obs_w=sw["collision"] * lx / 2,
         red_offset=(ctx.ego_length / 2 - ctx.stop_x + consts["stop_margin"])[:, None],
         w_red=w_red,
-        w_red_grad=torch.stack((w_red, torch.zeros_like(w_red)), -1),
         edge_lanes=edge_lanes[:, None],
         # as far beyond an edge as the ego is now is allowed (ctx.edge_slack, usually 0)
         edge_offset=((ctx.ego_width / 2)[:, None] - torch.gather(ctx.lane_width, 1, edge_lanes) / 2 - ctx.edge_slack)[:, None],
@@ -392,6 +399,8 @@ def _nearest_segment(p: torch.Tensor, sc: StepConstants) -> tuple[torch.Tensor, 
     return off, n
 
 
+RED_SMOOTH = 0.5  # m: width of the red-light hinge's smooth corner
+RED_DECEL = 4.0  # m/s^2: the red-light hinge is on the stopping point at this deceleration
 LANE_ROWS = 7  # rows of StepTerms.R per lane
 # (lane, LV / NV) pairs with the overlap penalty: the current lane's leader only
 OVERLAP_PAIRS = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0]])
@@ -477,12 +486,17 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
     B, T = states.shape[:2]
     p = states[..., :2]
     th, v = states[..., 2], states[..., 3]
-    cos = torch.cos(th)
-    vx = (v * cos)[..., None]  # (B,T,1)
+    cos, sin = torch.cos(th), torch.sin(th)
     pp = p[:, :, None, None, :]  # (B,T,1,1,2)
 
     # tracking (Eq. 5): offset to the nearest segment of each lane along its unit left normal
     off, n = _nearest_segment(p, sc)  # (B,T,3), (B,T,3,2)
+    # the ego's velocity along each lane: v (cos, sin)(theta) . t_k, t_k = (n_y, -n_x) the lane's unit
+    # tangent at the ego (along the ego frame's x axis, the speed terms would hold the ego's current
+    # heading and resist turning back to the lane's)
+    t_x, t_y = n[..., 1], -n[..., 0]  # (B,T,3)
+    along = cos[..., None] * t_x + sin[..., None] * t_y  # (B,T,3): cos(theta - theta_k)
+    vx = v[..., None] * along  # (B,T,3)
     ntr = n * sc.w_track  # (B,T,3,2)
     # LV / NV distance terms sqrt(w) / sqrt(dd^2 + eps^2), (B,T,3,2)
     diff = sc.pair_pos - pp  # (B,T,3,2,2)
@@ -497,7 +511,7 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
     overlap = (sc.half - (diff * tan).sum(-1)).clamp_min(0.0)
     Rd = inv * sc.w_dist + overlap * sc.w_dist_eps
     # LV speed hinge min(0, v_LV - v_x) and NV speed hinge max(0, v_NV - v_x), (B,T,3,2)
-    dv = (sc.pair_vel - vx[..., None]) * sc.pair_sign  # > 0: the hinge is active
+    dv = (sc.pair_vel - vx[..., None]) * sc.pair_sign  # > 0: the hinge is active, (B,T,3,2)
     hinge = dv.clamp_min(0.0) * sc.w_speed
     eff = (vx - sc.speed_limit) * sc.w_eff  # (B,T,3)
     R = torch.cat((off[..., None] * ntr, Rd, hinge, eff[..., None]), -1)  # (B,T,3,7)
@@ -516,8 +530,14 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
     else:
         r_col = sc.one[..., 0] * 0
     # red-light hinge
-    over = p[..., 0] + sc.red_offset
-    r_red = over.clamp_min(0.0) * sc.w_red
+    # red-light hinge, smoothed over RED_SMOOTH metres (softplus): Gauss-Newton sees the line before
+    # the plan crosses it (a sharp hinge is blind until entered, and the speed terms' full steps ran
+    # the plan far over the line, were rejected and stalled the solve)
+    # the hinge is on the point where the ego would stop braking at RED_DECEL from that state, so a
+    # plan cannot reach the line at speed when the horizon ends
+    vpos = v.clamp_min(0.0)
+    over = (p[..., 0] + vpos * vpos / (2 * RED_DECEL) + sc.red_offset) / RED_SMOOTH
+    r_red = RED_SMOOTH * F.softplus(over) * sc.w_red
     # road edges: the ego's sides stay inside the outer edges of the outermost candidate lanes. Not
     # in the paper (lane tracking keeps its plans on the road); without it the collision hinge can
     # push a plan sideways off the road, which the testbed showed at red lights with queues.
@@ -534,8 +554,10 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
         # distance rows: dR/dp = (-sw dd / q^1.5) * (-diff / dist); zero where dd = 0
         gd = (sc.w_dist * dd * inv / q / dist)[..., None] * diff
         gd = gd + ((overlap > 0) * sc.w_dist_eps)[..., None] * tan  # d overlap / dp = t (LV), -t (NV)
-        # d vx / d(heading, v) = (-v sin, cos); the speed hinges carry -sqrt(w) * that where active
-        dvx = torch.stack((-v * torch.sin(th), cos), -1)[:, :, None, None, :]  # (B,T,1,1,2)
+        # d vx_k / d(heading, v) = (v (-sin, cos) . t_k, (cos, sin) . t_k); the speed hinges carry
+        # -sqrt(w) * that where active
+        across = -sin[..., None] * t_x + cos[..., None] * t_y  # (B,T,3)
+        dvx = torch.stack((v[..., None] * across, along), -1)[:, :, :, None, :]  # (B,T,3,1,2)
         c_vel = torch.cat(((dv > 0) * sc.w_speed_grad, sc.w_eff_col), -1)  # (B,T,3,3)
         J_lane = torch.cat((F.pad(torch.cat((nn_, gd), 3), (0, 2)), F.pad(c_vel[..., None] * dvx, (2, 0))), 3)
         if N:
@@ -543,10 +565,11 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
             d_col = torch.where((rho2_min < 1)[..., None], g_sel, 0.0)
         else:
             d_col = torch.zeros_like(p)
-        d_red = (over > 0)[..., None] * sc.w_red_grad  # (B,T,2)
+        sig_red = torch.sigmoid(over) * sc.w_red  # (B,T)
+        d_red = torch.stack((sig_red, torch.zeros_like(sig_red), torch.zeros_like(sig_red), sig_red * vpos / RED_DECEL), -1)
         n_edge = torch.gather(n, 2, edge_idx[..., None].expand(-1, -1, -1, 2))  # (B,T,2,2): d off / d p = n
         d_edge = (((e > 0) * sc.edge_sign)[..., None] * n_edge).sum(-2) * sc.sw["road_edge"]
-        dQ = F.pad(torch.stack((d_col, d_red, d_edge), -2), (0, 2))  # (B,T,3,4)
+        dQ = torch.cat((F.pad(d_col, (0, 2))[..., None, :], d_red[..., None, :], F.pad(d_edge, (0, 2))[..., None, :]), -2)  # (B,T,3,4)
         return torch.cat((J_lane.flatten(2, 3), dQ), 2)  # (B,T,24,4)
 
     return StepTerms(r, jacobian)

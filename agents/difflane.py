@@ -16,9 +16,10 @@ Variants (the paper's ablations and baselines share this loop):
                          before converging: with the learned weights lateral offsets are cheap, so
                          it keeps the predictor's initial steering, and the ego drifted off the road
                          on tuning seed 5015). With beta 1 (registered as ``difflane-track``) it
-                         converged in 95.7% of the solves on tuning seeds 5000-5039 and left the
+                         converged in 98.8% of the solves on tuning seeds 5000-5039 and left the
                          road in none, but made less progress around stalled vehicles and
-                         collided once (seed 5007: the plan changes lane faster than the pursuit).
+                         collided once (seed 5007: the plan changes lane faster than the pursuit);
+                         on the 100 held-out episodes of results/mixed-100: 99%, no failure.
 
 The neighbours' predicted futures are anchored at their current state
 (:func:`lanechange.scene.anchor_predictions`) before they reach the optimizer.

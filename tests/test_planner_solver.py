@@ -204,3 +204,29 @@ def test_train_mode_defaults_are_differentiable():
     res.trajectory[..., :2].square().mean().backward()
     assert pred.grad is not None and pred.grad.abs().sum() > 0
     assert u0.grad.abs().sum() > 0 and w.log_soft.grad.abs().sum() > 0
+
+
+def test_inference_ends_on_binary_decisions_without_raising_the_cost():
+    # one iteration at beta 0.5 leaves b half way; the final exact line search lands it on a vertex
+    scenes = random_batch(40, seed=7)
+    pred, u0, b0 = constant_velocity_prediction(scenes), torch.zeros(40, T, 2), random_b_init(scenes, 7)
+    res = solve(scenes, pred, u0, b0, iterations=1)
+    assert _compliant(res).all()
+    # the train-mode path has no line search: the same iteration, evaluated there, costs no less
+    same = solve(scenes, pred, u0, b0, mode="train", beta=0.5, iterations=1)
+    assert (res.final_cost <= same.final_cost.detach() + 1e-3).all()
+    assert (res.final_cost < same.final_cost.detach() - 1e-3).any()
+
+
+def test_halving_a_rejected_step_helps_some_solves_and_rarely_costs(monkeypatch):
+    import lanechange.planner.solver as solver_module
+
+    scenes = random_batch(60, seed=1)
+    args = (scenes, constant_velocity_prediction(scenes), torch.zeros(60, T, 2), random_b_init(scenes, 1))
+    with_retry = solve(*args)
+    monkeypatch.setattr(solver_module, "BACKTRACKS", 0)
+    without = solve(*args)
+    better = with_retry.final_cost < without.final_cost - 1e-3
+    worse = with_retry.final_cost > without.final_cost * 1.01 + 1e-3
+    assert better.float().mean() >= 0.05  # measured: 10% of these scenes end lower
+    assert worse.float().mean() <= 0.05  # (a different path can end in another local minimum)

@@ -14,8 +14,6 @@ neighbour trajectories (B, N, T, 3) into the tensors the objective reads:
   difference starts from the neighbour's current position in the scene);
 * every neighbour's predicted position and size, for the collision hinge, and, for a neighbour in
   the ego's path now, which side of the ego it is on (a plan may not pass *through* it);
-* how far the ego is beyond the candidate lanes' outer edges now (the road-edge term allows that
-  much: a DIPP reference lane next to the ego does not put the ego off the road);
 * the stop line, active only where the signal is red and the line lies ahead.
 
 A neighbour belongs to lane k when its lateral distance to the lane's centreline is at most half
@@ -99,8 +97,6 @@ class PlannerContext:
     obs_mask        (B, N)       bool
     obs_side        (B, N)       +1 / -1: the neighbour is in the ego's path now (laterally within
                                  the two half-widths) and ahead / behind it; 0 otherwise
-    edge_slack      (B, 2)       how far the ego's left / right side is beyond the outer edge of the
-                                 leftmost / rightmost candidate lane now (>= 0; usually 0)
     stop_x          (B,)         x of the stop line
     stop_active     (B,)         bool: red signal and the line ahead of the ego
     """
@@ -124,7 +120,6 @@ class PlannerContext:
     obs_size: torch.Tensor
     obs_mask: torch.Tensor
     obs_side: torch.Tensor
-    edge_slack: torch.Tensor
     stop_x: torch.Tensor
     stop_active: torch.Tensor
 
@@ -203,18 +198,6 @@ class PlannerContext:
         with torch.no_grad():
             inline = now[..., 1].abs() < (scene.ego_size[:, None, 1] + scene.neighbor_size[..., 1]) / 2
             obs_side = torch.where(inline, torch.where(now[..., 0] >= 0, 1.0, -1.0), 0.0).to(dtype)
-            ego_off = lateral_offsets(torch.zeros(B, 1, 2, dtype=dtype, device=now.device), lanes)[..., 0]  # (B,3)
-            rows = torch.arange(B, device=now.device)
-            left = torch.where(lane_mask[:, 0], 0, 1)
-            right = torch.where(lane_mask[:, 2], 2, 1)
-            half_w = scene.ego_size[:, 1] / 2
-            edge_slack = torch.stack(
-                (
-                    (ego_off[rows, left] + half_w - scene.lane_width[rows, left] / 2).clamp_min(0.0),
-                    (-ego_off[rows, right] + half_w - scene.lane_width[rows, right] / 2).clamp_min(0.0),
-                ),
-                -1,
-            )
         stop_active = scene.stop_line_mask & scene.signal_red & (scene.stop_line[:, 0] > 0)
         return PlannerContext(
             x0=ego,
@@ -236,7 +219,6 @@ class PlannerContext:
             obs_size=scene.neighbor_size,
             obs_mask=present,
             obs_side=obs_side,
-            edge_slack=edge_slack,
             stop_x=scene.stop_line[:, 0],
             stop_active=stop_active,
         )

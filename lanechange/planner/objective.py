@@ -109,7 +109,7 @@ from torch import nn
 
 from lanechange.dynamics import rollout
 
-from .context import PlannerContext, PlannerInputError, check_tensor
+from .context import PlannerContext, PlannerInputError, check_tensor, lateral_offsets
 
 # ---------------------------------------------------------------------- weights
 SOFT_WEIGHTS: dict[str, float] = {
@@ -294,7 +294,7 @@ class StepConstants(NamedTuple):
     red_offset: torch.Tensor  # (B, 1) l / 2 - (x_stop - margin)
     w_red: torch.Tensor  # (B, 1) sqrt(w_red) where the light is red and ahead
     edge_lanes: torch.Tensor  # (B, 1, 2) the leftmost and rightmost existing lane
-    edge_offset: torch.Tensor  # (B, 1, 2) w / 2 - W / 2 of those lanes
+    edge_offset: torch.Tensor  # (B, 1, 2) w / 2 - W / 2 of those lanes, less the ego's current excess
     edge_sign: torch.Tensor  # (2,) (1, -1): the left edge is crossed at d > 0, the right at d < 0
     w_comfort: torch.Tensor  # (2,) sqrt(w_a), sqrt(w_delta)
     w_comfort2: torch.Tensor  # (2,) w_a, w_delta
@@ -338,6 +338,13 @@ def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: 
     # red light and road edges
     w_red = (sw["red_light"] * ctx.stop_active.to(dtype))[:, None]
     edge_lanes = torch.stack((torch.where(ctx.lane_mask[:, 0], 0, 1), torch.where(ctx.lane_mask[:, 2], 2, 1)), -1)  # (B,2)
+    edge_offset = (ctx.ego_width / 2)[:, None] - torch.gather(ctx.lane_width, 1, edge_lanes) / 2  # (B,2)
+    edge_sign = _const((1.0, -1.0), dtype, dev)
+    # as far beyond an edge as the ego is now is allowed (usually 0): the edge term at the ego's
+    # current position, so a DIPP reference lane next to the ego does not put it off the road
+    with torch.no_grad():
+        ego_off = lateral_offsets(torch.zeros(B, 1, 2, dtype=dtype, device=dev), ctx.lanes)[..., 0]  # (B,3)
+        edge_slack = (torch.gather(ego_off, 1, edge_lanes) * edge_sign + edge_offset).clamp_min(0.0)
     w_c = torch.stack((sw["acceleration"], sw["steering"]))
     return StepConstants(
         sw=sw,
@@ -372,9 +379,8 @@ def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: 
         red_offset=(ctx.ego_length / 2 - ctx.stop_x + consts["stop_margin"])[:, None],
         w_red=w_red,
         edge_lanes=edge_lanes[:, None],
-        # as far beyond an edge as the ego is now is allowed (ctx.edge_slack, usually 0)
-        edge_offset=((ctx.ego_width / 2)[:, None] - torch.gather(ctx.lane_width, 1, edge_lanes) / 2 - ctx.edge_slack)[:, None],
-        edge_sign=_const((1.0, -1.0), dtype, dev),
+        edge_offset=(edge_offset - edge_slack)[:, None],
+        edge_sign=edge_sign,
         w_comfort=w_c,
         w_comfort2=w_c * w_c,
         comfort_diag=torch.diag_embed((w_c * w_c).repeat(T)),

@@ -285,8 +285,7 @@ class StepConstants(NamedTuple):
     w_eff_col: torch.Tensor  # (B, T, 3, 1) the same, expanded
     speed_limit: torch.Tensor  # (B, 1, 3)
     obs_pos: torch.Tensor  # (B, T, N, 2) every neighbour (N may be 0), for the collision hinge
-    obs_lo: torch.Tensor  # (B, 1, N, 2) bounds of the offset: the longitudinal one keeps its side
-    obs_hi: torch.Tensor  # (B, 1, N, 2)
+    obs_lo: torch.Tensor  # (B, 1, N, 2) lower bound of the offset: 0 longitudinally for a vehicle ahead in the path
     obs_inv_l: torch.Tensor  # (B, 1, N, 2) 1 / L_x, 1 / L_y
     obs_mask: torch.Tensor  # (B, 1, N) bool
     obs_grad: torch.Tensor  # (B, 1, N, 2) sqrt(w_col) (1 / L_x, L_x / L_y^2): d r_col / d p per offset
@@ -369,7 +368,6 @@ def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: 
         speed_limit=ctx.speed_limit[:, None],
         obs_pos=ctx.obs_pos.transpose(1, 2),
         obs_lo=torch.stack((torch.where(side > 0, zero, -inf), -inf), -1)[:, None],
-        obs_hi=torch.stack((inf, inf), -1)[:, None],
         obs_inv_l=torch.stack((1 / lx, 1 / ly), -1)[:, None],
         # a vehicle behind the ego in its path is left out: it follows the ego (and brakes for it);
         # its predicted future running into the ego made the plan dodge sideways, off the road
@@ -528,7 +526,7 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
         # no passing *through* a vehicle ahead in the ego's path now: the longitudinal offset stays
         # >= 0, so inside the ellipse the hinge pushes the plan back (or sideways), never through;
         # vehicles in other lanes may be passed, and merged behind or before
-        cdiff = torch.clamp(sc.obs_pos - pp[:, :, 0], sc.obs_lo, sc.obs_hi)  # (B,T,N,2)
+        cdiff = torch.maximum(sc.obs_pos - pp[:, :, 0], sc.obs_lo)  # (B,T,N,2)
         z = cdiff * sc.obs_inv_l
         rho2 = torch.where(sc.obs_mask, (z * z).sum(-1), 1e6)
         rho2_min, idx = rho2.min(dim=-1)  # (B,T)

@@ -6,7 +6,7 @@ import pytest
 import torch
 from planner_scenes import random_b_init, random_batch
 
-from lanechange.planner import PlannerContext, PlannerWeights, solve
+from lanechange.planner import PlannerContext, PlannerWeights, solve, solve_lane_starts
 from lanechange.planner.reference import scipy_least_squares
 from lanechange.planner.solver import initial_decisions
 from lanechange.scene import constant_velocity_prediction, make_straight_scene
@@ -230,3 +230,46 @@ def test_halving_a_rejected_step_helps_some_solves_and_rarely_costs(monkeypatch)
     worse = with_retry.final_cost > without.final_cost * 1.01 + 1e-3
     assert better.float().mean() >= 0.05  # measured: 10% of these scenes end lower
     assert worse.float().mean() <= 0.05  # (a different path can end in another local minimum)
+
+
+def test_lane_starts_find_the_lane_change_a_lane_keeping_start_misses():
+    # behind a slow leader at its speed, with a free faster lane on the left: from lane keeping the
+    # first decision step sees the plan still in the current lane and keeps it; the start in the
+    # left lane ends in it, at a lower cost, and solve_lane_starts returns that one
+    scene = make_straight_scene(12.0, neighbors=[(20, 0, 12)], speed_limits=(28, 25, 25), lanes_available=(True, True, False))
+    pred = constant_velocity_prediction(scene)
+    keep = torch.tensor([[0.0, 1.0, 0.0]])
+    single = solve(scene, pred, torch.zeros(1, T, 2), keep)
+    best = solve_lane_starts(scene, pred, torch.zeros(1, T, 2), keep)
+    assert single.alpha_star.item() == 0
+    assert best.alpha_star.item() == -1 and best.trajectory[0, -1, 1].item() > 3.0
+    assert best.final_cost.item() < 0.7 * single.final_cost.item()
+    assert best.b_init[0, :, 0].min().item() > 0.9  # the start that won: the left lane's vertex
+
+
+def test_lane_starts_solve_each_element_of_a_batch_and_skip_missing_lanes():
+    scenes = random_batch(6, seed=3)
+    pred = constant_velocity_prediction(scenes)
+    b0 = random_b_init(scenes, seed=3)
+    u0 = torch.zeros(6, T, 2)
+    best = solve_lane_starts(scenes, pred, u0, b0)
+    alone = solve(scenes, pred, u0, b0)
+    assert best.controls.shape == (6, T, 2) and best.decisions.shape == (6, T, 3)
+    assert (best.final_cost <= alone.final_cost + 1e-6).all()  # the predicted start is one of the starts
+    assert (best.decisions[~scenes.lane_mask[:, None, :].expand(-1, T, -1)] == 0).all()
+    with pytest.raises(ValueError, match="b_init"):
+        solve_lane_starts(scenes, pred, u0, b0[:, None].expand(-1, T, -1))
+
+
+def test_training_after_inference_in_one_process():
+    # the inference path runs under torch.inference_mode; the constants it caches (made on first use)
+    # must still be usable by a later differentiable solve (a horizon no other test uses: fresh caches)
+    scene = make_straight_scene(15.0, neighbors=[(25, 0, 10)]).to(dtype=torch.float64)
+    pred = constant_velocity_prediction(scene, steps=7)
+    u0 = torch.zeros(1, 7, 2, dtype=torch.float64)
+    b0 = torch.tensor([[0.2, 0.6, 0.2]], dtype=torch.float64)
+    solve(scene, pred, u0, b0, mode="infer")
+    u_req = u0.clone().requires_grad_(True)
+    res = solve(scene, pred, u_req, b0, mode="train")
+    res.final_cost.sum().backward()
+    assert u_req.grad is not None and torch.isfinite(u_req.grad).all() and u_req.grad.abs().sum() > 0

@@ -6,6 +6,7 @@ Public API::
     r = objective_residuals(u, b, ctx, weights)                  # (B, M), cost = (r**2).sum(-1)
     terms = objective_terms(u, b, ctx, weights)                  # name -> (B,) cost
     plan = solve(scene, predictions, u_init, b_init, weights, mode="infer")   # PlanResult
+    plan = solve_lane_starts(scene, predictions, u_init, b_init, weights)   # one start per lane, best kept
     alpha = decision_from_b(plan.decisions)                      # (B,) in {-1, 0, 1}
 """
 
@@ -22,7 +23,7 @@ from .objective import (
     objective_terms,
     residuals_from_root,
 )
-from .solver import INFER_DEFAULTS, TRAIN_DEFAULTS, PlanResult, decision_from_b, dense_jacobian, rollout_jacobian, solve
+from .solver import INFER_DEFAULTS, TRAIN_DEFAULTS, PlanResult, decision_from_b, dense_jacobian, rollout_jacobian, solve, solve_lane_starts
 
 __all__ = [
     "HARD_WEIGHTS",
@@ -44,4 +45,5 @@ __all__ = [
     "residuals_from_root",
     "rollout_jacobian",
     "solve",
+    "solve_lane_starts",
 ]

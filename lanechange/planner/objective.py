@@ -251,8 +251,10 @@ class Local(NamedTuple):
 
 @functools.lru_cache(maxsize=32)
 def _const(values: tuple[float, ...], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """A small constant tensor, made once per dtype and device."""
-    return torch.tensor(values, dtype=dtype, device=device)
+    """A small constant tensor, made once per dtype and device (a normal tensor even when first made
+    under the solver's inference mode, so that training may use it too)."""
+    with torch.inference_mode(False):
+        return torch.tensor(values, dtype=dtype, device=device)
 
 
 class StepConstants(NamedTuple):

@@ -1,14 +1,9 @@
 """Batched solver over the controls and the relaxed decisions (paper Sec. IV-B).
 
 Variables per batch element: the controls u (T x 2) and the decisions b (T x 3). Each iteration is
-one block Gauss-Seidel sweep, decisions first, with the paper's step size beta for both blocks:
+one block Gauss-Seidel sweep, controls first, with the paper's step size beta for both blocks:
 
-1. **decisions** -- a conditional-gradient (Frank-Wolfe) step at the current controls,
-   :func:`decision_step`: b(t) moves by beta towards the vertex that minimises the linearised
-   objective of step t. At fixed controls the decision part of the objective is exactly linear
-   lane costs plus the concave binary term, so the step never raises the cost and b reaches a
-   vertex as (1 - beta)^n (in inference the last step is an exact line search, see ``_solve``);
-2. **controls** -- a damped Gauss-Newton step at the new decisions: roll the bicycle model out
+1. **controls** -- a damped Gauss-Newton step at the current decisions: roll the bicycle model out
    (:func:`lanechange.dynamics.rollout`), take its Jacobian ``G = dx(t)/du(j)`` in closed form
    (:func:`rollout_jacobian`; lower triangular in time: a control acts on later states only),
    evaluate the decision-independent residual pieces of every step and their analytic state
@@ -19,6 +14,16 @@ one block Gauss-Seidel sweep, decisions first, with the paper's step size beta f
    adapted per element: a step that does not lower the cost is rejected and lambda grows, so the
    current iterate is always the best one so far). A non-finite step (or a failed factorisation)
    keeps the last good iterate and sets ``failed``.
+2. **decisions** -- a conditional-gradient (Frank-Wolfe) step at the new controls,
+   :func:`decision_step`: b(t) moves by beta towards the vertex that minimises the linearised
+   objective of step t. At fixed controls the decision part of the objective is exactly linear
+   lane costs plus the concave binary term, so the step never raises the cost and b reaches a
+   vertex as (1 - beta)^n (in inference the last step is an exact line search, see ``_solve``).
+
+Controls first: the decisions' first step then judges each lane at a plan that has already moved
+towards the initial decision. Decisions first (this solver's first order), a start in another lane
+was judged at the initial controls, which are still in the current lane, where that lane costs its
+whole tracking error, and it fell back at once (see :func:`solve_lane_starts`).
 
 Why not Gauss-Newton on the decisions too (what this solver did first, on s = sqrt(b), with a
 projection onto sum(b) = 1): measured on 200 random scenes, only ~80% ended with every b within
@@ -38,7 +43,7 @@ scenes, and the final objective is lower (median 88 vs 105 on the test batch).
 differentiable: gradients reach the initial controls and decision, the predictions and the
 learnable weights; the vertex each decision step heads for is a discrete choice, so the decisions'
 gradient flows through the convex combination and the controls, not through that choice);
-``mode="infer"`` runs under ``torch.no_grad`` and stops once every element has converged (relative
+``mode="infer"`` runs under ``torch.inference_mode`` (no autograd bookkeeping at all) and stops once every element has converged (relative
 cost decrease below ``ftol`` and every b(t) within 0.01 of its vertex).
 """
 
@@ -154,8 +159,10 @@ def rollout_jacobian(x0: torch.Tensor, u: torch.Tensor, states: torch.Tensor, dt
 
 @functools.lru_cache(maxsize=16)
 def _tril(T: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """(T, 1, T, 1): 1 where t >= j (a control acts on later states only)."""
-    return torch.ones(T, T, dtype=dtype, device=device).tril()[:, None, :, None]
+    """(T, 1, T, 1): 1 where t >= j (a control acts on later states only); a normal tensor even
+    when first made under inference mode (see ``_const``)."""
+    with torch.inference_mode(False):
+        return torch.ones(T, T, dtype=dtype, device=device).tril()[:, None, :, None]
 
 
 # ---------------------------------------------------------------------- linear algebra
@@ -312,9 +319,64 @@ def solve(
         raise PlannerInputError(f"iterations must be >= 0, got {iterations}")
     context = _check_inputs(scene, predictions, u_init, b_init, context)
     if mode == "infer":
-        with torch.no_grad():
+        with torch.inference_mode():
             return _solve(context, u_init, b_init, weights, beta, iterations, ftol, damping, b_floor, train=False)
     return _solve(context, u_init, b_init, weights, beta, iterations, ftol, damping, b_floor, train=True)
+
+
+def solve_lane_starts(
+    scene: Scene,
+    predictions: torch.Tensor,
+    u_init: torch.Tensor,
+    b_init: torch.Tensor,
+    weights: PlannerWeights | dict | None = None,
+    beta: float | None = None,
+    iterations: int | None = None,
+) -> PlanResult:
+    """Inference from one decision start per available lane; the lowest final cost wins.
+
+    Not in the paper (Algorithm 1 starts from the predicted decision only). Each element is solved,
+    in one batch, from ``b_init`` itself and from the vertex of every other available lane, all
+    with the same initial controls ``u_init``; the result of the start that ends with the lowest
+    cost is returned (a failed start never wins unless all fail). Why: from the predicted lane
+    keeping, the first decision step sees the plan still in the current lane, where every other
+    lane costs its full tracking error and its follower's speed penalty, so a lane change that the
+    objective prefers is never reached (tuning seed 5001: behind a leader at 10 m/s, the start in
+    the free faster lane ends at cost 355 against the lane keeping's 462; from the prediction the
+    solve never leaves the lane). Each solve steps the controls before the decisions, so a start's
+    lane is tried by the controls before the decision step judges it.
+
+    ``b_init`` is (B, 3). The returned ``b_init`` is the start that won.
+    """
+    check_tensor("b_init", b_init, (scene.batch_size, 3), scene.ego_history.dtype)
+    mask = scene.lane_mask
+    first = b_init.argmax(-1)
+    owners, starts = [], []
+    for i in range(scene.batch_size):
+        for k in range(3):
+            if bool(mask[i, k]) or k == int(first[i]):
+                owners.append(i)
+                starts.append(b_init[i] if k == int(first[i]) else torch.nn.functional.one_hot(torch.tensor(k), 3).to(b_init))
+    idx = torch.tensor(owners)
+    res = solve(scene[idx], predictions[idx], u_init[idx], torch.stack(starts), weights, mode="infer", beta=beta, iterations=iterations)
+    cost = torch.where(res.failed | ~torch.isfinite(res.final_cost), torch.full_like(res.final_cost, float("inf")), res.final_cost)
+    best = []
+    for i in range(scene.batch_size):
+        rows = (idx == i).nonzero().squeeze(-1)
+        best.append(int(rows[cost[rows].argmin()]) if bool(torch.isfinite(cost[rows]).any()) else int(rows[0]))
+    pick = torch.tensor(best)
+    return PlanResult(
+        controls=res.controls[pick],
+        trajectory=res.trajectory[pick],
+        decisions=res.decisions[pick],
+        alpha_star=res.alpha_star[pick],
+        cost_terms={k: v[pick] for k, v in res.cost_terms.items()},
+        final_cost=res.final_cost[pick],
+        iterations=res.iterations[pick],
+        converged=res.converged[pick],
+        failed=res.failed[pick],
+        b_init=res.b_init[pick],
+    )
 
 
 def _where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -356,11 +418,8 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
     iters = torch.zeros(B, dtype=torch.long, device=u.device)
     for it in range(iterations):
         active = ~done
-        # 1. decisions: a conditional-gradient step at the current controls (never raises the cost)
-        b_new, gap = decision_step(b, st.lane_cost, lane_mask, w_bi, beta)
-        b = _where(active, b_new, b)
-        cost_b = total_cost(st, u, b, sc)
-        # 2. controls: a damped Gauss-Newton step at the new decisions, kept only if it lowers the cost
+        cost_start = cost
+        # 1. controls: a damped Gauss-Newton step at the current decisions, kept only if it lowers the cost
         G = rollout_jacobian(ctx.x0, u, states)
         A, g = normal_equations(G, st, b, u, sc)
         du, ok = damped_step(A, g, lam)
@@ -371,7 +430,7 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
         last = it == iterations - 1
         st_new = step_terms(states_new, sc, jac=not last)
         cost_new = total_cost(st_new, u_new, b, sc)
-        accept = ok & torch.isfinite(cost_new) & (cost_new <= cost_b) & active
+        accept = ok & torch.isfinite(cost_new) & (cost_new <= cost) & active
         backtracked = torch.zeros_like(accept)
         for _ in range(0 if train else BACKTRACKS):
             # inference: a rejected step is halved and retried within the iteration (a hinge that is
@@ -384,24 +443,28 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
             states_try = rollout(ctx.x0, u_try)
             st_try = step_terms(states_try, sc, jac=not last)
             cost_try = total_cost(st_try, u_try, b, sc)
-            good = retry & torch.isfinite(cost_try) & (cost_try <= cost_b)
+            good = retry & torch.isfinite(cost_try) & (cost_try <= cost)
             u_new, states_new = _where(good, u_try, u_new), _where(good, states_try, states_new)
             st_new, cost_new = _select_terms(good, st_try, st_new), torch.where(good, cost_try, cost_new)
             accept, backtracked = accept | good, backtracked | good
-        # converged: every b(t) is within b_tol of its vertex and either the accepted iteration
-        # lowered the cost by at most ftol (relative), or the step was rejected and the Gauss-Newton
-        # model itself promises at most that much (the damped step's predicted decrease, scaled by
-        # (1 + lambda) to bound the undamped one's): a stationary point of the controls' problem
+        # a rejected step where the Gauss-Newton model itself promises at most ftol (the damped step's
+        # predicted decrease, scaled by (1 + lambda) to bound the undamped one's) is a stationary point
+        # of the controls' problem
         pred = -beta * (g * du).sum(-1) - 0.5 * beta * beta * (du * (A @ du[..., None]).squeeze(-1)).sum(-1)
-        stationary = ok & active & ~accept & ((1 + lam) * pred <= ftol * cost_b)
-        conv_now = (gap <= b_tol) & ((accept & ((cost - cost_new) <= ftol * cost)) | stationary)
+        stationary = ok & active & ~accept & ((1 + lam) * pred <= ftol * cost)
         u = _where(accept, u_new, u)
         states = _where(accept, states_new, states)
         st = _select_terms(accept, st_new, st)  # (the last iteration keeps R and Q only)
-        cost = torch.where(accept, cost_new, torch.where(active, cost_b, cost))
         lam_up = torch.where(accept, 2.0, 10.0)  # a step that had to be halved: the model was optimistic
         lam = torch.where(accept & ~backtracked, (lam * 0.3).clamp_min(1e-6), torch.where(active, (lam * lam_up).clamp_max(1e6), lam))
         failed = failed | (active & ~ok)
+        # 2. decisions: a conditional-gradient step at the new controls (never raises the cost)
+        b_new, gap = decision_step(b, st.lane_cost, lane_mask, w_bi, beta)
+        b = _where(active, b_new, b)
+        cost = torch.where(active, total_cost(st, u, b, sc), cost)
+        # converged: every b(t) is within b_tol of its vertex and either the iteration lowered the
+        # cost by at most ftol (relative) or the controls' step was rejected at a stationary point
+        conv_now = (gap <= b_tol) & ((accept & ((cost_start - cost) <= ftol * cost_start)) | stationary)
         iters = iters + active.long()
         done = done | conv_now
         if not train and bool(done.all()):

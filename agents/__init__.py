@@ -34,6 +34,9 @@ def _il_opt(checkpoint: str | Path | None = None) -> Agent:
 AGENTS: dict[str, Callable[..., Agent]] = {
     "idm": lambda checkpoint=None: IDMAgent(),
     "difflane": _difflane(),
+    # the paper's settings: one solve from the predicted decision (Algorithm 1), beta 0.5; difflane
+    # solves from every lane's start with beta 1 (agents/difflane.py says why)
+    "difflane-single-start": _difflane(starts="predicted", beta=None, name="difflane-single-start"),
     "difflane-no-decision-init": _difflane(decision_init=False, name="difflane-no-decision-init"),
     "difflane-no-action-init": _difflane(action_init=False, name="difflane-no-action-init"),
     "difflane-fixed-weights": _difflane(fixed_weights=True, name="difflane-fixed-weights"),
@@ -41,8 +44,8 @@ AGENTS: dict[str, Callable[..., Agent]] = {
     "dipp": _difflane(reference_lane=True, name="dipp"),
     "difflane-wbi1-weq1000": _difflane(constraint_weights={"binary": 1.0, "equality": 1000.0}, name="difflane-wbi1-weq1000"),
     "difflane-wbi10-weq100": _difflane(constraint_weights={"binary": 10.0, "equality": 100.0}, name="difflane-wbi10-weq100"),
-    # not in the paper: beta 1 and pure pursuit of the planned path instead of the first control
-    "difflane-track": _difflane(execute="track", beta=1.0, name="difflane-track"),
+    # not in the paper: pure pursuit of the planned path instead of the first control
+    "difflane-track": _difflane(execute="track", name="difflane-track"),
     "il": _il,
     "il-opt": _il_opt,
     "ppo": lambda checkpoint=None: __import__("agents.ppo", fromlist=["PPOAgent"]).PPOAgent(checkpoint),  # lazy: SB3 loads on use

@@ -1,5 +1,19 @@
 """difflane: the paper's agent. Scene -> predictor -> optimizer (inference mode) -> first control.
 
+Two settings of the default agent are not the paper's, both measured on the tuning seeds
+5000-5039 (`python -m lanechange.evaluate --agents idm,difflane,difflane-single-start --episodes 40
+--seed 5000`; progress in m, idm 543):
+    starts="lanes"       one solve per available lane in one batch, from the predicted decision and
+                         from every other lane's vertex; the lowest final cost wins
+                         (:func:`lanechange.planner.solve_lane_starts`, which says why). From the
+                         predicted decision alone (the paper's Algorithm 1, ``starts="predicted"``)
+                         the solve almost never left the current lane: 538 m vs 595 m.
+    beta=1.0             the solver's step size; the paper's 0.5 (the solver's inference default)
+                         converged in 56% of the solves within the 10 iterations, 1.0 in 99%, at
+                         the same progress (596 m). The Levenberg-Marquardt damping and the
+                         step's acceptance test already keep each step from raising the cost.
+``difflane-single-start`` is the paper's own setting (one start, beta 0.5), for comparison.
+
 Variants (the paper's ablations and baselines share this loop):
     decision_init=False  the optimizer starts from lane keeping instead of the predicted decision
     action_init=False    the optimizer starts from zero controls instead of the predicted ones
@@ -12,14 +26,11 @@ Variants (the paper's ablations and baselines share this loop):
                          drive to at this step
     execute="track"      not in the paper: instead of the first planned control, pure pursuit of the
                          planned path 1.5 s ahead and the acceleration that reaches the planned speed
-                         0.5 s ahead (the first control is poorly determined when the solve stops
-                         before converging: with the learned weights lateral offsets are cheap, so
-                         it keeps the predictor's initial steering, and the ego drifted off the road
-                         on tuning seed 5015). With beta 1 (registered as ``difflane-track``) it
-                         converged in 98.8% of the solves on tuning seeds 5000-5039 and left the
-                         road in none, but made less progress around stalled vehicles and
-                         collided once (seed 5007: the plan changes lane faster than the pursuit);
-                         on the 100 held-out episodes of results/mixed-100: 99%, no failure.
+                         0.5 s ahead (registered as ``difflane-track``). The first control of a
+                         solve that stops before converging is poorly determined (with the learned
+                         weights lateral offsets are cheap, so it keeps the predictor's initial
+                         steering); the pursuit follows the plan's shape instead. Tuning seeds:
+                         622 m, against the first control's 596 m.
 
 The neighbours' predicted futures are anchored at their current state
 (:func:`lanechange.scene.anchor_predictions`) before they reach the optimizer.
@@ -44,6 +55,8 @@ COMPLIANCE_TOL_SUM = 0.01
 
 
 EXECUTE_MODES = ("first-control", "track")
+START_MODES = ("lanes", "predicted")
+AGENT_BETA = 1.0  # the solver's step size in closed loop (None: the paper's inference default, 0.5)
 TRACK_LOOKAHEAD_S = 1.5  # pure pursuit of the planned path at this preview time...
 TRACK_MIN_LOOKAHEAD_M = 10.0  # ...but at least this far ahead
 TRACK_SPEED_S = 0.5  # acceleration: reach the planned speed at this preview time
@@ -89,8 +102,9 @@ class DiffLaneAgent:
         constraint_weights: dict[str, float] | None = None,
         reference_lane: bool = False,
         iterations: int | None = None,
-        beta: float | None = None,
+        beta: float | None = AGENT_BETA,
         execute: str = "first-control",
+        starts: str = "lanes",
         name: str | None = None,
     ) -> None:
         from lanechange.planner import PlannerWeights
@@ -98,6 +112,8 @@ class DiffLaneAgent:
 
         if execute not in EXECUTE_MODES:
             raise ValueError(f"execute must be one of {EXECUTE_MODES}, got {execute!r}")
+        if starts not in START_MODES:
+            raise ValueError(f"starts must be one of {START_MODES}, got {starts!r}")
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not path.exists():
             raise FileNotFoundError(
@@ -113,7 +129,7 @@ class DiffLaneAgent:
             self.weights = PlannerWeights(soft=learned, hard=constraint_weights, learnable=False)
         self.reference_lane = reference_lane
         self.decision_init, self.action_init, self.cv_prediction = decision_init, action_init, cv_prediction
-        self.iterations, self.beta, self.execute = iterations, beta, execute
+        self.iterations, self.beta, self.execute, self.starts = iterations, beta, execute, starts
         if name:
             self.name = name
         self.plan_info: PlanInfo | None = None
@@ -123,10 +139,10 @@ class DiffLaneAgent:
         self.plan_info = None
         self.log: list[tuple[int, int, int, bool, bool, bool]] = []  # lane, alpha_init, alpha*, converged, compliant, failed
 
-    @torch.no_grad()
-    def plan(self, scene):
-        """Predict and optimize for a Scene batch; returns (plan result, predictions, initial decision)."""
-        from lanechange.planner import solve
+    @torch.inference_mode()
+    def predict(self, scene):
+        """The predictor's most likely future: (neighbour predictions, initial controls, initial
+        decision), with this variant's changes (anchoring, constant velocity, zeroed inits)."""
         from lanechange.scene import anchor_predictions, constant_velocity_prediction
 
         ml = self.model(scene).most_likely()
@@ -140,8 +156,20 @@ class DiffLaneAgent:
         if not self.decision_init:
             d0 = torch.zeros_like(d0)
             d0[:, 1] = 1.0
-        result = solve(scene, preds, u0, d0, self.weights, mode="infer", iterations=self.iterations, beta=self.beta)
-        return result, preds, d0
+        return preds, u0, d0
+
+    def optimize(self, scene, preds, u0, d0):
+        """The optimizer in inference mode, from this variant's starts: a PlanResult."""
+        from lanechange.planner import solve, solve_lane_starts
+
+        if self.starts == "lanes":
+            return solve_lane_starts(scene, preds, u0, d0, self.weights, iterations=self.iterations, beta=self.beta)
+        return solve(scene, preds, u0, d0, self.weights, mode="infer", iterations=self.iterations, beta=self.beta)
+
+    def plan(self, scene):
+        """Predict and optimize for a Scene batch; returns (plan result, predictions, initial decision)."""
+        preds, u0, d0 = self.predict(scene)
+        return self.optimize(scene, preds, u0, d0), preds, d0
 
     def act(self, env, obs) -> np.ndarray:
         from envs.scene_extraction import scene_from_env

@@ -42,6 +42,7 @@ PRESETS: dict[str, list[str]] = {
         "il-opt",
         "dipp",
         "difflane",
+        "difflane-single-start",
         "difflane-no-decision-init",
         "difflane-no-action-init",
         "difflane-fixed-weights",

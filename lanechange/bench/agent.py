@@ -25,7 +25,6 @@ def run(args: argparse.Namespace) -> dict:
 
     from envs.scene_extraction import scene_from_env
     from lanechange.harness import make_agent_env
-    from lanechange.planner import solve
 
     torch.set_num_threads(args.threads)
     agent, env = make_agent_env("difflane", args.scenario, checkpoint=args.checkpoint)
@@ -38,14 +37,13 @@ def run(args: argparse.Namespace) -> dict:
         action = agent.act(env, obs)
         step_ms.append(1000 * (time.perf_counter() - t0))
         scene = scene_from_env(env)
-        with torch.no_grad():
-            t0 = time.perf_counter()
-            ml = agent.model(scene).most_likely()
-            predictor_ms.append(1000 * (time.perf_counter() - t0))
-            t0 = time.perf_counter()
-            result = solve(scene, ml.neighbor_futures, ml.ego_controls, ml.decision_probs, agent.weights, mode="infer")
-            planner_ms.append(1000 * (time.perf_counter() - t0))
-            iterations.append(int(result.iterations[0]))
+        t0 = time.perf_counter()
+        preds, u0, d0 = agent.predict(scene)
+        predictor_ms.append(1000 * (time.perf_counter() - t0))
+        t0 = time.perf_counter()
+        result = agent.optimize(scene, preds, u0, d0)  # the agent's own starts (one per lane)
+        planner_ms.append(1000 * (time.perf_counter() - t0))
+        iterations.append(int(result.iterations[0]))
         obs, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             episode += 1

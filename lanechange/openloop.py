@@ -33,12 +33,18 @@ def plan_collisions(traj: torch.Tensor, scene: Scene) -> torch.Tensor:
 
 
 def plan_off_route(traj: torch.Tensor, scene: Scene) -> torch.Tensor:
-    """(B,) bool: at some step the plan is more than half a lane from every available lane centre."""
-    lanes = scene.lanes[..., :2]  # (B, 3, P, 2)
-    d = torch.cdist(traj[:, None, :, :2].expand(-1, 3, -1, -1).reshape(-1, traj.shape[1], 2), lanes.reshape(-1, lanes.shape[2], 2))
-    nearest = d.min(-1).values.reshape(traj.shape[0], 3, traj.shape[1])
-    nearest = torch.where(scene.lane_mask[:, :, None], nearest, torch.full_like(nearest, float("inf")))
-    return (nearest.min(1).values > scene.lane_width.max(-1).values[:, None] / 2).any(-1)
+    """(B,) bool: at some step the plan is more than half a lane from every available lane centre
+    (the perpendicular distance to the centreline's nearest segment, as the planner measures it).
+
+    (A first version measured the distance to the nearest polyline *point*: with points 4 m apart
+    and lanes 4 m wide, a plan on a centreline midway between two points was already 2 m away, and
+    off route at any lateral offset.)"""
+    from lanechange.planner.context import lateral_offsets
+
+    offsets = lateral_offsets(traj[..., :2], scene.lanes).abs()  # (B, 3, T)
+    offsets = torch.where(scene.lane_mask[:, :, None], offsets, torch.full_like(offsets, float("inf")))
+    half = scene.lane_width[:, :, None] / 2
+    return (offsets > half).all(1).any(-1)
 
 
 def open_loop_metrics(

@@ -247,3 +247,19 @@ def test_tracking_control_follows_the_planned_path_not_its_first_wiggle():
 def test_difflane_rejects_an_unknown_execution_mode():
     with pytest.raises(ValueError, match="execute must be one of"):
         DiffLaneAgent(execute="teleport")
+
+
+def test_plan_off_route_measures_the_distance_to_the_centreline_not_to_its_points():
+    from lanechange.openloop import plan_off_route
+    from lanechange.scene import make_straight_scene
+
+    scene = make_straight_scene(20.0, neighbors=[], lanes_available=(True, True, False))  # lanes at y = 0 and 4
+    x = 2.0 + 2.0 * torch.arange(50, dtype=torch.float32)  # midway between polyline points every other step
+    along = torch.stack((x, torch.full_like(x, 0.5), torch.zeros_like(x), torch.full_like(x, 20.0)), -1)[None]
+    assert not bool(plan_off_route(along, scene)[0])  # 0.5 m off the centre: on route
+    change = along.clone()
+    change[0, :, 1] = torch.linspace(0.0, 4.0, 50)  # a lane change to the left lane: on route throughout
+    assert not bool(plan_off_route(change, scene)[0])
+    outside = along.clone()
+    outside[0, 30:, 1] = -2.5  # beyond the right edge of the current lane, with no lane on the right
+    assert bool(plan_off_route(outside, scene)[0])

@@ -86,7 +86,8 @@ def test_final_objective_is_a_minimum_scipy_cannot_improve(i):
             2,
             marks=pytest.mark.xfail(
                 reason="scipy takes another decision from the same start (changes lane right: 215.3) where we keep the lane "
-                "(220.4, a minimum scipy cannot improve); see the report of the decision-step change",
+                "(234.4 since the controls step first, 220.4 before; a minimum scipy cannot improve); solve_lane_starts "
+                "changes lane right too, at 224.3",
                 strict=False,
             ),
         ),

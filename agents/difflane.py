@@ -2,7 +2,8 @@
 
 Two settings of the default agent are not the paper's, both measured on the tuning seeds
 5000-5039 (`python -m lanechange.evaluate --agents idm,difflane,difflane-single-start --episodes 40
---seed 5000`; progress in m, idm 543):
+--seed 5000`; the lane starts with beta 0.5 were ``DiffLaneAgent(beta=None)``; progress in m, idm
+543):
     starts="lanes"       one solve per available lane in one batch, from the predicted decision and
                          from every other lane's vertex; the lowest final cost wins
                          (:func:`lanechange.planner.solve_lane_starts`, which says why). From the

@@ -43,8 +43,9 @@ scenes, and the final objective is lower (median 88 vs 105 on the test batch).
 differentiable: gradients reach the initial controls and decision, the predictions and the
 learnable weights; the vertex each decision step heads for is a discrete choice, so the decisions'
 gradient flows through the convex combination and the controls, not through that choice);
-``mode="infer"`` runs under ``torch.inference_mode`` (no autograd bookkeeping at all) and stops once every element has converged (relative
-cost decrease below ``ftol`` and every b(t) within 0.01 of its vertex).
+``mode="infer"`` runs under ``torch.inference_mode`` (no autograd bookkeeping at all) and stops
+once every element has converged (relative cost decrease below ``ftol`` and every b(t) within 0.01
+of its vertex).
 """
 
 from __future__ import annotations
@@ -98,8 +99,9 @@ class PlanResult:
     cost_terms  dict name -> (B,) cost of each term at the result
     final_cost  (B,)       total cost sum(r^2) at the result
     iterations  (B,)       iterations run before the element converged (or the cap)
-    converged   (B,)       bool: the last iteration lowered the cost by at most ftol (relative), its
-                           control step was accepted and every b(t) is within 0.01 of a vertex
+    converged   (B,)       bool: every b(t) is within 0.01 of a vertex and either an iteration lowered
+                           the cost by at most ftol (relative) or its control step was rejected where
+                           the Gauss-Newton model promised no more than that
     failed      (B,)       bool: some step was non-finite (the last good iterate was kept)
     b_init      (B, T, 3)  the initial decision as used (masked, renormalised, floored)
     """

@@ -313,9 +313,8 @@ def anchor_predictions(scene: Scene, predictions: torch.Tensor, dt: float = DT) 
     the current position and the first predicted point reads as a leader driving backwards at tens
     of m/s. Anchoring removes the jump.
     """
-    now = scene.neighbor_history[:, :, -1]  # (B, N, 5)
-    first = now[..., 0:2] + dt * now[..., 3:5]
-    offset = predictions[..., 0, 0:2] - first  # (B, N, 2)
+    first = constant_velocity_prediction(scene, steps=1, dt=dt)[..., 0, 0:2]  # (B, N, 2)
+    offset = predictions[..., 0, 0:2] - first
     shifted = predictions[..., 0:2] - offset[..., None, :]
     return torch.cat((shifted, predictions[..., 2:]), dim=-1)
 

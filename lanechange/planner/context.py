@@ -24,6 +24,8 @@ so gradients of the plan reach the predictor.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass, fields
 
 import torch
@@ -54,14 +56,60 @@ def check_tensor(name: str, t, shape: tuple, dtype: torch.dtype | None = None, f
         raise PlannerInputError(f"{name} contains NaN or infinite values")
 
 
-def lateral_offsets(points: torch.Tensor, lanes: torch.Tensor) -> torch.Tensor:
-    """Signed lateral offset (left positive) of ``points`` (B, Q, 2) to each lane (B, 3, P, 3).
+MERGE_TURN = 1e-4  # rad: lane_segments merges runs of segments that turn by less than this in all
+MERGE_LENGTH = 50.0  # m: ... and are shorter than this together
+
+
+def lane_segments(lanes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The segments of the lane polylines (B, 3, P, 3), with straight runs merged: start points a
+    and direction vectors d, each (B, 3, S, 2), S <= P - 1.
+
+    A polyline vertex is dropped where the segments around it are collinear: it is kept only where
+    the cumulative absolute turning angle since the first vertex passes another multiple of
+    ``MERGE_TURN``, or the length along the polyline another multiple of ``MERGE_LENGTH``. A merged
+    run therefore turns by less than 1e-4 rad in all over at most ~50 m, and its chord is within
+    ~5 mm of the vertices it replaces (exactly on them for straight lanes, where 49 segments of 4 m
+    become 4). The nearest-segment search of every planner residual evaluation is over S segments,
+    so this is what makes it cheap on straight roads; curved lanes keep every vertex. Lanes with
+    fewer kept segments than the longest are padded with copies of their last segment (the same
+    segment twice changes no nearest-segment distance).
+    """
+    pts = lanes[..., :2]
+    d = pts[:, :, 1:] - pts[:, :, :-1]  # (B,3,S,2)
+    B, _, S, _ = d.shape
+    if S <= 1:
+        return pts[:, :, :-1], d
+    with torch.no_grad():
+        ang = torch.atan2(d[..., 1], d[..., 0])
+        turn = (torch.remainder(ang[..., 1:] - ang[..., :-1] + math.pi, 2 * math.pi) - math.pi).abs()  # at vertices 1..S-1
+        turn_bucket = torch.floor(torch.cumsum(turn, -1) / MERGE_TURN)
+        length_bucket = torch.floor(torch.cumsum(torch.linalg.vector_norm(d, dim=-1), -1)[..., :-1] / MERGE_LENGTH)
+        zero = torch.zeros_like(turn_bucket[..., :1])
+        new_turn = turn_bucket != torch.cat((zero, turn_bucket[..., :-1]), -1)
+        inner = new_turn | (length_bucket != torch.cat((zero, length_bucket[..., :-1]), -1))
+        keep = torch.cat((torch.ones_like(inner[..., :1]), inner, torch.ones_like(inner[..., :1])), -1)  # (B,3,P)
+        count = keep.sum(-1)  # (B,3) kept vertices, >= 2
+        n_seg = int(count.max()) - 1
+        if n_seg == S:
+            return pts[:, :, :-1], d
+        order = torch.arange(S + 1, device=lanes.device)
+        kept = torch.where(keep, order, order + S + 1).argsort(-1)  # kept vertex indices first, in order
+        k = torch.minimum(torch.arange(n_seg, device=lanes.device), (count - 2)[..., None])  # (B,3,n_seg)
+        start = torch.gather(kept, -1, k)
+        end = torch.gather(kept, -1, k + 1)
+    a = torch.gather(pts, 2, start[..., None].expand(-1, -1, -1, 2))
+    return a, torch.gather(pts, 2, end[..., None].expand(-1, -1, -1, 2)) - a
+
+
+def lateral_offsets(points: torch.Tensor, lanes: torch.Tensor | tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """Signed lateral offset (left positive) of ``points`` (B, Q, 2) to each lane (B, 3, P, 3), or to
+    its :func:`lane_segments` (a, d).
 
     Uses the nearest polyline segment (distance to the clamped segment), measured along that
     segment's left normal. Returns (B, 3, Q).
     """
-    a = lanes[:, :, :-1, None, :2]  # (B,3,S,1,2)
-    d = lanes[:, :, 1:, None, :2] - a
+    a, d = lane_segments(lanes) if isinstance(lanes, torch.Tensor) else lanes
+    a, d = a[:, :, :, None], d[:, :, :, None]  # (B,3,S,1,2)
     p = points[:, None, None]  # (B,1,1,Q,2)
     seg2 = (d * d).sum(-1).clamp_min(1e-9)
     rel = p - a
@@ -123,6 +171,11 @@ class PlannerContext:
     stop_x: torch.Tensor
     stop_active: torch.Tensor
 
+    @functools.cached_property
+    def segments(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`lane_segments` of ``lanes``: start points and directions (B, 3, S, 2), computed once."""
+        return lane_segments(self.lanes)
+
     @property
     def batch_size(self) -> int:
         return self.x0.shape[0]
@@ -163,8 +216,9 @@ class PlannerContext:
         present = scene.neighbor_mask  # (B,N)
         lanes = scene.lanes
         lane_mask = scene.lane_mask
+        segments = lane_segments(lanes)
         with torch.no_grad():
-            off = lateral_offsets(now[..., :2], lanes).abs()  # (B,3,N)
+            off = lateral_offsets(now[..., :2], segments).abs()  # (B,3,N)
             inside = (off <= scene.lane_width[:, :, None] / 2) & lane_mask[:, :, None] & present[:, None, :]
             off = torch.where(inside, off, torch.full_like(off, float("inf")))
             best_lane = off.argmin(dim=1)  # (B,N)
@@ -199,7 +253,7 @@ class PlannerContext:
             inline = now[..., 1].abs() < (scene.ego_size[:, None, 1] + scene.neighbor_size[..., 1]) / 2
             obs_side = torch.where(inline, torch.where(now[..., 0] >= 0, 1.0, -1.0), 0.0).to(dtype)
         stop_active = scene.stop_line_mask & scene.signal_red & (scene.stop_line[:, 0] > 0)
-        return PlannerContext(
+        ctx = PlannerContext(
             x0=ego,
             ego_length=scene.ego_size[:, 0],
             ego_width=scene.ego_size[:, 1],
@@ -222,3 +276,5 @@ class PlannerContext:
             stop_x=scene.stop_line[:, 0],
             stop_active=stop_active,
         )
+        ctx.__dict__["segments"] = segments  # the cached property, already computed
+        return ctx

@@ -313,8 +313,7 @@ def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: 
     sw = {k: v.to(dev) for k, v in sw.items()}
     lane_m = ctx.lane_mask.to(dtype)  # (B,3)
     # lane segments: start a, direction d, squared length and unit left normal
-    a = ctx.lanes[:, :, :-1, :2]  # (B,3,S,2)
-    d = ctx.lanes[:, :, 1:, :2] - a
+    a, d = ctx.segments  # (B,3,S,2): the lanes' segments, straight runs merged
     S = a.shape[2]
     seg2 = (d * d).sum(-1).clamp_min(1e-9)
     n = torch.stack((-d[..., 1], d[..., 0]), -1)
@@ -344,7 +343,7 @@ def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: 
     # as far beyond an edge as the ego is now is allowed (usually 0): the edge term at the ego's
     # current position, so a DIPP reference lane next to the ego does not put it off the road
     with torch.no_grad():
-        ego_off = lateral_offsets(torch.zeros(B, 1, 2, dtype=dtype, device=dev), ctx.lanes)[..., 0]  # (B,3)
+        ego_off = lateral_offsets(torch.zeros(B, 1, 2, dtype=dtype, device=dev), (a, d))[..., 0]  # (B,3)
         edge_slack = (torch.gather(ego_off, 1, edge_lanes) * edge_sign + edge_offset).clamp_min(0.0)
     w_c = torch.stack((sw["acceleration"], sw["steering"]))
     return StepConstants(

@@ -19,6 +19,7 @@ from lanechange.planner import (
     objective_terms,
     residuals_from_root,
     rollout_jacobian,
+    rollout_jacobian_factors,
 )
 from lanechange.planner.objective import _constants, _nearest_segment, sqrt_weights, step_constants, step_terms
 from lanechange.planner.solver import damped_step, normal_equations, total_cost
@@ -110,7 +111,7 @@ def test_structured_control_step_equals_dense_normal_equations():
     states = rollout(ctx.x0, u)
     sc = step_constants(ctx, sqrt_weights(w, torch.float64), _constants(w))
     st = step_terms(states, sc)
-    A, g = normal_equations(rollout_jacobian(ctx.x0, u, states), st, s * s, u, sc)
+    A, g = normal_equations(rollout_jacobian_factors(ctx.x0, u, states), st, s * s, u, sc)
     assert torch.allclose(A, N, atol=1e-8 * float(N.detach().abs().max()))
     assert torch.allclose(g, (Ju.mT @ r[..., None]).squeeze(-1), atol=1e-8 * float(g.detach().abs().max()))
     du, ok = damped_step(A, g, lam)

@@ -76,6 +76,22 @@ def test_final_objective_is_a_minimum_scipy_cannot_improve(i):
     assert ours <= 1.01 * ref, (ours, ref)
 
 
+@pytest.mark.parametrize("i", range(5))
+def test_lane_starts_end_within_one_percent_of_scipy_from_the_same_starts(i):
+    # the inference the agent runs (one start per lane, solve_lane_starts) against scipy's
+    # least_squares (trf, the analytic Jacobian) from the same starts: the predicted decision and the
+    # vertex of every other lane, all with the same initial controls; the best of each is compared
+    ctx, u0, b0, weights, _ = _scipy_problem(i)
+    scene = random_batch(5, seed=11).to(dtype=torch.float64)[i]
+    pred = constant_velocity_prediction(scene)
+    ours = solve_lane_starts(scene, pred, u0, b0, weights, iterations=200).final_cost.item()
+    others = [k for k in range(3) if bool(ctx.lane_mask[0, k]) and k != int(b0.argmax())]
+    starts = [b0] + [torch.nn.functional.one_hot(torch.tensor([k]), 3).double() for k in others]
+    tol = {"xtol": 1e-10, "ftol": 1e-10, "gtol": 1e-10}
+    ref = min(_scipy_cost(ctx, u0, initial_decisions(s, ctx.lane_mask, T, 0.02).sqrt(), weights, **tol) for s in starts)
+    assert ours <= 1.01 * ref, (ours, ref)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "i",
@@ -85,9 +101,9 @@ def test_final_objective_is_a_minimum_scipy_cannot_improve(i):
         pytest.param(
             2,
             marks=pytest.mark.xfail(
-                reason="scipy takes another decision from the same start (changes lane right: 215.3) where we keep the lane "
-                "(234.4 since the controls step first, 220.4 before; a minimum scipy cannot improve); solve_lane_starts "
-                "changes lane right too, at 224.3",
+                reason="from the one start, scipy changes lane right after 7 steps (215.3) where we change after 30 (233.5, a "
+                "minimum scipy cannot improve: the block steps see the other lane only from where the plan is); from "
+                "the lane starts we reach 217.3 (the test above)",
                 strict=False,
             ),
         ),

@@ -23,7 +23,17 @@ from .objective import (
     objective_terms,
     residuals_from_root,
 )
-from .solver import INFER_DEFAULTS, TRAIN_DEFAULTS, PlanResult, decision_from_b, dense_jacobian, rollout_jacobian, solve, solve_lane_starts
+from .solver import (
+    INFER_DEFAULTS,
+    TRAIN_DEFAULTS,
+    PlanResult,
+    decision_from_b,
+    dense_jacobian,
+    rollout_jacobian,
+    rollout_jacobian_factors,
+    solve,
+    solve_lane_starts,
+)
 
 __all__ = [
     "HARD_WEIGHTS",
@@ -44,6 +54,7 @@ __all__ = [
     "objective_terms",
     "residuals_from_root",
     "rollout_jacobian",
+    "rollout_jacobian_factors",
     "solve",
     "solve_lane_starts",
 ]

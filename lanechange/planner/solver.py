@@ -119,19 +119,18 @@ class PlanResult:
 
 
 # ---------------------------------------------------------------------- rollout Jacobian
-def rollout_jacobian(x0: torch.Tensor, u: torch.Tensor, states: torch.Tensor, dt: float = DT, wheelbase: float = WHEELBASE) -> torch.Tensor:
-    """dx(t)/du(j) of :func:`lanechange.dynamics.rollout`, in closed form: (B, T, 4, T, 2).
+def rollout_jacobian_factors(x0: torch.Tensor, u: torch.Tensor, states: torch.Tensor, dt: float = DT, wheelbase: float = WHEELBASE):
+    """The factors of :func:`rollout_jacobian`: ``dx(t)/du(j) = U(t) V(j)`` for t >= j (0 for j > t).
 
-    ``states`` is ``rollout(x0, u)``. Zero for j > t. With v_b, theta_b the speed and heading
-    before step i, kappa_i = tan(delta_i) dt / L, K its cumulative sum, p the positions:
-    a steering change at j turns every later displacement about p(j) by g_j = v_b(j) dt / L sec^2:
-    dp(t)/d delta_j = g_j R90 (p(t) - p(j)), d theta(t)/d delta_j = g_j; an acceleration change at j
-    raises every later speed by dt, hence dv(t)/da_j = dt, d theta(t)/da_j = dt (K_t - K_j) and
-    dp(t)/da_j = dt^2 (c_t - c_j) + dt R90 [(Q_t - Q_j) - K_j (p(t) - p(j))], with c the cumulative
-    sum of (cos, sin) theta_b and Q that of the displacements times K_{i-1}.
+    ``states`` is ``rollout(x0, u)``. Returns U (B, T, 4, 4) and V (B, T, 4, 2).
 
-    Every entry is a sum of products of a function of t and a function of j, so the lower triangle
-    is one matmul: ``G[t, :, j, :] = U(t) V(j)`` (U (4 x 4), V (4 x 2)) with, for
+    With v_b, theta_b the speed and heading before step i, kappa_i = tan(delta_i) dt / L, K its
+    cumulative sum, p the positions: a steering change at j turns every later displacement about
+    p(j) by g_j = v_b(j) dt / L sec^2: dp(t)/d delta_j = g_j R90 (p(t) - p(j)), d theta(t)/d delta_j
+    = g_j; an acceleration change at j raises every later speed by dt, hence dv(t)/da_j = dt,
+    d theta(t)/da_j = dt (K_t - K_j) and dp(t)/da_j = dt^2 (c_t - c_j) + dt R90 [(Q_t - Q_j) - K_j
+    (p(t) - p(j))], with c the cumulative sum of (cos, sin) theta_b and Q that of the displacements
+    times K_{i-1}. Every entry is a sum of products of a function of t and a function of j: for
     ``r(t) = -R90 p(t) = (p_y, -p_x)`` and ``A(t) = dt^2 c_t - dt R90 Q_t``,
     ``U = [[1, 0, r_x, A_x], [0, 1, r_y, A_y], [0, 0, -1, dt K], [0, 0, 0, dt]]`` and
     ``V = [[-A_x - dt K r_x, g r_x], [-A_y - dt K r_y, g r_y], [dt K, -g], [1, 0]]``.
@@ -151,11 +150,22 @@ def rollout_jacobian(x0: torch.Tensor, u: torch.Tensor, states: torch.Tensor, dt
     dtK = dt * K
     one, zero = torch.ones_like(dtK), torch.zeros_like(dtK)
     (r_x, r_y), (A_x, A_y) = r.unbind(-1), A.unbind(-1)
-    U = torch.stack((one, zero, r_x, A_x, zero, one, r_y, A_y, zero, zero, -one, dtK, zero, zero, zero, one * dt), -1)
+    U = torch.stack((one, zero, r_x, A_x, zero, one, r_y, A_y, zero, zero, -one, dtK, zero, zero, zero, one * dt), -1).view(B, T, 4, 4)
     Vp = torch.stack((-A - dtK[..., None] * r, g[..., None] * r), -1)  # (B,T,2,2): rows x, y
     Vr = torch.stack((dtK, -g, one, zero), -1).view(B, T, 2, 2)
-    V = torch.cat((Vp, Vr), 2).transpose(1, 2).reshape(B, 4, T * 2)
-    G = (U.view(B, T * 4, 4) @ V).view(B, T, 4, T, 2)
+    return U, torch.cat((Vp, Vr), 2)
+
+
+def rollout_jacobian(x0: torch.Tensor, u: torch.Tensor, states: torch.Tensor, dt: float = DT, wheelbase: float = WHEELBASE) -> torch.Tensor:
+    """dx(t)/du(j) of :func:`lanechange.dynamics.rollout`, in closed form: (B, T, 4, T, 2).
+
+    ``states`` is ``rollout(x0, u)``. Zero for j > t (a control acts on later states only); the lower
+    triangle is the product of :func:`rollout_jacobian_factors`. For tests and the dense reference:
+    the solver forms its normal equations from the factors without building it.
+    """
+    B, T = u.shape[:2]
+    U, V = rollout_jacobian_factors(x0, u, states, dt, wheelbase)
+    G = (U.view(B, T * 4, 4) @ V.transpose(1, 2).reshape(B, 4, T * 2)).view(B, T, 4, T, 2)
     return G * _tril(T, u.dtype, u.device)
 
 
@@ -167,26 +177,50 @@ def _tril(T: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
         return torch.ones(T, T, dtype=dtype, device=device).tril()[:, None, :, None]
 
 
+@functools.lru_cache(maxsize=16)
+def _upper_ones(T: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(T, T) ones on and above the diagonal: ``_upper_ones @ x`` sums x over t >= j."""
+    with torch.inference_mode(False):
+        return torch.ones(T, T, dtype=dtype, device=device).triu()
+
+
+@functools.lru_cache(maxsize=16)
+def _block_masks(T: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The (2T, 2T) masks of the 2 x 2 blocks (j, k) with j <= k and with j < k."""
+    with torch.inference_mode(False):
+        blocks, ones = torch.ones(T, T, dtype=dtype, device=device), torch.ones(2, 2, dtype=dtype, device=device)
+        return torch.kron(blocks.triu(), ones), torch.kron(blocks.triu(1), ones)
+
+
 # ---------------------------------------------------------------------- linear algebra
-def normal_equations(G: torch.Tensor, st: StepTerms, b: torch.Tensor, u: torch.Tensor, sc: StepConstants):
+def normal_equations(factors: tuple[torch.Tensor, torch.Tensor], st: StepTerms, b: torch.Tensor, u: torch.Tensor, sc: StepConstants):
     """J_u^T J_u and J_u^T r of the controls at fixed decisions b, without building J (M x 2T).
 
     The residuals of step t depend on the controls only through the state x(t+1) (and, for
     comfort, u(t) itself), so with ``G_t = dx(t+1)/du`` and the step's state Jacobian ``J_x(t)``:
     ``A = sum_t G_t^T (J_x^T J_x)_t G_t + W_comfort`` and ``g = sum_t G_t^T (J_x^T r)_t + W_comfort u``.
     The lane rows enter as ``sqrt(b_k) R_k``, so ``(J_x^T J_x)_t = sum_k b_k dR_k^T dR_k + dQ^T dQ``.
+    With the factors ``G_t(j) = U(t) V(j)`` (t >= j, :func:`rollout_jacobian_factors`), the 2 x 2 block
+    (j, k) of A is ``V(j)^T C(max(j, k)) V(k)`` and the block j of g is ``V(j)^T c(j)``, where
+    ``C(j) = sum_{t >= j} U(t)^T (J_x^T J_x)_t U(t)`` and ``c(j) = sum_{t >= j} U(t)^T (J_x^T r)_t``
+    (reverse cumulative sums), so A costs O(T^2) small products instead of O(T^3).
     Returns A (B, 2T, 2T), g (B, 2T).
     """
-    B, T = G.shape[:2]
+    U, V = factors
+    B, T = U.shape[:2]
     J = st.J  # (B,T,24,4)
     w = torch.cat((b[..., None].expand(B, T, 3, LANE_ROWS).reshape(B, T, -1), sc.hard_ones), -1)  # row weights
     Jw = (J * w[..., None]).mT
-    H = Jw @ J  # (B,T,4,4)
-    gx = (Jw @ st.r[..., None]).view(B, T * 4, 1)
-    Gf = G.reshape(B, T * 4, 2 * T)
-    GfT = Gf.mT
-    A = GfT @ (H @ G.reshape(B, T, 4, 2 * T)).view(B, T * 4, 2 * T) + sc.comfort_diag
-    g = (GfT @ gx).view(B, 2 * T) + (u * sc.w_comfort2).reshape(B, 2 * T)
+    Hg = Jw @ torch.cat((J, st.r[..., None]), -1)  # (B,T,4,5): J_x^T J_x | J_x^T r
+    UH = U.mT @ Hg  # (B,T,4,5)
+    Mt = torch.cat((UH[..., :4] @ U, UH[..., 4:]), -1)  # U^T H U | U^T (J^T r)
+    Cc = (_upper_ones(T, U.dtype, U.device) @ Mt.reshape(B, T, 20)).view(B, T, 4, 5)  # sums over t >= j
+    P = Cc[..., :4] @ V  # C(k) V(k), (B,T,4,2)
+    Vf = V.transpose(1, 2).reshape(B, 4, 2 * T)
+    X = Vf.mT @ P.transpose(1, 2).reshape(B, 4, 2 * T)  # block (j, k): V(j)^T C(k) V(k), right for j <= k
+    upper, strict = _block_masks(T, U.dtype, U.device)
+    A = X * upper + (X * strict).mT + sc.comfort_diag  # A is symmetric
+    g = (V.mT @ Cc[..., 4:]).reshape(B, 2 * T) + (u * sc.w_comfort2).reshape(B, 2 * T)
     return A, g
 
 
@@ -204,26 +238,31 @@ def damped_step(A: torch.Tensor, g: torch.Tensor, lam: torch.Tensor):
 
 
 def decision_step(b: torch.Tensor, lane_cost: torch.Tensor, lane_mask: torch.Tensor, w_bi, gamma: float):
-    """One conditional-gradient (Frank-Wolfe) step of the decisions at fixed controls.
+    """One step of the decisions at fixed controls: b(t) moves by ``gamma`` towards the best vertex.
 
     At fixed controls the decision part of the objective is, per step t and exactly,
-    ``f_t(b) = sum_k b_k c_k(t) + 2 w_bi sum_{k<j} b_k b_j`` (+ the equality term, 0 on the simplex):
-    linear lane costs plus the concave binary term, so its minimisers over the simplex are vertices.
-    The step moves b(t) by ``gamma`` towards the vertex e_k* that minimises the linearisation,
-    ``k* = argmin_k (c_k(t) - 2 w_bi b_k(t))`` over the available lanes (the binary term's
-    hysteresis: the current majority lane is kept unless another is cheaper by more than
-    ``2 w_bi (b_k - b_j)``). Because f_t is concave, ``f_t(b + gamma (e - b)) <= f_t(b) +
-    gamma grad f_t . (e - b) <= f_t(b)``: the step never raises the cost, needs no acceptance test,
-    keeps b an exact convex combination (sum 1, in [0, 1], unavailable lanes at 0), and reaches
-    the vertex geometrically, as ``(1 - gamma)^n``.
+    ``f_t(b) = sum_k b_k c_k(t) + 2 w_bi sum_{k<j} b_k b_j`` (+ the equality term, 0 on the simplex),
+    i.e. ``b . c + w_bi (1 - |b|^2)`` on the simplex: linear lane costs plus the concave binary term,
+    so its minimisers over the simplex are vertices. Along a step of size gamma towards the vertex
+    e_k, ``f_t(b + gamma (e_k - b)) = const + gamma (c_k - 2 w_bi (1 - gamma) b_k)``, so the vertex
+    that the step lowers f_t the most towards is ``k* = argmin_k (c_k(t) - 2 w_bi (1 - gamma)
+    b_k(t))`` over the available lanes, picked exactly per step. The step never raises the cost
+    (moving towards the current majority vertex, or any vertex, at gamma = 0 changes nothing, and a
+    conditional-gradient step, the argmin of the linearisation ``c_k - 2 w_bi b_k``, is one of the
+    candidates and lowers it by concavity), needs no acceptance test, keeps b an exact convex
+    combination (sum 1, in [0, 1], unavailable lanes at 0), and reaches the vertex geometrically, as
+    ``(1 - gamma)^n``. At gamma = 1 it is the exact minimiser, the cheapest lane of every step. The
+    binary term's barrier ``2 w_bi (1 - gamma) (b_k - b_j)`` keeps the current majority lane of a
+    step unless another is cheaper by more. (The conditional-gradient step alone, with the barrier
+    ``2 w_bi (b_k - b_j)``, changed lane later: on random test scene 2, :func:`solve_lane_starts`
+    ended at 224.3 against the 215.3 of scipy's least squares; with this step, at 217.3.)
 
     (A variant that restricted the targets to sequences with at most one lane change over the
     horizon raised compliance on random scenes but cost progress in closed loop, around stalled
     vehicles above all: tuning seeds 5000-5039, 491 vs 532 m; it was dropped.)
     Returns the new b and the largest distance (B,) of any b(t) to its target vertex.
     """
-    key = lane_cost - 2 * w_bi * b
-    key = torch.where(lane_mask[:, None, :], key, torch.full_like(key, float("inf")))
+    key = torch.where(lane_mask[:, None, :], lane_cost - (2 * (1 - gamma)) * w_bi * b, float("inf"))
     target = torch.nn.functional.one_hot(key.detach().argmin(-1), 3).to(b.dtype)
     b_new = b + gamma * (target - b)
     gap = (1 - (b_new * target).sum(-1)).amax(-1)
@@ -233,11 +272,22 @@ def decision_step(b: torch.Tensor, lane_cost: torch.Tensor, lane_mask: torch.Ten
 def total_cost(st: StepTerms, u: torch.Tensor, b: torch.Tensor, sc: StepConstants) -> torch.Tensor:
     """sum(r^2) (B,) from the step terms, the controls and the decisions (equal to the squared norm
     of :func:`lanechange.planner.objective.assemble_residuals`, computed without the layout)."""
-    lane = (b * st.lane_cost).sum((1, 2))
-    other = st.hard_cost + (u * u * sc.w_comfort2).sum((1, 2))
-    binary = sc.w_binary2 * (b * b.roll(-1, -1)).sum((1, 2))  # b0 b1 + b1 b2 + b2 b0 per step
-    equality = sc.w_equality2 * ((b.sum(-1) - 1) ** 2).sum(1)
-    return lane + other + binary + equality
+    return _lane_cost(st, b) + _control_cost(st, u, sc) + _decision_penalty(b, sc)
+
+
+def _lane_cost(st: StepTerms, b: torch.Tensor) -> torch.Tensor:
+    """The lane terms' cost sum_t sum_k b_k(t) c_k(t) (B,)."""
+    return (b * st.lane_cost).sum((1, 2))
+
+
+def _control_cost(st: StepTerms, u: torch.Tensor, sc: StepConstants) -> torch.Tensor:
+    """The cost of the decision-independent rows (hard hinges and comfort) (B,)."""
+    return st.hard_cost + (u * u * sc.w_comfort2).sum((1, 2))
+
+
+def _decision_penalty(b: torch.Tensor, sc: StepConstants) -> torch.Tensor:
+    """The binary and equality terms' cost (B,): 2 w_bi (b0 b1 + b1 b2 + b2 b0) + w_eq (sum b - 1)^2 per step."""
+    return sc.w_binary2 * (b * b.roll(-1, -1)).sum((1, 2)) + sc.w_equality2 * ((b.sum(-1) - 1) ** 2).sum(1)
 
 
 def _safe_sqrt(b: torch.Tensor) -> torch.Tensor:
@@ -413,7 +463,9 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
     u = u + 0  # a fresh tensor (in train mode still connected to u_init)
     states = rollout(ctx.x0, u)
     st = step_terms(states, sc, jac=iterations > 0)
-    cost = total_cost(st, u, b, sc)
+    penalty = _decision_penalty(b, sc)
+    ctrl_cost = _control_cost(st, u, sc)
+    cost = _lane_cost(st, b) + ctrl_cost + penalty
     failed = ~torch.isfinite(cost)
     lam = torch.full((B,), damping, dtype=dtype, device=u.device)
     done = torch.zeros(B, dtype=torch.bool, device=u.device)
@@ -422,16 +474,16 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
         active = ~done
         cost_start = cost
         # 1. controls: a damped Gauss-Newton step at the current decisions, kept only if it lowers the cost
-        G = rollout_jacobian(ctx.x0, u, states)
-        A, g = normal_equations(G, st, b, u, sc)
+        A, g = normal_equations(rollout_jacobian_factors(ctx.x0, u, states), st, b, u, sc)
         du, ok = damped_step(A, g, lam)
-        du = torch.where(ok[:, None], du, torch.zeros_like(du))
+        du = _where(ok, du, torch.zeros_like(du))
         step = beta * du.reshape(B, T, 2)
         u_new = u + step
         states_new = rollout(ctx.x0, u_new)
         last = it == iterations - 1
         st_new = step_terms(states_new, sc, jac=not last)
-        cost_new = total_cost(st_new, u_new, b, sc)
+        ctrl_new = _control_cost(st_new, u_new, sc)
+        cost_new = _lane_cost(st_new, b) + ctrl_new + penalty
         accept = ok & torch.isfinite(cost_new) & (cost_new <= cost) & active
         backtracked = torch.zeros_like(accept)
         for _ in range(0 if train else BACKTRACKS):
@@ -444,26 +496,33 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
             u_try = u + step
             states_try = rollout(ctx.x0, u_try)
             st_try = step_terms(states_try, sc, jac=not last)
-            cost_try = total_cost(st_try, u_try, b, sc)
+            ctrl_try = _control_cost(st_try, u_try, sc)
+            cost_try = _lane_cost(st_try, b) + ctrl_try + penalty
             good = retry & torch.isfinite(cost_try) & (cost_try <= cost)
             u_new, states_new = _where(good, u_try, u_new), _where(good, states_try, states_new)
             st_new, cost_new = _select_terms(good, st_try, st_new), torch.where(good, cost_try, cost_new)
+            ctrl_new = torch.where(good, ctrl_try, ctrl_new)
             accept, backtracked = accept | good, backtracked | good
         # a rejected step where the Gauss-Newton model itself promises at most ftol (the damped step's
         # predicted decrease, scaled by (1 + lambda) to bound the undamped one's) is a stationary point
         # of the controls' problem
-        pred = -beta * (g * du).sum(-1) - 0.5 * beta * beta * (du * (A @ du[..., None]).squeeze(-1)).sum(-1)
-        stationary = ok & active & ~accept & ((1 + lam) * pred <= ftol * cost)
+        if bool((accept | ~active).all()):
+            stationary = torch.zeros_like(accept)
+        else:
+            pred = -beta * (g * du).sum(-1) - 0.5 * beta * beta * (du * (A @ du[..., None]).squeeze(-1)).sum(-1)
+            stationary = ok & active & ~accept & ((1 + lam) * pred <= ftol * cost)
         u = _where(accept, u_new, u)
         states = _where(accept, states_new, states)
         st = _select_terms(accept, st_new, st)  # (the last iteration keeps R and Q only)
+        ctrl_cost = _where(accept, ctrl_new, ctrl_cost)
         lam_up = torch.where(accept, 2.0, 10.0)  # a step that had to be halved: the model was optimistic
         lam = torch.where(accept & ~backtracked, (lam * 0.3).clamp_min(1e-6), torch.where(active, (lam * lam_up).clamp_max(1e6), lam))
         failed = failed | (active & ~ok)
         # 2. decisions: a conditional-gradient step at the new controls (never raises the cost)
         b_new, gap = decision_step(b, st.lane_cost, lane_mask, w_bi, beta)
         b = _where(active, b_new, b)
-        cost = torch.where(active, total_cost(st, u, b, sc), cost)
+        penalty = _decision_penalty(b, sc)
+        cost = _where(active, _lane_cost(st, b) + ctrl_cost + penalty, cost)
         # converged: every b(t) is within b_tol of its vertex and either the iteration lowered the
         # cost by at most ftol (relative) or the controls' step was rejected at a stationary point
         conv_now = (gap <= b_tol) & ((accept & ((cost_start - cost) <= ftol * cost_start)) | stationary)
@@ -472,11 +531,11 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
         if not train and bool(done.all()):
             break
     if not train and iterations > 0:
-        # inference: an exact line search along the last decision step. At fixed controls the decision
-        # cost is concave along any segment of the simplex, so the better end point is optimal, and
-        # the target sequence is no worse than b under the linearisation: take it unless it costs more
+        # inference: the last decisions are snapped to the exact minimiser at the final controls (the
+        # decision step with gamma = 1: the cheapest lane of every step; the decision cost is concave
+        # on the simplex, so a vertex is optimal), kept unless it costs more (only rounding can)
         b_v, _ = decision_step(b, st.lane_cost, lane_mask, w_bi, 1.0)
-        cost_v = total_cost(st, u, b_v, sc)
+        cost_v = _lane_cost(st, b_v) + ctrl_cost + _decision_penalty(b_v, sc)
         take = torch.isfinite(cost_v) & (cost_v <= cost)
         b = _where(take, b_v, b)
         cost = torch.where(take, cost_v, cost)

@@ -33,9 +33,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        for k, v in result.items():
-            print(f"{k:>28}: {v}")
+        _print(result)
     return 0
+
+
+def _print(result: dict, indent: int = 0) -> None:
+    """One ``key: value`` line per entry; nested tables indented under their key."""
+    for k, v in result.items():
+        if isinstance(v, dict):
+            print(" " * indent + f"{k}:")
+            _print(v, indent + 4)
+        else:
+            print(" " * indent + f"{k}: {v}")
 
 
 if __name__ == "__main__":

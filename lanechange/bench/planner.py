@@ -4,10 +4,16 @@
 backward (gradients to u_init, b_init, the predictions and the learnable weights); (c)
 ``scipy.optimize.least_squares`` (trf, the project's analytic Jacobian) on the problem of (a), from
 the same initial point, in the same run. Medians over ``--repeats``.
+
+``--profile`` adds where the time of (a) goes: the wall time per solve of each stage of the solver
+(measured by wrapping the solver's functions, so the stages sum to a little more than the plain
+solve), the number of torch calls per solve and their mean cost.
 """
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import statistics
 import time
 
@@ -22,6 +28,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads for the batch-32 training measurement")
     parser.add_argument("--infer-threads", type=int, default=1, help="torch intra-op threads for batch-1 inference and scipy")
     parser.add_argument("--scipy-repeats", type=int, default=3, help="repetitions of the scipy reference")
+    parser.add_argument("--profile", action="store_true", help="also break the inference time of (a) down by solver stage")
 
 
 def _scene(i: int) -> Scene:
@@ -38,6 +45,103 @@ def _median_ms(fn, repeats: int) -> float:
         fn()
         times.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(times)
+
+
+# the solver's stages, by the functions that compute them (module, function name, what it is)
+PROFILE_STAGES = (
+    ("lanechange.planner.solver", "_check_inputs", "checks and PlannerContext.from_scene"),
+    ("lanechange.planner.solver", "step_constants", "StepConstants of the solve"),
+    ("lanechange.planner.solver", "rollout", "bicycle-model rollouts"),
+    ("lanechange.planner.solver", "step_terms", "residuals of a trial point (step_terms)"),
+    ("lanechange.planner.objective", "jacobian", "their state Jacobian"),
+    ("lanechange.planner.solver", "rollout_jacobian_factors", "rollout Jacobian factors U, V"),
+    ("lanechange.planner.solver", "normal_equations", "normal equations (without the Jacobian above)"),
+    ("lanechange.planner.solver", "damped_step", "damped Cholesky solve"),
+    ("lanechange.planner.solver", "decision_step", "decision steps"),
+    ("lanechange.planner.solver", "_lane_cost", "costs"),
+    ("lanechange.planner.solver", "_control_cost", "costs"),
+    ("lanechange.planner.solver", "_decision_penalty", "costs"),
+)
+
+
+@contextlib.contextmanager
+def _stage_timer(totals: dict):
+    """Wrap the solver's stage functions so that their wall time adds up in ``totals`` (nested
+    stages are subtracted from their callers)."""
+    import importlib
+
+    from lanechange.planner import objective
+
+    stack: list[float] = []  # child time of the open calls
+    patched = []
+
+    def wrap(fn, label):
+        def timed(*a, **k):
+            stack.append(0.0)
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                dt = time.perf_counter() - t0
+                child = stack.pop()
+                totals[label] += dt - child
+                if stack:
+                    stack[-1] += dt
+        return timed
+
+    for module_name, name, label in PROFILE_STAGES:
+        if name == "jacobian":  # the lazily evaluated Jacobian of StepTerms
+            prop = objective.StepTerms.J
+            get = wrap(prop.fget, label)
+            patched.append((objective.StepTerms, "J", prop))
+            objective.StepTerms.J = property(get)
+            continue
+        module = importlib.import_module(module_name)
+        fn = getattr(module, name)
+        patched.append((module, name, fn))
+        setattr(module, name, wrap(fn, label))
+    try:
+        yield
+    finally:
+        for owner, name, original in reversed(patched):
+            setattr(owner, name, original)
+
+
+def _count_torch_calls(fn) -> int:
+    """The number of torch functions and tensor methods one call of ``fn`` makes."""
+    from torch.overrides import TorchFunctionMode
+
+    class Count(TorchFunctionMode):
+        calls = 0
+
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            Count.calls += 1
+            return func(*args, **(kwargs or {}))
+
+    with Count():
+        fn()
+    return Count.calls
+
+
+def profile_inference(solve_once, repeats: int) -> dict:
+    """Per-solve wall time of each solver stage (ms), the rest of the solve, and the torch calls."""
+    totals: dict = collections.defaultdict(float)
+    solve_once()
+    with _stage_timer(totals):
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            solve_once()
+        wall = (time.perf_counter() - t0) / repeats * 1e3
+    stages = {label: round(v / repeats * 1e3, 3) for label, v in sorted(totals.items(), key=lambda kv: -kv[1])}
+    stages["iteration bookkeeping (the rest)"] = round(wall - sum(stages.values()), 3)
+    calls = _count_torch_calls(solve_once)
+    plain = _median_ms(solve_once, repeats)
+    return {
+        "stages_ms": stages,
+        "profiled_solve_ms": round(wall, 3),
+        "torch_calls_per_solve": calls,
+        "us_per_torch_call": round(plain * 1e3 / calls, 2),
+    }
 
 
 def run(args) -> dict:
@@ -84,6 +188,12 @@ def run(args) -> dict:
 
         scipy_ms = _median_ms(scipy_solve, args.scipy_repeats)
         sol = sols[-1]
+        profile = {}
+        if args.profile:
+            def infer_once():
+                return solve(scene1, pred1, u1, b1, weights, mode="infer", iterations=10)
+
+            profile = {"profile": profile_inference(infer_once, args.repeats)}
         return {
             "infer_b1_ms": round(infer_ms, 3),
             "train_b32_ms": round(train_ms, 3),
@@ -99,6 +209,7 @@ def run(args) -> dict:
             "threads_train": args.threads,
             "threads_infer": args.infer_threads,
             "targets_ms": {"infer_b1_ms": 10.0, "train_b32_ms": 150.0},
+            **profile,
         }
     finally:
         torch.set_num_threads(prev_threads)

@@ -41,7 +41,7 @@ Decision weighting (Eq. 6, 10, 14, 16). The paper weights each lane's cost by ``
 minimum over the simplex is an interior mix (b_k proportional to 1 / R_k^2) that the binary term
 (at most w_bi / 16 per lane and step) cannot undo when the soft costs are large; the linear
 weighting has its minimum at a vertex of the simplex, which is what the decision needs.
-The decisions are stepped directly in b by the solver (a conditional-gradient step on the simplex,
+The decisions are stepped directly in b by the solver (a step towards a vertex of the simplex,
 :func:`lanechange.planner.solver.decision_step`), so the infinite slope of ``sqrt(b)`` at 0 never
 enters a derivative there; :func:`residuals_from_root` takes the root ``s = sqrt(b)`` instead of b
 (every residual is then a polynomial in s, smooth at b = 0), for generic least-squares solvers

@@ -5,20 +5,22 @@ one block Gauss-Seidel sweep, controls first, with the paper's step size beta fo
 
 1. **controls** -- a damped Gauss-Newton step at the current decisions: roll the bicycle model out
    (:func:`lanechange.dynamics.rollout`), take its Jacobian ``G = dx(t)/du(j)`` in closed form
-   (:func:`rollout_jacobian`; lower triangular in time: a control acts on later states only),
-   evaluate the decision-independent residual pieces of every step and their analytic state
-   derivatives once (:func:`lanechange.planner.objective.step_terms`), weight them by b and form
-   the normal equations without ever building the (M x 2T) Jacobian
-   (``A = sum_t G_t^T (J_x^T J_x)_t G_t``, :func:`normal_equations`), solve the damped (2T x 2T)
+   (lower triangular in time: a control acts on later states only; a product ``U(t) V(j)``,
+   :func:`rollout_jacobian_factors`), evaluate the decision-independent residual pieces of every
+   step and their analytic state derivatives once (:func:`lanechange.planner.objective.step_terms`),
+   weight them by b and form the normal equations without ever building the (M x 2T) Jacobian or
+   G itself (``A = sum_t G_t^T (J_x^T J_x)_t G_t``, from the factors by reverse cumulative sums,
+   :func:`normal_equations`), solve the damped (2T x 2T)
    system by Cholesky and take ``beta * du`` (Levenberg-Marquardt damping ``lambda diag(A)``,
    adapted per element: a step that does not lower the cost is rejected and lambda grows, so the
    current iterate is always the best one so far). A non-finite step (or a failed factorisation)
    keeps the last good iterate and sets ``failed``.
-2. **decisions** -- a conditional-gradient (Frank-Wolfe) step at the new controls,
-   :func:`decision_step`: b(t) moves by beta towards the vertex that minimises the linearised
-   objective of step t. At fixed controls the decision part of the objective is exactly linear
-   lane costs plus the concave binary term, so the step never raises the cost and b reaches a
-   vertex as (1 - beta)^n (in inference the last step is an exact line search, see ``_solve``).
+2. **decisions** -- a step at the new controls, :func:`decision_step`: b(t) moves by beta towards
+   the vertex that a step of that size lowers the cost of step t the most towards. At fixed
+   controls the decision part of the objective is exactly linear lane costs plus the concave
+   binary term, so the step never raises the cost and b reaches a vertex as (1 - beta)^n (in
+   inference the last decisions are snapped to the exact minimiser at the final controls, the
+   cheapest lane of every step, see ``_solve``).
 
 Controls first: the decisions' first step then judges each lane at a plan that has already moved
 towards the initial decision. Decisions first (this solver's first order), a start in another lane
@@ -37,7 +39,8 @@ of their iterations to rejected joint steps: a control step into the collision h
 entered) is rejected with the decision step coupled to it, and lambda grows tenfold each time.
 The block scheme fixes both: the decision step is exact for the decision subproblem's structure
 and is kept even when the control step is rejected. Compliance is >= 99.5% on five seeds of 200
-scenes, and the final objective is lower (median 88 vs 105 on the test batch).
+scenes, and the final objective is lower (median 88 vs 105 on the test batch; 80 since the
+decision step heads for the best vertex for its step size, with compliance 100% on those seeds).
 
 ``mode="train"`` runs the fixed number of iterations with autograd on (the unrolled iterations are
 differentiable: gradients reach the initial controls and decision, the predictions and the
@@ -518,7 +521,7 @@ def _solve(ctx: PlannerContext, u, b_init, weights, beta, iterations, ftol, damp
         lam_up = torch.where(accept, 2.0, 10.0)  # a step that had to be halved: the model was optimistic
         lam = torch.where(accept & ~backtracked, (lam * 0.3).clamp_min(1e-6), torch.where(active, (lam * lam_up).clamp_max(1e6), lam))
         failed = failed | (active & ~ok)
-        # 2. decisions: a conditional-gradient step at the new controls (never raises the cost)
+        # 2. decisions: a step towards the best vertex at the new controls (never raises the cost)
         b_new, gap = decision_step(b, st.lane_cost, lane_mask, w_bi, beta)
         b = _where(active, b_new, b)
         penalty = _decision_penalty(b, sc)

@@ -76,7 +76,7 @@ def lane_segments(lanes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """
     pts = lanes[..., :2]
     d = pts[:, :, 1:] - pts[:, :, :-1]  # (B,3,S,2)
-    B, _, S, _ = d.shape
+    S = d.shape[2]
     if S <= 1:
         return pts[:, :, :-1], d
     with torch.no_grad():

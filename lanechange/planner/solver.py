@@ -249,10 +249,10 @@ def decision_step(b: torch.Tensor, lane_cost: torch.Tensor, lane_mask: torch.Ten
     so its minimisers over the simplex are vertices. Along a step of size gamma towards the vertex
     e_k, ``f_t(b + gamma (e_k - b)) = const + gamma (c_k - 2 w_bi (1 - gamma) b_k)``, so the vertex
     that the step lowers f_t the most towards is ``k* = argmin_k (c_k(t) - 2 w_bi (1 - gamma)
-    b_k(t))`` over the available lanes, picked exactly per step. The step never raises the cost
-    (moving towards the current majority vertex, or any vertex, at gamma = 0 changes nothing, and a
-    conditional-gradient step, the argmin of the linearisation ``c_k - 2 w_bi b_k``, is one of the
-    candidates and lowers it by concavity), needs no acceptance test, keeps b an exact convex
+    b_k(t))`` over the available lanes, picked exactly per step. The step never raises the cost: the
+    conditional-gradient target, the argmin of the linearisation ``c_k - 2 w_bi b_k``, is one of the
+    candidates and, f_t being concave, does not raise it, and k* lowers it at least as much. It
+    needs no acceptance test, keeps b an exact convex
     combination (sum 1, in [0, 1], unavailable lanes at 0), and reaches the vertex geometrically, as
     ``(1 - gamma)^n``. At gamma = 1 it is the exact minimiser, the cheapest lane of every step. The
     binary term's barrier ``2 w_bi (1 - gamma) (b_k - b_j)`` keeps the current majority lane of a

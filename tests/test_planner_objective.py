@@ -98,6 +98,37 @@ def test_analytic_jacobian_matches_autograd(seed):
     assert torch.allclose(J, ref, atol=1e-8, rtol=1e-6), (J - ref).abs().max()
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_analytic_jacobian_matches_autograd_with_the_speeding_hinge_active(seed):
+    # no red light, the ego between the lanes' limits: the efficiency's hinge above a lane's limit
+    # is active on some steps of some lanes and not on others
+    scene = make_straight_scene(24.0, neighbors=[(20, 0, 20), (-15, 4, 26)], speed_limits=(30, 25, 20)).to(dtype=torch.float64)
+    ctx = PlannerContext.from_scene(scene, constant_velocity_prediction(scene, steps=T))
+    u, s = random_point(seed=seed)
+    w = PlannerWeights()
+    r = residuals_from_root(u, s, ctx, w).reshape(1, T, RESIDUALS_PER_STEP)
+    speeding = r[..., [i for i in TERM_SLICES["efficiency"] if i % 6 == 5]]
+    assert (speeding > 0).any() and (speeding == 0).any()
+    _, J = dense_jacobian(u, s, ctx, w)
+    Ju, Js = torch.autograd.functional.jacobian(lambda a, b: residuals_from_root(a, b, ctx, w), (u, s))
+    ref = torch.cat((Ju.reshape(1, -1, T * 2), Js.reshape(1, -1, T * 3)), -1)
+    assert torch.allclose(J, ref, atol=1e-8, rtol=1e-6), (J - ref).abs().max()
+
+
+@pytest.mark.parametrize("dx, dy", [(4.9, 1.9), (4.9, -1.9), (2.0, 1.95), (0.0, -1.95)])
+def test_collision_hinge_is_active_wherever_the_footprints_overlap(dx, dy):
+    # a 5 x 2 m vehicle moving with the ego, its footprint overlapping the ego's (near a corner):
+    # the ellipse around it must contain the corners of the two footprints' sum, or the hinge is
+    # blind there (tuning seed slow-leader 5027: a collision at dx 5.4 m, dy 1.7 m with the
+    # ellipse's lateral margin at 0.5 m)
+    scene = make_straight_scene(20.0, neighbors=[(dx, dy, 20.0)]).to(dtype=torch.float64)
+    ctx = PlannerContext.from_scene(scene, constant_velocity_prediction(scene, steps=T))
+    u = torch.zeros(1, T, 2, dtype=torch.float64)
+    s = torch.full((1, T, 3), 1 / 3, dtype=torch.float64).sqrt()
+    r = residuals_from_root(u, s, ctx, PlannerWeights()).reshape(1, T, RESIDUALS_PER_STEP)
+    assert (r[..., TERM_SLICES["collision"][0]] > 0).all()
+
+
 def test_structured_control_step_equals_dense_normal_equations():
     _, _, ctx = busy_context()
     u, s = random_point()
@@ -142,7 +173,9 @@ def test_masked_lane_contributes_nothing():
     u, s = random_point()
     r = residuals_from_root(u, s, ctx).reshape(1, T, RESIDUALS_PER_STEP)
     assert torch.isfinite(r).all()
-    assert (r[..., [10, 11, 12, 13, 14, 17, 18]] == 0).all()  # right lane's lane and NV residuals
+    right = [i for name in ("tracking", "lv_safety", "efficiency") for i in TERM_SLICES[name] if i // 6 == 2]
+    assert len(right) == 6 and right == list(range(12, 18))
+    assert (r[..., right + TERM_SLICES["nv_safety"][2:]] == 0).all()  # right lane's lane and NV residuals
 
 
 def test_objective_rejects_bad_inputs():

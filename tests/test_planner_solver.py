@@ -166,6 +166,41 @@ def test_red_light_stops_before_the_line():
     assert green.trajectory[0, -1, 0].item() > stop_x + 20  # the hinge, not something else, stops it
 
 
+def _lane_starts(scene, b0=(0.1, 0.8, 0.1)):
+    """The agent's inference: one start per lane, beta 1, the planner's default weights."""
+    pred = constant_velocity_prediction(scene)
+    return solve_lane_starts(scene, pred, torch.zeros(1, T, 2), torch.tensor([b0]), PlannerWeights(learnable=False), beta=1.0)
+
+
+def test_free_faster_lane_is_taken_and_its_limit_reached():
+    # lanes are ranked by the speed they allow: (v - v_limit_k)^2 per lane made the current lane
+    # (26) cheaper than the free left lane (30), since from 20 m/s the plan cannot reach 30 in 5 s
+    res = _lane_starts(make_straight_scene(20.0, neighbors=[], speed_limits=(30, 26, 22)))
+    assert res.alpha_star.item() == -1
+    assert res.trajectory[0, -1, 3].item() > 28.0
+
+
+@pytest.mark.parametrize("stop_x", [120.0, 160.0])
+def test_red_light_ahead_does_not_send_the_plan_to_the_slowest_lane(stop_x):
+    # a red light slows every lane alike; against the lanes' own limits the slowest lane (22) looked
+    # cheapest and the plan moved into it on approach (tuning seeds signal 5001 and 5019)
+    scene = make_straight_scene(20.0, neighbors=[(45, 0, 18)], speed_limits=(30, 26, 22), stop_line_x=stop_x, signal_red=True)
+    res = _lane_starts(scene)
+    assert res.alpha_star.item() != 1
+    assert res.trajectory[0, :, 1].min().item() > -1.0  # it never heads for the right lane
+
+
+def test_speed_in_a_slow_lane_stays_within_1_mps_of_its_limit():
+    # the efficiency term pulls towards the fastest lane's limit (30); the speeding hinge holds the
+    # plan within the metrics' 1 m/s tolerance of its own lane's limit (22) while the left is blocked
+    blockers = [(x, 4.0, 22.0) for x in (-24.0, -12.0, 0.0, 12.0, 24.0)]
+    scene = make_straight_scene(22.0, neighbors=blockers, speed_limits=(30, 22, 22), lanes_available=(True, True, False))
+    res = _lane_starts(scene)
+    assert res.alpha_star.item() == 0
+    assert res.trajectory[0, :, 3].max().item() < 22.0 + 1.0
+    assert res.trajectory[0, -1, 3].item() > 22.0 - 1.0
+
+
 def _compliant(res):
     b = res.decisions
     return ((b - b.round()).abs().amax((1, 2)) < 0.05) & ((b.sum(-1) - 1).abs().amax(1) < 0.01)
@@ -259,7 +294,9 @@ def test_lane_starts_find_the_lane_change_a_lane_keeping_start_misses():
     single = solve(scene, pred, torch.zeros(1, T, 2), keep)
     best = solve_lane_starts(scene, pred, torch.zeros(1, T, 2), keep)
     assert single.alpha_star.item() == 0
-    assert best.alpha_star.item() == -1 and best.trajectory[0, -1, 1].item() > 3.0
+    assert best.alpha_star.item() == -1
+    y = best.trajectory[0, :, 1]
+    assert y.max().item() > 3.5 and y[-1].item() > 2.0  # it reaches the left lane's centre and ends in that lane
     assert best.final_cost.item() < 0.7 * single.final_cost.item()
     assert best.b_init[0, :, 0].min().item() > 0.9  # the start that won: the left lane's vertex
 

@@ -4,7 +4,7 @@ The cost of a plan is ``sum(r ** 2)`` over the stacked residual vector ``r`` of
 :func:`objective_residuals`: every weight multiplies a *squared* residual (``cost = w * e ** 2``,
 the Theseus convention), so a residual is ``sqrt(w) * e``. Per time step ``t`` (the state
 ``x(t+1)`` that control ``u(t)`` leads to, the control ``u(t)`` and the decision ``b(t)``) the
-residuals are, in this order (28 per step, ``M = 28 T``):
+residuals are, in this order (31 per step, ``M = 31 T``):
 
 ====================  =====  ===========================================================
 term                  count  residual (lane k = slot 0/1/2 = alpha -1/0/+1)
@@ -15,7 +15,9 @@ per lane k, x3:
   lv_safety (Eq. 7-10) 2     sqrt(w_v_lon) min(0, v_LV - v_x)  (= xi * (v_LV - v_x)),
                              sqrt(w_d_lon) (1 / sqrt(dd^2 + eps^2) + o / eps^2), dd = max(0,
                              |p_LV - p| - l), o = max(0, l - (p_LV - p) . t_k) for the current lane only
-  efficiency (Eq. 16)  1     sqrt(w_velo) (v_x - v_limit_k)
+  efficiency (Eq. 16)  2     sqrt(w_velo) (v_x - v_top),  sqrt(w_velo) G max(0, v_x - v_limit_k):
+                             v_top the highest limit of the candidate lanes (capped at a red
+                             light), G = 4 (not the paper's single residual: see below)
 adjacent lanes k=0,2:
   nv_safety (Eq.11-14) 2     sqrt(w_v_lat) max(0, v_NV - v_x),  sqrt(w_d_lat) / sqrt(dd^2+eps^2)
 comfort               2     sqrt(w_a) a, sqrt(w_delta) delta
@@ -60,6 +62,21 @@ Delta, leaving b stuck at p ~ Delta / (4 w_bi), neither 0 nor 1; the unsquared c
 2 w_bi p, so a vertex is either kept exactly (Delta < 2 w_bi) or left for the cheaper lane.
 The solver keeps every b(t) an exact convex combination (sum 1, in [0, 1]), so the equality
 residual is 0 along its iterates; it matters for generic solvers of the residuals.
+
+Efficiency with per-lane speed limits (Eq. 16). The printed residual ``v_x - v_limit_k``, weighted
+by b_k, prices each lane by the distance to *its own* limit, so whenever the ego cannot reach every
+limit a lane with a lower limit looks cheaper: from 20 m/s the free 30 m/s lane cost more than a
+22 m/s lane behind a leader at 17.6 m/s (tuning seed signal 5001), and at a red light, which slows
+every lane alike, the plan moved into the slowest lane on approach and then missed the green
+behind slower traffic (signal 5001 and 5019). Here the term is two residuals per lane:
+``sqrt(w_velo) (v_x - v_top)``, with v_top the highest limit among the candidate lanes, the same
+for every lane (lanes are ranked by the speed they allow), and the speeding hinge
+``sqrt(w_velo) G max(0, v_x - v_limit_k)``, G = 4, so the plan's steady speed in lane k is
+``v_limit_k + (v_top - v_limit_k) / (1 + G^2)``: within 0.5 m/s of its limit for limits up to
+8 m/s apart. While the light is red v_top is capped by :func:`red_light_speed_cap`, the highest
+constant speed the ego could hold over the horizon and still stop at ``RED_DECEL`` before the line.
+With one candidate lane, or equal limits, and no red light, the first residual is the paper's.
+Tuning seeds, difflane: mixed 5000-5039 605 -> 669 m (idm 543), signal 5000-5019 482 -> 570 m.
 
 Other choices, documented: the LV/NV velocity indicators xi of Eq. (9), (13) times the velocity
 difference are written as the equivalent hinges ``min(0, .)`` / ``max(0, .)`` (continuous); the
@@ -107,7 +124,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lanechange.dynamics import rollout
+from lanechange.dynamics import DT, rollout
 
 from .context import PlannerContext, PlannerInputError, check_tensor, lateral_offsets
 
@@ -131,23 +148,33 @@ HARD_WEIGHTS: dict[str, float] = {
     "equality": 1000.0,  # w_eq (paper)
 }
 TERM_NAMES = ("tracking", "lv_safety", "efficiency", "nv_safety", "comfort", "collision", "red_light", "road_edge", "binary", "equality")
-LANE_RESIDUALS = 5  # tracking x/y, lv speed/distance, efficiency: per lane
+LANE_RESIDUALS = 6  # tracking x/y, lv speed/distance, efficiency below / above the limit: per lane
 NV_RESIDUALS = 2  # nv speed/distance: per adjacent lane
 HARD_RESIDUALS = 3  # collision, red light, road edge
-RESIDUALS_PER_STEP = 3 * LANE_RESIDUALS + 2 * NV_RESIDUALS + 2 + HARD_RESIDUALS + 3 + 1  # 28
+RESIDUALS_PER_STEP = 3 * LANE_RESIDUALS + 2 * NV_RESIDUALS + 2 + HARD_RESIDUALS + 3 + 1  # 31
+_NV0 = 3 * LANE_RESIDUALS  # 18: the first NV row
+_COMFORT0 = _NV0 + 2 * NV_RESIDUALS  # 22
+_HARD0 = _COMFORT0 + 2  # 24: collision, red light, road edge
+_BINARY0 = _HARD0 + HARD_RESIDUALS  # 27
+_EQUALITY = _BINARY0 + 3  # 30
 # slices of the per-step residual vector, by term
 TERM_SLICES: dict[str, list[int]] = {
-    "tracking": [k * 5 + j for k in range(3) for j in (0, 1)],
-    "lv_safety": [k * 5 + j for k in range(3) for j in (2, 3)],
-    "efficiency": [k * 5 + 4 for k in range(3)],
-    "nv_safety": list(range(15, 19)),
-    "comfort": [19, 20],
-    "collision": [21],
-    "red_light": [22],
-    "road_edge": [23],
-    "binary": [24, 25, 26],
-    "equality": [27],
+    "tracking": [k * LANE_RESIDUALS + j for k in range(3) for j in (0, 1)],
+    "lv_safety": [k * LANE_RESIDUALS + j for k in range(3) for j in (2, 3)],
+    "efficiency": [k * LANE_RESIDUALS + j for k in range(3) for j in (4, 5)],
+    "nv_safety": list(range(_NV0, _COMFORT0)),
+    "comfort": [_COMFORT0, _COMFORT0 + 1],
+    "collision": [_HARD0],
+    "red_light": [_HARD0 + 1],
+    "road_edge": [_HARD0 + 2],
+    "binary": [_BINARY0, _BINARY0 + 1, _BINARY0 + 2],
+    "equality": [_EQUALITY],
 }
+
+
+RED_SMOOTH = 0.5  # m: width of the red-light hinge's smooth corner
+RED_DECEL = 4.0  # m/s^2: the red-light hinge is on the stopping point at this deceleration
+SPEEDING_GAIN = 4.0  # G: the efficiency's speeding hinge weighs G^2 = 16 times w_velo
 
 
 class PlannerWeights(nn.Module):
@@ -160,7 +187,10 @@ class PlannerWeights(nn.Module):
 
     Constants (not learned): ``eps`` (m) of the LV/NV distance terms, ``gap_lon`` / ``gap_lat``
     (m) added to the half-sizes of ego and agent for the collision ellipse, ``stop_margin`` (m)
-    kept before the stop line.
+    kept before the stop line. ``gap_lat`` 0.9 puts the corners of two 5 x 2 m footprints inside
+    the ellipse ((5 / 7)^2 + (2 / 2.9)^2 < 1); at 0.5 the hinge was blind to an overlap near a
+    corner, and the ego hit a slow leader it was pulling out from behind (tuning seed slow-leader
+    5027).
     """
 
     def __init__(
@@ -170,7 +200,7 @@ class PlannerWeights(nn.Module):
         learnable: bool = True,
         eps: float = 1.0,
         gap_lon: float = 2.0,
-        gap_lat: float = 0.5,
+        gap_lat: float = 0.9,
         stop_margin: float = 1.0,
     ):
         super().__init__()
@@ -284,8 +314,8 @@ class StepConstants(NamedTuple):
     w_dist_eps: torch.Tensor  # (B, 1, 3, 2) w_dist / eps^2
     tangent: torch.Tensor  # (2, 2): (n_y, n_x) * tangent = (t, -t), t the lane's unit tangent (LV, NV gaps)
     w_eff: torch.Tensor  # (B, 1, 3) sqrt(w_velo) where the lane exists
-    w_eff_col: torch.Tensor  # (B, T, 3, 1) the same, expanded
-    speed_limit: torch.Tensor  # (B, 1, 3)
+    speed_limit: torch.Tensor  # (B, 1, 3) each lane's limit
+    speed_top: torch.Tensor  # (B, 1, 1) the efficiency term's common reference (efficiency_reference)
     obs_pos: torch.Tensor  # (B, T, N, 2) every neighbour (N may be 0), for the collision hinge
     obs_lo: torch.Tensor  # (B, 1, N, 2) lower bound of the offset: 0 longitudinally for a vehicle ahead in the path
     obs_inv_l: torch.Tensor  # (B, 1, N, 2) 1 / L_x, 1 / L_y
@@ -303,6 +333,24 @@ class StepConstants(NamedTuple):
     w_binary2: torch.Tensor  # 2 w_bi: the binary cost per pair of lanes
     w_equality2: torch.Tensor  # w_eq
     hard_ones: torch.Tensor  # (B, T, 3) ones: the weight of the hard rows in the normal equations
+
+
+def red_light_speed_cap(ctx: PlannerContext, stop_margin: float, dt: float = DT) -> torch.Tensor:
+    """(B,) the highest constant speed the ego could hold over the whole horizon and still stop at
+    ``RED_DECEL`` before the stop line (``inf`` where no red light is active): the root v of
+    ``v T dt + v^2 / (2 RED_DECEL) = D``, D the distance from the front bumper to the line less the
+    margin (0 where D <= 0)."""
+    room = (ctx.stop_x - ctx.x0[:, 0] - ctx.ego_length / 2 - stop_margin).clamp_min(0.0)
+    horizon_s = ctx.horizon * dt
+    cap = RED_DECEL * (torch.sqrt(horizon_s * horizon_s + 2 * room / RED_DECEL) - horizon_s)
+    return torch.where(ctx.stop_active, cap, torch.full_like(cap, float("inf")))
+
+
+def efficiency_reference(ctx: PlannerContext, stop_margin: float, dt: float = DT) -> torch.Tensor:
+    """(B,) the speed the efficiency term pulls every lane towards: the highest limit among the
+    available lanes, capped while the light is red by :func:`red_light_speed_cap`."""
+    limits = torch.where(ctx.lane_mask, ctx.speed_limit, torch.zeros_like(ctx.speed_limit))
+    return torch.minimum(limits.amax(-1), red_light_speed_cap(ctx, stop_margin, dt))
 
 
 def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: Mapping[str, float]) -> StepConstants:
@@ -365,8 +413,8 @@ def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: 
         w_dist_eps=w_dist / eps2 * OVERLAP_PAIRS.to(dtype=dtype, device=dev),
         tangent=_const(((1.0, -1.0), (-1.0, 1.0)), dtype, dev),
         w_eff=w_eff,
-        w_eff_col=w_eff[..., None].expand(B, T, 3, 1),
         speed_limit=ctx.speed_limit[:, None],
+        speed_top=efficiency_reference(ctx, consts["stop_margin"])[:, None, None],
         obs_pos=ctx.obs_pos.transpose(1, 2),
         obs_lo=torch.stack((torch.where(side > 0, zero, -inf), -inf), -1)[:, None],
         obs_inv_l=torch.stack((1 / lx, 1 / ly), -1)[:, None],
@@ -404,26 +452,25 @@ def _nearest_segment(p: torch.Tensor, sc: StepConstants) -> tuple[torch.Tensor, 
     return off, n
 
 
-RED_SMOOTH = 0.5  # m: width of the red-light hinge's smooth corner
-RED_DECEL = 4.0  # m/s^2: the red-light hinge is on the stopping point at this deceleration
-LANE_ROWS = 7  # rows of StepTerms.R per lane
+LANE_ROWS = 8  # rows of StepTerms.R per lane
 # (lane, LV / NV) pairs with the overlap penalty: the current lane's leader only
 OVERLAP_PAIRS = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0]])
 # StepTerms.R's rows per lane: tracking x, tracking y, LV distance, NV distance (these depend on the
-# position only), LV speed, NV speed, efficiency (on heading and speed only, through v_x);
-# the rows of the documented layout: lane rows (tracking x/y, LV speed/distance, efficiency), NV rows
-LAYOUT_LANE_ROWS = (0, 1, 4, 2, 6)
+# position only), LV speed, NV speed, efficiency, speeding (on heading and speed only, through v_x);
+# the rows of the documented layout: lane rows (tracking x/y, LV speed/distance, efficiency,
+# speeding), NV rows
+LAYOUT_LANE_ROWS = (0, 1, 4, 2, 6, 7)
 LAYOUT_NV_ROWS = (5, 3)
 
 
 class StepTerms:
     """The residuals of every step before the decision weighting, and their state derivatives.
 
-    r (B, T, 24): per lane k (7 rows each, k-major), the rows (tracking x, tracking y, LV distance,
-    NV distance, LV speed, NV speed, efficiency) *without* the factor sqrt(b_k) (lane 1's NV rows are
-    0), then the unweighted collision, red-light and road-edge hinges; J (B, T, 24, 4): their
+    r (B, T, 27): per lane k (8 rows each, k-major), the rows (tracking x, tracking y, LV distance,
+    NV distance, LV speed, NV speed, efficiency, speeding) *without* the factor sqrt(b_k) (lane 1's
+    NV rows are 0), then the unweighted collision, red-light and road-edge hinges; J (B, T, 27, 4): their
     derivatives with respect to the step's state x(t+1) = (x, y, heading, v), or None. Views:
-    R (B, T, 3, 7), Q (B, T, 3), dR (B, T, 3, 7, 4), dQ (B, T, 3, 4). The lane cost of step t is
+    R (B, T, 3, 8), Q (B, T, 3), dR (B, T, 3, 8, 4), dQ (B, T, 3, 4). The lane cost of step t is
     ``c_k(t) = |R_k(t)|^2``, so the lane part of the objective is exactly
     ``sum_t sum_k b_k(t) c_k(t)`` (linear in b).
 
@@ -518,8 +565,11 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
     # LV speed hinge min(0, v_LV - v_x) and NV speed hinge max(0, v_NV - v_x), (B,T,3,2)
     dv = (sc.pair_vel - vx[..., None]) * sc.pair_sign  # > 0: the hinge is active, (B,T,3,2)
     hinge = dv.clamp_min(0.0) * sc.w_speed
-    eff = (vx - sc.speed_limit) * sc.w_eff  # (B,T,3)
-    R = torch.cat((off[..., None] * ntr, Rd, hinge, eff[..., None]), -1)  # (B,T,3,7)
+    # efficiency: towards the common reference speed, and a hinge above the lane's own limit
+    eff = (vx - sc.speed_top) * sc.w_eff  # (B,T,3)
+    over_limit = vx - sc.speed_limit
+    speeding = over_limit.clamp_min(0.0) * (SPEEDING_GAIN * sc.w_eff)
+    R = torch.cat((off[..., None] * ntr, Rd, hinge, eff[..., None], speeding[..., None]), -1)  # (B,T,3,8)
 
     # collision hinge to the nearest interacting agent
     N = sc.obs_pos.shape[2]
@@ -563,7 +613,8 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
         # -sqrt(w) * that where active
         across = -sin[..., None] * t_x + cos[..., None] * t_y  # (B,T,3)
         dvx = torch.stack((v[..., None] * across, along), -1)[:, :, :, None, :]  # (B,T,3,1,2)
-        c_vel = torch.cat(((dv > 0) * sc.w_speed_grad, sc.w_eff_col), -1)  # (B,T,3,3)
+        w_eff = sc.w_eff.expand(B, T, 3)
+        c_vel = torch.stack((*((dv > 0) * sc.w_speed_grad).unbind(-1), w_eff, (over_limit > 0) * (SPEEDING_GAIN * w_eff)), -1)  # (B,T,3,4)
         J_lane = torch.cat((F.pad(torch.cat((nn_, gd), 3), (0, 2)), F.pad(c_vel[..., None] * dvx, (2, 0))), 3)
         if N:
             g_sel = torch.gather(cdiff * sc.obs_grad, 2, idx[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
@@ -575,16 +626,16 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
         n_edge = torch.gather(n, 2, edge_idx[..., None].expand(-1, -1, -1, 2))  # (B,T,2,2): d off / d p = n
         d_edge = (((e > 0) * sc.edge_sign)[..., None] * n_edge).sum(-2) * sc.sw["road_edge"]
         dQ = torch.cat((F.pad(d_col, (0, 2))[..., None, :], d_red[..., None, :], F.pad(d_edge, (0, 2))[..., None, :]), -2)  # (B,T,3,4)
-        return torch.cat((J_lane.flatten(2, 3), dQ), 2)  # (B,T,24,4)
+        return torch.cat((J_lane.flatten(2, 3), dQ), 2)  # (B,T,27,4)
 
     return StepTerms(r, jacobian)
 
 
 def assemble_residuals(st: StepTerms, u: torch.Tensor, s: torch.Tensor, sw) -> torch.Tensor:
-    """The per-step residual vector (B, T, 28) in the documented layout, from the step terms, the
+    """The per-step residual vector (B, T, 31) in the documented layout, from the step terms, the
     controls and the decision roots s = sqrt(b)."""
     R = st.R
-    r_lane = (s[..., None] * R[..., LAYOUT_LANE_ROWS]).flatten(2)  # (B,T,15)
+    r_lane = (s[..., None] * R[..., LAYOUT_LANE_ROWS]).flatten(2)  # (B,T,18)
     r_nv = (s[:, :, (0, 2), None] * R[:, :, (0, 2)][..., LAYOUT_NV_ROWS]).flatten(2)  # (B,T,4)
     r_comf = u * torch.stack((sw["acceleration"], sw["steering"]))
     s0, s1, s2 = s.unbind(-1)
@@ -605,23 +656,25 @@ def local_terms(states: torch.Tensor, u: torch.Tensor, s: torch.Tensor, ctx: Pla
     dev = states.device
     R, dR = st.R, st.dR
     Jx = torch.zeros(B, T, m, 4, dtype=dtype, device=dev)
-    Jx[:, :, :15] = (s[..., None, None] * dR[:, :, :, LAYOUT_LANE_ROWS]).flatten(2, 3)
-    Jx[:, :, 15:19] = (s[:, :, (0, 2), None, None] * dR[:, :, (0, 2)][:, :, :, LAYOUT_NV_ROWS]).flatten(2, 3)
-    Jx[:, :, 21 : 21 + HARD_RESIDUALS] = st.dQ
+    L, nv = LANE_RESIDUALS, _NV0
+    Jx[:, :, :nv] = (s[..., None, None] * dR[:, :, :, LAYOUT_LANE_ROWS]).flatten(2, 3)
+    Jx[:, :, nv:_COMFORT0] = (s[:, :, (0, 2), None, None] * dR[:, :, (0, 2)][:, :, :, LAYOUT_NV_ROWS]).flatten(2, 3)
+    Jx[:, :, _HARD0 : _HARD0 + HARD_RESIDUALS] = st.dQ
     Js = torch.zeros(B, T, m, 3, dtype=dtype, device=dev)
     for k in range(3):
-        Js[:, :, 5 * k : 5 * k + 5, k] = R[:, :, k, LAYOUT_LANE_ROWS]
-    Js[:, :, 15:17, 0] = R[:, :, 0, LAYOUT_NV_ROWS]
-    Js[:, :, 17:19, 2] = R[:, :, 2, LAYOUT_NV_ROWS]
+        Js[:, :, L * k : L * k + L, k] = R[:, :, k, LAYOUT_LANE_ROWS]
+    Js[:, :, nv : nv + 2, 0] = R[:, :, 0, LAYOUT_NV_ROWS]
+    Js[:, :, nv + 2 : nv + 4, 2] = R[:, :, 2, LAYOUT_NV_ROWS]
     a = sw["binary"] * math.sqrt(2.0)
     s0, s1, s2 = s.unbind(-1)
-    Js[:, :, 24, 0], Js[:, :, 24, 1] = a * s1, a * s0
-    Js[:, :, 25, 0], Js[:, :, 25, 2] = a * s2, a * s0
-    Js[:, :, 26, 1], Js[:, :, 26, 2] = a * s2, a * s1
-    Js[:, :, 27] = 2 * sw["equality"] * s
+    i = _BINARY0
+    Js[:, :, i, 0], Js[:, :, i, 1] = a * s1, a * s0
+    Js[:, :, i + 1, 0], Js[:, :, i + 1, 2] = a * s2, a * s0
+    Js[:, :, i + 2, 1], Js[:, :, i + 2, 2] = a * s2, a * s1
+    Js[:, :, _EQUALITY] = 2 * sw["equality"] * s
     Ju = torch.zeros(m, 2, dtype=dtype, device=dev)
-    Ju[19, 0] = sw["acceleration"]
-    Ju[20, 1] = sw["steering"]
+    Ju[_COMFORT0, 0] = sw["acceleration"]
+    Ju[_COMFORT0 + 1, 1] = sw["steering"]
     return Local(r, Jx, Js, Ju)
 
 
@@ -651,7 +704,7 @@ def objective_residuals(u: torch.Tensor, b: torch.Tensor, context: PlannerContex
         context: :class:`PlannerContext` (``PlannerContext.from_scene(scene, predictions)``).
         weights: :class:`PlannerWeights`, a name->value mapping, or None for the defaults.
     Returns:
-        (B, M) with M = 28 T, step-major: residual ``t * 28 + i`` is entry i of the table in this
+        (B, M) with M = 31 T, step-major: residual ``t * 31 + i`` is entry i of the table in this
         module's docstring at step t (``TERM_SLICES`` names the entries of each term).
 
     Pure: no state, no side effects; any least-squares solver can minimise it. The lane-weighted
@@ -665,7 +718,7 @@ def objective_residuals(u: torch.Tensor, b: torch.Tensor, context: PlannerContex
 
 
 def cost_terms_from_residuals(r: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Per-term cost (B,) from residuals (B, M) or (B, T, 28)."""
+    """Per-term cost (B,) from residuals (B, M) or (B, T, 31)."""
     r = r.reshape(r.shape[0], -1, RESIDUALS_PER_STEP)
     sq = r * r
     return {name: sq[..., idx].sum((1, 2)) for name, idx in TERM_SLICES.items()}
@@ -674,4 +727,3 @@ def cost_terms_from_residuals(r: torch.Tensor) -> dict[str, torch.Tensor]:
 def objective_terms(u: torch.Tensor, b: torch.Tensor, context: PlannerContext, weights=None) -> dict[str, torch.Tensor]:
     """The per-term breakdown: term name -> cost (B,) (sum of that term's squared residuals)."""
     return cost_terms_from_residuals(objective_residuals(u, b, context, weights))
-

@@ -211,7 +211,7 @@ def normal_equations(factors: tuple[torch.Tensor, torch.Tensor], st: StepTerms, 
     """
     U, V = factors
     B, T = U.shape[:2]
-    J = st.J  # (B,T,24,4)
+    J = st.J  # (B,T,27,4)
     w = torch.cat((b[..., None].expand(B, T, 3, LANE_ROWS).reshape(B, T, -1), sc.hard_ones), -1)  # row weights
     Jw = (J * w[..., None]).mT
     Hg = Jw @ torch.cat((J, st.r[..., None]), -1)  # (B,T,4,5): J_x^T J_x | J_x^T r

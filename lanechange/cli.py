@@ -89,3 +89,25 @@ def git_commit() -> str | None:
         return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.CalledProcessError):
         return None
+
+
+def _exit_with_parent(parent_pid: int, poll_s: float) -> None:
+    """Pool initializer: a daemon thread ends this worker once its parent has gone."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def worker_pool(workers: int, poll_s: float = 1.0):
+    """A spawn-context ``multiprocessing.Pool`` whose workers exit within ``poll_s`` seconds of
+    their parent's death. A parent killed by a signal (SIGTERM, SIGKILL) never closes its pool, and
+    the plain pool's workers went on running the episodes already queued to them."""
+    import multiprocessing as mp
+
+    return mp.get_context("spawn").Pool(workers, initializer=_exit_with_parent, initargs=(os.getpid(), poll_s))

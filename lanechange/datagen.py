@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
@@ -23,7 +22,7 @@ import torch
 from tqdm import tqdm
 
 import lanechange
-from lanechange.cli import UsageError, ensure_writable_dir, git_commit, parse_json_object, run_cli
+from lanechange.cli import UsageError, ensure_writable_dir, git_commit, parse_json_object, run_cli, worker_pool
 from lanechange.data import DatasetError, decision_from_lanes, file_hash, read_shard, write_shard
 from lanechange.dynamics import controls_from_states
 from lanechange.scene import FUTURE_STEPS, STATE_DIM
@@ -198,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
             for t in tasks:
                 collect(_shard_task(t))
         else:
-            with mp.get_context("spawn").Pool(args.workers) as pool:
+            with worker_pool(args.workers) as pool:
                 for res in pool.imap_unordered(_shard_task, tasks):
                     collect(res)
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import sys
 import traceback
 from pathlib import Path
@@ -31,7 +30,7 @@ from typing import Any
 from tqdm import tqdm
 
 import lanechange
-from lanechange.cli import UsageError, ensure_writable_dir, git_commit, parse_json_object, run_cli
+from lanechange.cli import UsageError, ensure_writable_dir, git_commit, parse_json_object, run_cli, worker_pool
 from lanechange.metrics import AGGREGATE_KEYS, aggregate, format_cell
 
 SCHEMA_VERSION = 1
@@ -217,7 +216,7 @@ def run_closed_loop(
             for t in tasks:
                 collect(_task(t))
         else:
-            with mp.get_context("spawn").Pool(workers) as pool:
+            with worker_pool(workers) as pool:
                 for rec in pool.imap_unordered(_task, tasks):
                     collect(rec)
     doc = write_outputs(out, meta, records, agents)

@@ -130,3 +130,44 @@ def test_checkpoint_option_maps_models_to_agents():
     }
     with pytest.raises(evaluate.UsageError, match="AGENT=PATH with AGENT one of idm"):
         evaluate.checkpoints_by_agent("dipp=x.pt", ["idm"])
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            return not any(line.startswith("State:") and "Z" in line.split()[1] for line in fh)
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_pool_workers_exit_when_their_parent_is_killed():
+    # a parent killed by SIGKILL never closes its pool; a worker busy with a task (here a 60 s
+    # sleep; in evaluate, an episode and those queued behind it) must not run on without it
+    import os
+    import signal
+    import time
+
+    script = (
+        "import os, time\n"
+        "from lanechange.cli import worker_pool\n"
+        "if __name__ == '__main__':\n"
+        "    pool = worker_pool(1, poll_s=0.2)\n"
+        "    pid = pool.apply(os.getpid)\n"
+        "    pool.apply_async(time.sleep, (60,))\n"
+        "    time.sleep(0.5)\n"
+        "    print(pid, flush=True)\n"
+        "    time.sleep(60)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        worker = int(parent.stdout.readline())
+        assert _alive(worker)
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+        deadline = time.monotonic() + 10.0
+        while _alive(worker) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(worker)
+    finally:
+        parent.kill()

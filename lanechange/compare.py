@@ -180,9 +180,25 @@ def render_table(rows: dict[str, dict], columns: list[tuple[str, str, int]], lab
     return lines
 
 
-def render_report(doc: dict[str, Any]) -> str:
+def family_section(doc: dict[str, Any]) -> list[str]:
+    """Markdown lines: per scenario family, a table of each metric in FAMILY_METRICS by row."""
     from lanechange.plots import family_aggregates
 
+    results = doc["results"]
+    fams = family_aggregates(doc)
+    if not fams:
+        return ["No episodes."]
+    lines = []
+    for key, title, better in FAMILY_METRICS:
+        per_row = {n: {f: fams[f][n].get(key) for f in fams} for n in results}
+        cols = [(f, f, better) for f in fams]
+        lines += [f"{title}:", ""] + render_table(per_row, cols) + [""]
+    counts = {f: len([e for e in results[next(iter(results))]["episodes"] if e.get("family") == f]) for f in fams}
+    lines.append("Episodes per family (first row): " + ", ".join(f"{f} {c}" for f, c in counts.items()) + ".")
+    return lines
+
+
+def render_report(doc: dict[str, Any]) -> str:
     results = doc["results"]
     closed = {n: r["aggregate"] for n, r in results.items()}
     n_err = len(doc["errors"])
@@ -236,17 +252,7 @@ def render_report(doc: dict[str, Any]) -> str:
     else:
         lines.append("No constraint-weight row in this run.")
 
-    fams = family_aggregates(doc)
-    lines += ["", "## Per scenario family", ""]
-    if fams:
-        for key, title, better in FAMILY_METRICS:
-            per_row = {n: {f: fams[f][n].get(key) for f in fams} for n in results}
-            cols = [(f, f, better) for f in fams]
-            lines += [f"{title}:", ""] + render_table(per_row, cols) + [""]
-        counts = {f: len([e for e in results[next(iter(results))]["episodes"] if e.get("family") == f]) for f in fams}
-        lines.append("Episodes per family (first row): " + ", ".join(f"{f} {c}" for f, c in counts.items()) + ".")
-    else:
-        lines.append("No episodes.")
+    lines += ["", "## Per scenario family", ""] + family_section(doc)
 
     plots = doc.get("plots", {})
     if plots:

@@ -80,6 +80,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--open-loop", action="store_true", help="evaluate plans against held-out expert data (--data) instead of driving")
     p.add_argument("--data", default="data/synth/val", help="held-out split for --open-loop; default data/synth/val")
     p.add_argument("--batch-size", type=int, default=32, help="batch size for --open-loop; default 32")
+    p.add_argument(
+        "--report-from",
+        metavar="DIR",
+        default=None,
+        help="only rewrite DIR/report.md from DIR/results.json (a closed-loop run's), running nothing",
+    )
     return p
 
 
@@ -139,9 +145,31 @@ def render_report(doc: dict[str, Any]) -> str:
     for name, r in doc["results"].items():
         lines.append(f"| {name} | " + " | ".join(format_cell(r["aggregate"].get(k)) for k in keys) + " |")
     lines += ["", "Metrics: " + "; ".join(f"`{k}` {AGGREGATE_KEYS[k][1]}" for k in keys) + "."]
+    families = {ep.get("family") for r in doc["results"].values() for ep in r["episodes"]}
+    if len(families) > 1:
+        from lanechange.compare import family_section  # compare imports this module
+
+        lines += ["", "## Per scenario family", ""] + family_section(doc)
     if doc["errors"]:
         lines += ["", "## Failed episodes", ""] + [f"- {e['agent']} seed {e['seed']}: {e['error']}" for e in doc["errors"]]
     return "\n".join(lines) + "\n"
+
+
+def rewrite_report(out: Path) -> int:
+    """Render ``out/report.md`` again from ``out/results.json`` (e.g. after the report gained a
+    section); the results themselves are not touched."""
+    path = out / "results.json"
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UsageError(f"--report-from: no results.json in {out}") from None
+    except json.JSONDecodeError as e:
+        raise UsageError(f"--report-from: {path} is not valid JSON ({e})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("results"), dict) or "command" not in doc:
+        raise UsageError(f"--report-from: {path} is not a closed-loop evaluation's results.json")
+    (out / "report.md").write_text(render_report(doc))
+    print(f"wrote {out / 'report.md'}")
+    return 0
 
 
 def run_closed_loop(
@@ -226,6 +254,8 @@ def run_closed_loop(
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.report_from:
+        return rewrite_report(Path(args.report_from))
     agents = [a.strip() for a in args.agents.split(",") if a.strip()]
     if not agents:
         raise UsageError("--agents needs at least one agent name")

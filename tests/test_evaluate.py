@@ -46,6 +46,22 @@ def test_results_schema_and_identical_aggregates_across_runs_and_workers(tmp_pat
     assert "| idm |" in report and "collision_rate" in report
 
 
+def test_report_from_rewrites_the_report_of_a_run_with_its_family_tables(tmp_path):
+    doc, out = _run(tmp_path, "a")
+    assert {e["family"] for e in doc["results"]["idm"]["episodes"]} == {"slow_leader", "stalled"}
+    report = (out / "report.md").read_text()
+    assert "## Per scenario family" in report and "| row | slow_leader ↑ | stalled ↑ |" in report
+    (out / "report.md").unlink()
+    assert evaluate.main(["--report-from", str(out)]) == 0
+    assert (out / "report.md").read_text() == report
+    assert json.loads((out / "results.json").read_text()) == doc  # the results are not touched
+    with pytest.raises(evaluate.UsageError, match="no results.json in"):
+        evaluate.main(["--report-from", str(tmp_path / "nowhere")])
+    (out / "results.json").write_text("{")
+    with pytest.raises(evaluate.UsageError, match="is not valid JSON"):
+        evaluate.main(["--report-from", str(out)])
+
+
 def test_interrupted_run_resumes_from_its_journal(tmp_path, capsys):
     first, out = _run(tmp_path, "r")
     journal = out / "episodes.jsonl"

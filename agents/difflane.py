@@ -14,6 +14,8 @@ Two settings of the default agent are not the paper's, both measured on the tuni
                          the same progress (596 m). The Levenberg-Marquardt damping and the
                          step's acceptance test already keep each step from raising the cost.
 ``difflane-single-start`` is the paper's own setting (one start, beta 0.5), for comparison.
+These figures predate the efficiency term measured against the fastest candidate lane
+(:mod:`lanechange.planner.objective`), which took difflane on the same seeds from 605 to 668 m.
 
 Variants (the paper's ablations and baselines share this loop):
     decision_init=False  the optimizer starts from lane keeping instead of the predicted decision

@@ -77,15 +77,22 @@ def ensure_writable_file(path: str | os.PathLike) -> Path:
     return p
 
 
-def git_commit() -> str | None:
-    """The commit of the working tree, or None outside a git checkout."""
+OUTPUT_DIRS = ("results", "videos")  # what the tools write; a change there is no change of the code
+
+
+def git_commit(path: str | Path | None = None) -> str | None:
+    """The commit of the working tree, "-dirty" where a tracked file outside OUTPUT_DIRS differs
+    from it (the results a run writes do not make the next run's commit dirty); None outside a git
+    checkout. ``path``: a directory inside the checkout (default: this package's)."""
     import subprocess
 
+    here = Path(path) if path is not None else Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).resolve().parent)
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, cwd=Path(__file__).resolve().parent
-        )
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=here)
+        top = subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True, check=True, cwd=here).stdout.strip()
+        excluded = [f":(exclude){d}" for d in OUTPUT_DIRS]
+        status = ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", *excluded]
+        dirty = subprocess.run(status, capture_output=True, text=True, cwd=top)
         return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.CalledProcessError):
         return None

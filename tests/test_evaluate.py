@@ -187,3 +187,25 @@ def test_pool_workers_exit_when_their_parent_is_killed():
         assert not _alive(worker)
     finally:
         parent.kill()
+
+
+def test_written_results_do_not_make_the_commit_dirty_but_code_changes_do(tmp_path):
+    # a second evaluation from the same checkout used to record "-dirty" because the first had
+    # rewritten the tracked results/ files
+    from lanechange.cli import git_commit
+
+    def git(*args):
+        subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "r.json").write_text("{}")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git("add", ".")
+    git("commit", "-q", "-m", "init")
+    clean = git_commit(tmp_path / "results")
+    assert clean and len(clean) == 40
+    (tmp_path / "results" / "r.json").write_text('{"new": 1}')
+    assert git_commit(tmp_path) == clean
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert git_commit(tmp_path) == clean + "-dirty"

@@ -93,25 +93,11 @@ def test_lane_starts_end_within_one_percent_of_scipy_from_the_same_starts(i):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "i",
-    [
-        0,
-        1,
-        pytest.param(
-            2,
-            marks=pytest.mark.xfail(
-                reason="from the one start, scipy changes lane right after 7 steps (215.3) where we change after 30 (233.5, a "
-                "minimum scipy cannot improve: the block steps see the other lane only from where the plan is); from "
-                "the lane starts we reach 217.3 (the test above)",
-                strict=False,
-            ),
-        ),
-        3,
-        4,
-    ],
-)
+@pytest.mark.parametrize("i", range(5))
 def test_final_objective_within_one_percent_of_scipy_from_the_same_start(i):
+    # from the one start; scene 2 failed this (233.5 against scipy's 215.3: scipy changed lane after
+    # 7 steps, we after 30) until the efficiency term was measured against the fastest lane's
+    # limit: now 220.4 against 220.1
     ctx, u0, b0, weights, res = _scipy_problem(i)
     s0 = initial_decisions(b0, ctx.lane_mask, T, 0.02).sqrt()
     ref = _scipy_cost(ctx, u0, s0, weights, xtol=1e-10, ftol=1e-10, gtol=1e-10)

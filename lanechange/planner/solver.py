@@ -258,7 +258,8 @@ def decision_step(b: torch.Tensor, lane_cost: torch.Tensor, lane_mask: torch.Ten
     binary term's barrier ``2 w_bi (1 - gamma) (b_k - b_j)`` keeps the current majority lane of a
     step unless another is cheaper by more. (The conditional-gradient step alone, with the barrier
     ``2 w_bi (b_k - b_j)``, changed lane later: on random test scene 2, :func:`solve_lane_starts`
-    ended at 224.3 against the 215.3 of scipy's least squares; with this step, at 217.3.)
+    ended at 224.3 against the 215.3 of scipy's least squares; with this step, at 217.3. Both
+    figures are from before the efficiency term was measured against the fastest lane's limit.)
 
     (A variant that restricted the targets to sequences with at most one lane change over the
     horizon raised compliance on random scenes but cost progress in closed loop, around stalled

@@ -76,7 +76,7 @@ for every lane (lanes are ranked by the speed they allow), and the speeding hing
 8 m/s apart. While the light is red v_top is capped by :func:`red_light_speed_cap`, the highest
 constant speed the ego could hold over the horizon and still stop at ``RED_DECEL`` before the line.
 With one candidate lane, or equal limits, and no red light, the first residual is the paper's.
-Tuning seeds, difflane: mixed 5000-5039 605 -> 669 m (idm 543), signal 5000-5019 482 -> 570 m.
+Tuning seeds, difflane: mixed 5000-5039 605 -> 668 m (idm 543), signal 5000-5019 482 -> 570 m.
 
 Other choices, documented: the LV/NV velocity indicators xi of Eq. (9), (13) times the velocity
 difference are written as the equivalent hinges ``min(0, .)`` / ``max(0, .)`` (continuous); the

@@ -314,6 +314,8 @@ class StepConstants(NamedTuple):
     w_dist_eps: torch.Tensor  # (B, 1, 3, 2) w_dist / eps^2
     tangent: torch.Tensor  # (2, 2): (n_y, n_x) * tangent = (t, -t), t the lane's unit tangent (LV, NV gaps)
     w_eff: torch.Tensor  # (B, 1, 3) sqrt(w_velo) where the lane exists
+    w_eff_col: torch.Tensor  # (B, T, 3, 1) the same, expanded
+    w_speeding: torch.Tensor  # (B, 1, 3) G sqrt(w_velo) where the lane exists
     speed_limit: torch.Tensor  # (B, 1, 3) each lane's limit
     speed_top: torch.Tensor  # (B, 1, 1) the efficiency term's common reference (efficiency_reference)
     obs_pos: torch.Tensor  # (B, T, N, 2) every neighbour (N may be 0), for the collision hinge
@@ -413,6 +415,8 @@ def step_constants(ctx: PlannerContext, sw: Mapping[str, torch.Tensor], consts: 
         w_dist_eps=w_dist / eps2 * OVERLAP_PAIRS.to(dtype=dtype, device=dev),
         tangent=_const(((1.0, -1.0), (-1.0, 1.0)), dtype, dev),
         w_eff=w_eff,
+        w_eff_col=w_eff[..., None].expand(B, T, 3, 1),
+        w_speeding=SPEEDING_GAIN * w_eff,
         speed_limit=ctx.speed_limit[:, None],
         speed_top=efficiency_reference(ctx, consts["stop_margin"])[:, None, None],
         obs_pos=ctx.obs_pos.transpose(1, 2),
@@ -568,7 +572,7 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
     # efficiency: towards the common reference speed, and a hinge above the lane's own limit
     eff = (vx - sc.speed_top) * sc.w_eff  # (B,T,3)
     over_limit = vx - sc.speed_limit
-    speeding = over_limit.clamp_min(0.0) * (SPEEDING_GAIN * sc.w_eff)
+    speeding = over_limit.clamp_min(0.0) * sc.w_speeding
     R = torch.cat((off[..., None] * ntr, Rd, hinge, eff[..., None], speeding[..., None]), -1)  # (B,T,3,8)
 
     # collision hinge to the nearest interacting agent
@@ -613,8 +617,7 @@ def step_terms(states: torch.Tensor, sc: StepConstants, jac: bool = True) -> Ste
         # -sqrt(w) * that where active
         across = -sin[..., None] * t_x + cos[..., None] * t_y  # (B,T,3)
         dvx = torch.stack((v[..., None] * across, along), -1)[:, :, :, None, :]  # (B,T,3,1,2)
-        w_eff = sc.w_eff.expand(B, T, 3)
-        c_vel = torch.stack((*((dv > 0) * sc.w_speed_grad).unbind(-1), w_eff, (over_limit > 0) * (SPEEDING_GAIN * w_eff)), -1)  # (B,T,3,4)
+        c_vel = torch.cat(((dv > 0) * sc.w_speed_grad, sc.w_eff_col, ((over_limit > 0) * sc.w_speeding)[..., None]), -1)  # (B,T,3,4)
         J_lane = torch.cat((F.pad(torch.cat((nn_, gd), 3), (0, 2)), F.pad(c_vel[..., None] * dvx, (2, 0))), 3)
         if N:
             g_sel = torch.gather(cdiff * sc.obs_grad, 2, idx[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)

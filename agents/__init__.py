@@ -7,6 +7,7 @@ from pathlib import Path
 
 from agents.base import Agent, PlanInfo, normalize_continuous
 from agents.idm import IDMAgent
+from lanechange.errors import UnknownAgentError
 
 
 def _difflane(**variant) -> Callable[..., Agent]:
@@ -54,8 +55,6 @@ AGENTS: dict[str, Callable[..., Agent]] = {
 LEARNED = {name for name in AGENTS if name != "idm"}
 
 
-class UnknownAgentError(ValueError):
-    pass
 
 
 def make_agent(name: str, checkpoint: str | Path | None = None) -> Agent:

@@ -5,10 +5,7 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-
-class ConfigError(ValueError):
-    """An invalid scenario configuration; the message names the key and the valid keys."""
-
+from lanechange.errors import ConfigError
 
 # Keys a user may set on any lanechange scenario, with their defaults. A family adds its own.
 COMMON_DEFAULTS: dict[str, Any] = {

@@ -324,6 +324,7 @@ class LaneChangeEnv(AbstractEnv):
             r["progress"] * r["on_road"]
             + self.config["collision_penalty"] * r["collision"]
             + self.config["speeding_penalty"] * r["speeding"]
+            + self.config["red_light_penalty"] * r["red_light"]
         )
 
     def front_vehicle(self) -> Vehicle | None:

@@ -2,45 +2,79 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
+
+from lanechange.errors import CleanFailure, UsageError, UserError
 
 
-class UsageError(ValueError):
-    """Bad input from the user; printed as one line, no traceback."""
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``error: argument --fps: must be a positive number, got '0'``
+    on stderr and exit code 2, with no usage block before it (``--help`` still prints the usage)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
 
 
-class CleanFailure(RuntimeError):
-    """A run that stops for a known reason (e.g. a non-finite loss); one line, exit code 1."""
+def _number(text: str, kind: type, what: str, ok: Callable[[Any], bool]) -> Any:
+    try:
+        value = kind(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+    if not ok(value):
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+    return value
 
 
-def user_errors() -> tuple[type[BaseException], ...]:
-    """Exception types that are the user's input, not our bug: reported without a traceback."""
-    from agents import UnknownAgentError
-    from envs.config import ConfigError
-    from lanechange.scene import SceneError
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    return _number(text, int, "an integer >= 1", lambda v: v >= 1)
 
-    return (UsageError, ConfigError, UnknownAgentError, SceneError, FileNotFoundError)
+
+def nonnegative_int(text: str) -> int:
+    """argparse type: an integer >= 0 (seeds, counts that may be zero)."""
+    return _number(text, int, "an integer >= 0", lambda v: v >= 0)
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    return _number(text, float, "a finite number > 0", lambda v: math.isfinite(v) and v > 0)
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite number."""
+    return _number(text, float, "a finite number", math.isfinite)
+
+
+def fraction(text: str) -> float:
+    """argparse type: a number in [0, 1]."""
+    return _number(text, float, "a number in [0, 1]", lambda v: 0.0 <= v <= 1.0)
 
 
 def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> None:
     """Run ``main``; turn user errors into 'error: ...' on stderr with exit code 2."""
     try:
         code = main(argv)
-    except user_errors() as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (UserError, FileNotFoundError) as exc:
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
         sys.exit(2)
     except CleanFailure as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:
         print("interrupted; completed work is kept", file=sys.stderr)
         sys.exit(130)
     sys.exit(code or 0)
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
 
 
 def parse_json_object(text: str | None, what: str) -> dict[str, Any]:

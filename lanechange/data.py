@@ -27,13 +27,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lanechange.scene import Scene, SceneError
+from lanechange.errors import DatasetError, SceneError
+from lanechange.scene import Scene
 
 LABEL_FIELDS = ("expert_controls", "expert_lanes", "expert_alpha", "episode_seed", "step")
 
 
-class DatasetError(ValueError):
-    """A missing, empty, corrupt or mismatched dataset; the message names the file."""
 
 
 def decision_from_lanes(lanes: np.ndarray) -> np.ndarray:

@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from lanechange.errors import SceneError
+
 DT = 0.1
 HISTORY_STEPS = 20
 FUTURE_STEPS = 50
@@ -35,8 +37,6 @@ STATE_DIM = len(STATE_FEATURES)
 ALPHAS = (-1, 0, 1)
 
 
-class SceneError(ValueError):
-    """A Scene tensor has the wrong shape, dtype or content; the message names the tensor."""
 
 
 @dataclass

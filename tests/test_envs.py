@@ -139,6 +139,24 @@ def test_idm_stops_for_red_and_running_it_is_a_violation():
     assert sum(violations) == 1
 
 
+def test_running_a_red_light_costs_the_configured_penalty():
+    penalty = -7.0
+    env = _signal_env(red_light_penalty=penalty)
+    env.reset(seed=0)
+    keep_speed = normalize_continuous(env, 0.0, 0.0)
+    crossing = None
+    for _ in range(80):
+        _, reward, _, _, info = env.step(keep_speed)
+        if info["red_light_violation"]:
+            crossing = (reward, env.unwrapped._rewards(keep_speed))
+    assert crossing is not None
+    reward, parts = crossing
+    assert parts["red_light"] == 1.0
+    without = parts["progress"] * parts["on_road"] - 1.0 * parts["collision"] - 0.5 * parts["speeding"]
+    assert reward == pytest.approx(without + penalty)
+    assert reward < 0
+
+
 def test_traffic_stops_for_red_as_for_a_stopped_obstacle():
     env = _signal_env(ego_lane=0)
     env.reset(seed=0)

@@ -31,11 +31,8 @@ from dataclasses import dataclass, fields
 import torch
 
 from lanechange.dynamics import DT
+from lanechange.errors import PlannerInputError
 from lanechange.scene import LANE_SLOTS, Scene
-
-
-class PlannerInputError(ValueError):
-    """A planner input has the wrong shape, dtype or content; the message names the tensor."""
 
 
 def check_tensor(name: str, t, shape: tuple, dtype: torch.dtype | None = None, float_ok: bool = True) -> None:

@@ -14,16 +14,21 @@ Keys in the window:
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
-from lanechange.cli import UsageError, ensure_writable_file, parse_json_object, run_cli
+from lanechange.cli import ArgumentParser, ensure_writable_file, nonnegative_int, parse_json_object, positive_int, run_cli
+from lanechange.errors import CleanFailure, ConfigError, UsageError
 
 KEYS_HELP = __doc__.split("Keys in the window:")[1].strip("\n")
 DEFAULT_AGENT = "difflane"  # the shipped model; idm where models/difflane-small.pt is missing
 MANUAL_GAIN = 1.0  # 1/s: acceleration per m/s of speed error in manual mode
+MAX_FPS = 1000  # a bound far above any use (ffmpeg silently writes nothing at 1e12 fps)
+MAX_SCREEN_SIDE = 4096  # pixels: screen_width, screen_height
 
 
 class Player:
@@ -178,6 +183,66 @@ def record_video(player: Player, path: str, episodes: int, fps: int) -> int:
     return frames
 
 
+def write_video(player: Player, path: str, episodes: int, fps: int) -> int:
+    """:func:`record_video`, then check that ``path`` holds every frame rendered; a video that ffmpeg
+    did not write (or wrote in part) is removed and raises :class:`CleanFailure`."""
+    try:
+        frames = record_video(player, path, episodes, fps)
+    except OSError as exc:  # ffmpeg stopped reading frames
+        Path(path).unlink(missing_ok=True)
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CleanFailure(f"ffmpeg could not write the video '{path}' ({reason}); nothing was written") from None
+    found = video_frames(path)
+    if found != frames:
+        Path(path).unlink(missing_ok=True)
+        raise CleanFailure(f"ffmpeg wrote {found} of the {frames} frames rendered into '{path}'; the file was removed")
+    return frames
+
+
+def video_frames(path: str | Path) -> int:
+    """The number of frames the video file at ``path`` holds (0 for a missing, empty or unreadable file)."""
+    import imageio_ffmpeg
+
+    p = Path(path)
+    if not p.is_file() or p.stat().st_size == 0:
+        return 0
+    try:
+        frames, _ = imageio_ffmpeg.count_frames_and_secs(str(p))
+    except RuntimeError:  # ffmpeg cannot read it
+        return 0
+    return int(frames or 0)
+
+
+def render_settings(scenario: str, config: dict) -> dict:
+    """The scenario's user settings (its defaults with ``config`` over them), without building an env."""
+    from envs import ENV_CLASSES, SCENARIOS, scenario_id
+
+    gym_id = scenario_id(scenario)
+    name = next(n for n, (gid, _) in SCENARIOS.items() if gid == gym_id)
+    return {**ENV_CLASSES[name].user_defaults(), **config}
+
+
+def check_render_size(settings: dict, video: bool) -> tuple[int, int]:
+    """The (width, height) of the frames play draws for ``settings``; a size that cannot be drawn,
+    or for an mp4 (``video``) encoded, raises :class:`ConfigError` naming the key."""
+    from envs.rendering import HUD_HEIGHT
+
+    sides = {}
+    for key, extra in (("screen_width", 0), ("screen_height", HUD_HEIGHT)):
+        value = settings[key]
+        number = (isinstance(value, int) and not isinstance(value, bool)) or (isinstance(value, float) and math.isfinite(value))
+        if not number or not 1 <= int(value) <= MAX_SCREEN_SIDE:
+            raise ConfigError(f"scenario config key '{key}' must be a number of pixels from 1 to {MAX_SCREEN_SIDE} (got {value!r})")
+        sides[key] = int(value) + extra
+    width, height = sides["screen_width"], sides["screen_height"]
+    if video:
+        for key, side in sides.items():
+            if side % 2:
+                size = f"frames would be {width}x{height} pixels"
+                raise ConfigError(f"scenario config key '{key}' must be even for an mp4 video ({size}; got {settings[key]!r})")
+    return width, height
+
+
 def run_window(player: Player, fps: int) -> None:
     import pygame
 
@@ -200,11 +265,19 @@ def run_window(player: Player, fps: int) -> None:
     pygame.quit()
 
 
+def fps_value(text: str) -> int:
+    """argparse type: frames per second, an integer from 1 to MAX_FPS."""
+    value = positive_int(text)
+    if value > MAX_FPS:
+        raise argparse.ArgumentTypeError(f"must be an integer from 1 to {MAX_FPS}, got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     from agents import AGENTS
     from envs import SCENARIOS
 
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="python -m lanechange.play",
         description="Watch and steer the testbed in a window, or render a video headless.",
         epilog="Keys in the window:\n" + KEYS_HELP,
@@ -212,12 +285,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--agent", default=DEFAULT_AGENT, help=f"agent ({', '.join(AGENTS)}); default {DEFAULT_AGENT}")
     p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
-    p.add_argument("--seed", type=int, default=0, help="first episode seed; default 0")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="first episode seed; default 0")
     p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides")
     p.add_argument("--headless", action="store_true", help="no window: render offscreen into --video")
     p.add_argument("--video", default=None, help="mp4 path for --headless (e.g. videos/demo.mp4)")
-    p.add_argument("--episodes", type=int, default=1, help="episodes to record with --headless; default 1")
-    p.add_argument("--fps", type=int, default=10, help="frames per second (the policy runs at 10 Hz); default 10")
+    p.add_argument("--episodes", type=positive_int, default=1, help="episodes to record with --headless; default 1")
+    p.add_argument("--fps", type=fps_value, default=10, help=f"frames per second, 1 to {MAX_FPS} (the policy runs at 10 Hz); default 10")
     return p
 
 
@@ -226,12 +299,13 @@ def main(argv: list[str] | None = None) -> int:
     config = parse_json_object(args.scenario_config, "--scenario-config")
     if args.headless and not args.video:
         raise UsageError("--headless needs --video PATH.mp4")
+    if args.video and not args.headless:
+        raise UsageError("--video is written only with --headless (the window records nothing)")
     if args.video:
         if not args.video.endswith(".mp4"):
             raise UsageError(f"--video must name an .mp4 file, got '{args.video}'")
         ensure_writable_file(args.video)
-    if args.episodes < 1:
-        raise UsageError("--episodes must be at least 1")
+    check_render_size(render_settings(args.scenario, config), video=args.headless)
     if args.headless:
         os.environ["SDL_VIDEODRIVER"] = "offscreen"
     elif not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
@@ -247,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"note: {exc}\nfalling back to the idm agent", file=sys.stderr)
         player = Player("idm", args.scenario, args.seed, config)
     if args.headless:
-        frames = record_video(player, args.video, args.episodes, args.fps)
+        frames = write_video(player, args.video, args.episodes, args.fps)
         print(f"wrote {args.video}: {frames} frames, {frames / args.fps:.1f} s at {args.fps} fps")
     else:
         run_window(player, args.fps)

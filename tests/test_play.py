@@ -1,14 +1,22 @@
+import io
+import json
 import subprocess
 import sys
+from contextlib import redirect_stderr, redirect_stdout
 
 import imageio.v2 as imageio
 import numpy as np
 import pygame
 import pytest
+from cli_checks import ints_below, refusal
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agents.base import PlanInfo
 from envs.rendering import PLAN_COLOUR
-from lanechange.play import KEYS_HELP, Player
+from lanechange import play
+from lanechange.cli import run_cli
+from lanechange.play import KEYS_HELP, MAX_FPS, Player
 
 SHORT = {"duration": 3.0, "traffic_density": 0.0}
 
@@ -72,8 +80,9 @@ def test_headless_video_is_written_and_not_black(tmp_path):
     path = tmp_path / "clip.mp4"
     res = _play("--headless", "--video", str(path), "--scenario", "slow-leader", "--scenario-config", '{"duration": 2.0}')
     assert res.returncode == 0, res.stderr
+    assert res.stdout.startswith(f"wrote {path}: 21 frames")
     frames = imageio.mimread(path)
-    assert len(frames) == 21
+    assert len(frames) == 21 and play.video_frames(path) == 21
     assert all(f.mean() > 40 and f.std() > 10 for f in frames)
 
 
@@ -90,3 +99,80 @@ def test_help_lists_the_keys():
     res = _play("--help")
     assert res.returncode == 0 and "spawn a slow vehicle" in res.stdout and "manual control" in res.stdout
     assert "pause" in KEYS_HELP
+
+
+# ---------------------------------------------------------------- refusals and the written video
+
+BAD_PLAY_NUMBERS = {
+    "--seed": ints_below(0),
+    "--episodes": ints_below(1),
+    "--fps": st.one_of(ints_below(1), st.integers(min_value=MAX_FPS + 1, max_value=10**15).map(str)),
+}
+
+
+@settings(max_examples=25, deadline=None)
+@given(data=st.data())
+def test_every_numeric_argument_refuses_a_bad_value_in_one_line(data):
+    arg = data.draw(st.sampled_from(sorted(BAD_PLAY_NUMBERS)))
+    value = data.draw(BAD_PLAY_NUMBERS[arg])
+    line = refusal(play.main, [arg, value])
+    assert line.startswith(f"error: argument {arg}:"), line
+
+
+def _never_built(*args, **kwargs):
+    raise AssertionError("the player was built for a refused invocation")
+
+
+@pytest.mark.parametrize(
+    "config, key",
+    [
+        ({"screen_width": 0}, "screen_width"),
+        ({"screen_width": -5}, "screen_width"),
+        ({"screen_width": 10**9}, "screen_width"),
+        ({"screen_width": "wide"}, "screen_width"),
+        ({"screen_width": 901}, "screen_width"),  # libx264 needs even frame sides
+        ({"screen_height": 0.5}, "screen_height"),
+        ({"screen_height": 161}, "screen_height"),  # frames are 161 + the HUD's 44 pixels high
+    ],
+)
+def test_impossible_render_sizes_are_refused_before_anything_is_built(tmp_path, monkeypatch, config, key):
+    monkeypatch.setattr(play, "Player", _never_built)
+    path = tmp_path / "clip.mp4"
+    line = refusal(play.main, ["--headless", "--video", str(path), "--agent", "idm", "--scenario-config", json.dumps(config)])
+    assert f"'{key}'" in line and "pixels" in line, line
+    assert not path.exists()
+
+
+def test_a_video_without_headless_is_refused(tmp_path, monkeypatch):
+    monkeypatch.setattr(play, "Player", _never_built)
+    line = refusal(play.main, ["--video", str(tmp_path / "clip.mp4")])
+    assert "--video" in line and "--headless" in line
+
+
+@pytest.fixture
+def torch_threads():
+    import torch
+
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)  # play's main sets one thread
+
+
+@pytest.mark.parametrize("width", [0, 901])  # ffmpeg writes nothing at all / stops at the first frame
+def test_a_video_ffmpeg_did_not_write_is_reported_not_claimed(tmp_path, monkeypatch, torch_threads, width):
+    monkeypatch.setattr(play, "check_render_size", lambda settings, video: None)  # as if play could not know
+    path = tmp_path / "clip.mp4"
+    config = json.dumps({"screen_width": width, "duration": 0.5, "traffic_density": 0.0})
+    err, out = io.StringIO(), io.StringIO()
+    with redirect_stderr(err), redirect_stdout(out), pytest.raises(SystemExit) as exit_info:
+        run_cli(play.main, ["--headless", "--video", str(path), "--agent", "idm", "--scenario", "slow-leader", "--scenario-config", config])
+    lines = err.getvalue().strip().splitlines()
+    assert exit_info.value.code == 1 and len(lines) == 1 and "Traceback" not in err.getvalue()
+    assert lines[0].startswith("error: ffmpeg") and str(path) in lines[0]
+    assert "wrote" not in out.getvalue() and not path.exists()
+
+
+def test_video_frames_counts_nothing_in_a_missing_empty_or_garbage_file(tmp_path):
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    (tmp_path / "garbage.mp4").write_bytes(b"not a video at all" * 100)
+    assert [play.video_frames(tmp_path / n) for n in ("missing.mp4", "empty.mp4", "garbage.mp4")] == [0, 0, 0]

@@ -1,12 +1,26 @@
-"""The planner benchmark's profile: it accounts for the solve and leaves the solver as it was."""
+"""The benchmarks: the planner's profile accounts for the solve and leaves the solver as it was;
+every argument is checked, in one line, before any benchmark runs."""
 
 from __future__ import annotations
 
+import importlib
+import io
+import runpy
+import sys
+from contextlib import redirect_stderr
+from unittest import mock
+
+import pytest
 import torch
+from cli_checks import ints_below, refusal
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import lanechange.planner.objective as objective
 import lanechange.planner.solver as solver
-from lanechange.bench.planner import PROFILE_STAGES, _scene, profile_inference
+from lanechange.bench.__main__ import main as bench_main
+from lanechange.bench.planner import MAX_THREADS, PROFILE_STAGES, _scene, profile_inference
+from lanechange.cli import ArgumentParser
 from lanechange.planner import PlannerWeights, solve
 from lanechange.scene import constant_velocity_prediction
 
@@ -28,3 +42,73 @@ def test_profile_breaks_the_solve_down_and_restores_the_solver():
     assert out["torch_calls_per_solve"] > 100
     assert all(getattr(solver, name) is fn for name, fn in originals.items())
     assert objective.StepTerms.J is J
+
+
+# ---------------------------------------------------------------- arguments
+
+BAD_THREADS = st.one_of(ints_below(1), st.integers(min_value=MAX_THREADS + 1, max_value=2**64).map(str))
+BAD_NUMBERS = {  # every numeric argument of each subcommand, with values invalid by construction
+    "env": {"--steps": ints_below(1), "--repeats": ints_below(1), "--seed": ints_below(0)},
+    "planner": {"--repeats": ints_below(1), "--scipy-repeats": ints_below(1), "--threads": BAD_THREADS, "--infer-threads": BAD_THREADS},
+    "agent": {"--steps": ints_below(1), "--seed": ints_below(0), "--threads": BAD_THREADS},
+}
+
+
+def _module(which: str):
+    return importlib.import_module(f"lanechange.bench.{which}")
+
+
+def _no_run(which: str):
+    """``run`` of the subcommand replaced by one that fails the test: nothing may start."""
+    return mock.patch.object(_module(which), "run", side_effect=AssertionError(f"bench {which} ran"))
+
+
+@pytest.mark.parametrize("which", sorted(BAD_NUMBERS))
+def test_every_typed_argument_has_its_bad_values_here(which):
+    parser = ArgumentParser(prog="x")
+    _module(which).add_arguments(parser)
+    typed = {a.option_strings[0]: a.type for a in parser._actions if a.type is not None}
+    assert all(t not in (int, float) for t in typed.values()), typed  # plain int/float would take 0 and -1
+    numeric = {opt for opt, t in typed.items() if t.__name__ not in ("model_file", "scenario_name")}
+    assert numeric == set(BAD_NUMBERS[which])
+
+
+@pytest.mark.parametrize("which", sorted(BAD_NUMBERS))
+@settings(max_examples=20, deadline=None)
+@given(data=st.data())
+def test_a_bad_number_is_refused_in_one_line_naming_the_argument(which, data):
+    arg = data.draw(st.sampled_from(sorted(BAD_NUMBERS[which])))
+    value = data.draw(BAD_NUMBERS[which][arg])
+    with _no_run(which):
+        line = refusal(bench_main, [which, arg, value])
+    # the subcommand's own parser answers, in one line
+    assert line.startswith(f"error: argument {arg}:") and line.endswith(f"(see python -m lanechange.bench {which} --help)"), line
+
+
+def test_a_missing_or_directory_checkpoint_is_refused_before_any_work(tmp_path):
+    with _no_run("agent"):
+        for path, why in ((tmp_path / "nope.pt", "no model file"), (tmp_path, "is a directory")):
+            line = refusal(bench_main, ["agent", "--checkpoint", str(path)])
+            assert line.startswith("error: argument --checkpoint:") and f"'{path}'" in line and why in line, line
+        line = refusal(bench_main, ["agent", "--scenario", "nowhere"])
+        assert line.startswith("error: argument --scenario: unknown scenario 'nowhere'"), line
+
+
+def test_unknown_subcommands_and_options_are_one_line():
+    assert "invalid choice: 'nowhere'" in refusal(bench_main, ["nowhere"])
+    assert "required" in refusal(bench_main, [])
+    with _no_run("env"):
+        assert "unrecognized arguments: --bogus" in refusal(bench_main, ["env", "--bogus"])
+        assert "argument --steps: expected one argument" in refusal(bench_main, ["env", "--steps"])
+
+
+def test_the_entry_point_turns_an_error_inside_a_benchmark_into_one_line(tmp_path, monkeypatch):
+    bad = tmp_path / "empty.pt"
+    bad.write_bytes(b"")  # a file, so the parser lets it through; loading it fails
+    monkeypatch.setattr(sys, "argv", ["lanechange.bench", "agent", "--checkpoint", str(bad), "--steps", "1"])
+    monkeypatch.delitem(sys.modules, "lanechange.bench.__main__", raising=False)  # run it afresh as __main__
+    err = io.StringIO()
+    with redirect_stderr(err), pytest.raises(SystemExit) as exit_info:
+        runpy.run_module("lanechange.bench", run_name="__main__")
+    lines = err.getvalue().strip().splitlines()
+    assert exit_info.value.code == 2 and len(lines) == 1 and str(bad) in lines[0], err.getvalue()

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
-import sys
+
+from lanechange.cli import ArgumentParser, run_cli
 
 SUBCOMMANDS = {
     "env": ("lanechange.bench.env", "policy steps per second of every scenario, with highway-fast-v0 as reference"),
@@ -15,8 +15,10 @@ SUBCOMMANDS = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m lanechange.bench", description="Benchmarks; medians measured in one run.")
-    sub = parser.add_subparsers(dest="which", required=True, metavar="{" + ",".join(SUBCOMMANDS) + "}")
+    """Parse the subcommand's arguments (every one checked before any benchmark runs), run it, print its result."""
+    parser = ArgumentParser(prog="python -m lanechange.bench", description="Benchmarks; medians measured in one run.")
+    # parser_class: the subcommands' errors are one line too
+    sub = parser.add_subparsers(dest="which", required=True, metavar="{" + ",".join(SUBCOMMANDS) + "}", parser_class=ArgumentParser)
     modules = {}
     for name, (module_name, help_text) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -48,4 +50,4 @@ def _print(result: dict, indent: int = 0) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_cli(main)

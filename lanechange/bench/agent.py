@@ -8,16 +8,45 @@ with the predictor and planner parts measured on the same scenes.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
+from pathlib import Path
+
+from lanechange.bench.planner import thread_count
+from lanechange.cli import nonnegative_int, positive_int
+from lanechange.errors import ConfigError
+
+
+def model_file(text: str) -> str:
+    """argparse type: the path of a readable file (what is in it is checked when the agent loads it)."""
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"'{text}' is a directory, not a model file")
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"no model file at '{text}'")
+    if not os.access(path, os.R_OK):
+        raise argparse.ArgumentTypeError(f"cannot read the model file '{text}'")
+    return text
+
+
+def scenario_name(text: str) -> str:
+    """argparse type: a scenario name or gymnasium id."""
+    from envs import scenario_id
+
+    try:
+        scenario_id(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", default=None, help="difflane model (default: the shipped one in models/)")
-    p.add_argument("--steps", type=int, default=100, help="closed-loop steps timed; default 100")
-    p.add_argument("--scenario", default="mixed", help="scenario; default mixed")
-    p.add_argument("--seed", type=int, default=0, help="default 0")
-    p.add_argument("--threads", type=int, default=1, help="torch threads; default 1")
+    p.add_argument("--checkpoint", type=model_file, default=None, help="difflane model (default: the shipped one in models/)")
+    p.add_argument("--steps", type=positive_int, default=100, help="closed-loop steps timed; default 100")
+    p.add_argument("--scenario", type=scenario_name, default="mixed", help="scenario; default mixed")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="default 0")
+    p.add_argument("--threads", type=thread_count, default=1, help="torch threads; default 1")
 
 
 def run(args: argparse.Namespace) -> dict:

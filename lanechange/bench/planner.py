@@ -12,6 +12,7 @@ solve), the number of torch calls per solve and their mean cost.
 
 from __future__ import annotations
 
+import argparse
 import collections
 import contextlib
 import statistics
@@ -20,14 +21,25 @@ import time
 import numpy as np
 import torch
 
+from lanechange.cli import positive_int
 from lanechange.scene import Scene, constant_velocity_prediction, make_straight_scene
+
+MAX_THREADS = 1024  # far above any useful count; torch's own limit (2**31 - 1) fails with a traceback
+
+
+def thread_count(text: str) -> int:
+    """argparse type: torch threads, an integer from 1 to MAX_THREADS."""
+    value = positive_int(text)
+    if value > MAX_THREADS:
+        raise argparse.ArgumentTypeError(f"must be an integer from 1 to {MAX_THREADS}, got {text!r}")
+    return value
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--repeats", type=int, default=20, help="timed repetitions per measurement (median reported)")
-    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads for the batch-32 training measurement")
-    parser.add_argument("--infer-threads", type=int, default=1, help="torch intra-op threads for batch-1 inference and scipy")
-    parser.add_argument("--scipy-repeats", type=int, default=3, help="repetitions of the scipy reference")
+    parser.add_argument("--repeats", type=positive_int, default=20, help="timed repetitions per measurement (median reported)")
+    parser.add_argument("--threads", type=thread_count, default=2, help="torch intra-op threads for the batch-32 training measurement")
+    parser.add_argument("--infer-threads", type=thread_count, default=1, help="torch intra-op threads for batch-1 inference and scipy")
+    parser.add_argument("--scipy-repeats", type=positive_int, default=3, help="repetitions of the scipy reference")
     parser.add_argument("--profile", action="store_true", help="also break the inference time of (a) down by solver stage")
 
 

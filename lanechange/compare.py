@@ -395,6 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
     p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides, e.g. '{\"duration\": 10.0}'")
     p.add_argument("--checkpoint", default=None, help="model files: PATH for every learned row, or AGENT=PATH[,AGENT=PATH]")
+    p.add_argument("--no-verify", action="store_true", help="skip the --data content-hash check (every other check stays)")
     p.add_argument("--data", default="data/synth/val", help="held-out split for Table II (skipped when missing); default data/synth/val")
     p.add_argument("--batch-size", type=int, default=32, help="open-loop batch size; default 32")
     p.add_argument("--max-open-loop-batches", type=int, default=None, help="cap on open-loop batches per row (default: all)")
@@ -510,7 +511,7 @@ def open_loop_section(args: argparse.Namespace, built: dict[str, Any]) -> dict[s
     if not Path(args.data).exists():
         return {"skipped": f"no held-out data at `{args.data}` (make it with `{DATAGEN_COMMAND}`, then pass --data data/synth/val)"}
     try:
-        data = SceneDataset(args.data)
+        data = SceneDataset(args.data, verify_hash=not args.no_verify)
     except DatasetError as exc:
         return {"skipped": f"held-out data at `{args.data}` is not usable: {exc}"}
     results, errors = {}, {}

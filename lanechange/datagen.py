@@ -23,7 +23,16 @@ from tqdm import tqdm
 
 import lanechange
 from lanechange.cli import UsageError, ensure_writable_dir, git_commit, parse_json_object, run_cli, worker_pool
-from lanechange.data import DatasetError, decision_from_lanes, file_hash, read_shard, write_shard
+from lanechange.data import (
+    MANIFEST_FORMAT,
+    DatasetError,
+    decision_from_lanes,
+    file_hash,
+    read_shard,
+    shard_files,
+    split_record,
+    write_shard,
+)
 from lanechange.dynamics import controls_from_states
 from lanechange.scene import FUTURE_STEPS, STATE_DIM
 
@@ -203,17 +212,15 @@ def main(argv: list[str] | None = None) -> int:
 
     splits = {}
     for split in ("train", "val"):
-        shards = sorted((out / split).glob("shard_*.npz")) if (out / split).exists() else []
-        shards = [s for s in shards if not s.name.endswith(".tmp.npz")]
+        counts = {Path(r["path"]).name: r["samples"] for r in results if Path(r["path"]).parent.name == split and r["samples"]}
         split_groups = [g for i, g in enumerate(groups) if (i >= len(groups) - n_val) == (split == "val")]
         splits[split] = {
-            "shards": [s.name for s in shards],
-            "samples": sum(r["samples"] for r in results if Path(r["path"]).parent.name == split),
+            **split_record(out / split, counts),
             "episode_seeds": [split_groups[0][0], split_groups[-1][-1]] if split_groups else None,
         }
-    all_shards = sorted((out / "train").glob("shard_*.npz")) + sorted((out / "val").glob("shard_*.npz"))
+    all_shards = shard_files(out / "train") + shard_files(out / "val")
     manifest = {
-        "format": 1,
+        "format": MANIFEST_FORMAT,
         "lanechange_version": lanechange.__version__,
         "git_commit": git_commit(),
         "command": "python -m lanechange.datagen " + " ".join(sys.argv[1:] if argv is None else argv),
@@ -222,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
         "splits": splits,
         "samples": sum(s["samples"] for s in splits.values()),
         "dropped_standstill": sum(r["dropped"] or 0 for r in results),
-        "content_hash": file_hash([p for p in all_shards if not p.name.endswith(".tmp.npz")]),
+        "content_hash": file_hash(all_shards),
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     print(f"wrote {manifest['samples']} samples ({splits['train']['samples']} train, {splits['val']['samples']} val) to {out}")

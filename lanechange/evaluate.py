@@ -78,6 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="model file for the learned agents, or AGENT=PATH[,AGENT=PATH] per agent (default: each agent's shipped model in models/)",
     )
     p.add_argument("--open-loop", action="store_true", help="evaluate plans against held-out expert data (--data) instead of driving")
+    p.add_argument("--no-verify", action="store_true", help="--open-loop: skip the dataset's content-hash check (every other check stays)")
     p.add_argument("--data", default="data/synth/val", help="held-out split for --open-loop; default data/synth/val")
     p.add_argument("--batch-size", type=int, default=32, help="batch size for --open-loop; default 32")
     p.add_argument(
@@ -370,7 +371,7 @@ def open_loop_main(args: argparse.Namespace, agents: list[str], argv: list[str] 
             f"--open-loop needs agents that plan on a Scene batch (difflane and its variants, dipp, il, il-opt); not: {', '.join(no_plan)}"
         )
     try:
-        data = SceneDataset(args.data)
+        data = SceneDataset(args.data, verify_hash=not args.no_verify)
     except DatasetError as exc:
         raise UsageError(str(exc)) from None
     out = ensure_writable_dir(args.out)

@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 import lanechange
 from lanechange.cli import CleanFailure, UsageError, ensure_writable_dir, git_commit, run_cli
-from lanechange.data import Batch, DatasetError, SceneDataset, load_manifest
+from lanechange.data import Batch, DatasetError, SceneDataset, open_dataset
 from lanechange.model import CONFIGS, Predictor, PredictorConfig
 from lanechange.model.losses import ade_fde, decision_loss, prediction_loss, score_loss
 from lanechange.planner import PlannerContext, PlannerWeights, decision_from_b, objective_residuals, solve
@@ -186,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--config", default="small", help=f"model size ({', '.join(CONFIGS)}); default small")
     p.add_argument("--data", default="data/synth", help="dataset folder with train/ and val/ (from lanechange.datagen); default data/synth")
+    p.add_argument("--no-verify", action="store_true", help="skip the dataset's content-hash check (every other check stays)")
     p.add_argument("--out", required=True, help="run folder (checkpoint.pt, TensorBoard logs, history.json)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.add_argument("--epochs", type=int, default=20, help="total epochs; default 20 (as in the paper)")
@@ -215,8 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     data_root = Path(args.data)
     try:
-        manifest = load_manifest(data_root)
-        train_data, val_data = SceneDataset(data_root / "train"), SceneDataset(data_root / "val")
+        train_data, val_data = open_dataset(data_root, ("train", "val"), verify_hash=not args.no_verify)
+        manifest = train_data.manifest
     except DatasetError as exc:
         raise UsageError(str(exc)) from None
     out = ensure_writable_dir(args.out)

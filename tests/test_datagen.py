@@ -1,4 +1,6 @@
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -49,7 +51,10 @@ def test_interrupted_run_continues_from_completed_shards(dataset, tmp_path, caps
     victim.write_bytes(victim.read_bytes()[:100])  # as if killed while writing
     assert datagen.main([*ARGS, "--out", str(out)]) == 0
     assert "resuming: 1 of 2 shards already complete" in capsys.readouterr().err
-    assert json.loads((out / "manifest.json").read_text())["content_hash"] == first
+    again = json.loads((out / "manifest.json").read_text())
+    assert again["content_hash"] == first
+    counts = {p.name: len(read_shard(p)["expert_alpha"]) for p in sorted((out / "train").glob("shard_*.npz"))}
+    assert again["splits"]["train"]["shard_samples"] == counts and sum(counts.values()) == again["splits"]["train"]["samples"]
     with pytest.raises(UsageError, match="made with other arguments"):
         datagen.main([*ARGS[:-2], "--out", str(out)])
 
@@ -61,11 +66,17 @@ def test_corrupt_shard_and_empty_folder_give_errors_naming_the_file(tmp_path, da
     shard.write_bytes(b"not a zip file at all")
     with pytest.raises(DatasetError, match="shard_0000000.npz"):
         read_shard(shard)
-    with pytest.raises(DatasetError, match="shard_0000000.npz"):
-        SceneDataset(bad)
-    empty = tmp_path / "empty"
-    empty.mkdir()
+    copy = Path(shutil.copytree(dataset, tmp_path / "copy"))
+    victim = copy / "train" / "shard_0000050.npz"
+    victim.write_bytes(b"not a zip file at all")
+    for verify in (True, False):
+        with pytest.raises(DatasetError, match=r"corrupt or truncated shard \S*copy/train/shard_0000050.npz"):
+            SceneDataset(copy / "train", verify_hash=verify)
+    victim.unlink()
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["splits"]["train"].update(shards=[], shard_samples={}, samples=0)
+    (copy / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(DatasetError, match="holds no shards"):
-        SceneDataset(empty)
+        SceneDataset(copy / "train", verify_hash=False)
     with pytest.raises(DatasetError, match="does not exist"):
         SceneDataset(tmp_path / "missing")

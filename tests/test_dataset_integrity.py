@@ -13,6 +13,7 @@ from cli_checks import refusal
 from conftest import QUICK_TRAIN_ARGS as QUICK
 
 from lanechange import evaluate, train
+from lanechange.bench.dataset import write_synthetic_dataset
 from lanechange.data import DatasetError, SceneDataset, file_hash, open_dataset, read_shard, shard_files, split_record, write_shard
 
 TRAIN_SHARD = "train/shard_0000050.npz"
@@ -101,6 +102,12 @@ def test_a_manifest_without_per_shard_counts_is_verified_with_what_it_has(two_sh
     write_manifest(two_shards, manifest)
     with pytest.raises(DatasetError, match=r"synth/train holds 14 samples, but .*manifest.json records 15"):
         open_dataset(two_shards)
+
+
+def test_the_benchmarks_synthetic_dataset_passes_every_check(tmp_path):
+    made = write_synthetic_dataset(tmp_path / "bench", size_mb=0.5)
+    train_data, val_data = open_dataset(tmp_path / "bench")
+    assert len(train_data) + len(val_data) == made["samples"] and made["shards"] >= 2
 
 
 # ---------------------------------------------------------------------- the manifest and the shard list

@@ -124,7 +124,7 @@ class DiffLaneAgent:
                 "`python -m lanechange.train --config small --data data/synth --out runs/difflane --export models/difflane-small.pt` "
                 "(after `python -m lanechange.datagen --out data/synth`)"
             )
-        self.model, self.weights = model_from_checkpoint(load_checkpoint(path))
+        self.model, self.weights = model_from_checkpoint(load_checkpoint(path), source=path)
         if fixed_weights:
             self.weights = PlannerWeights(learnable=False)
         if constraint_weights:

@@ -43,7 +43,8 @@ class ILAgent:
     def __init__(self, checkpoint: str | Path | None = None) -> None:
         from lanechange.train import load_checkpoint, model_from_checkpoint
 
-        self.model, _ = model_from_checkpoint(load_checkpoint(il_checkpoint(checkpoint)))
+        path = il_checkpoint(checkpoint)
+        self.model, _ = model_from_checkpoint(load_checkpoint(path), source=path)
         self.plan_info: PlanInfo | None = None
 
     def reset(self, env) -> None:

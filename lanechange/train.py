@@ -11,18 +11,35 @@ lambda4 * imitation (smooth L1 of the optimized plan to the expert) + lambda5 * 
 objective's value per residual, evaluated with the cost weights detached: see ``planning_loss``).
 
 Each epoch writes ``OUT/checkpoint.pt`` atomically (write, then rename), holding the model, the
-cost weights, the optimizer state, the epoch, the config, the data manifest's hash and
-the metric history; ``--resume`` continues from it exactly. A non-finite loss stops the run and
-keeps the last good checkpoint.
+cost weights, the optimizer state, the epoch, the config, the data manifest's hash, the settings
+that change the run's result (:func:`run_settings`) and the metric history; ``--resume`` continues
+from it exactly. A non-finite loss stops the run and keeps the last good checkpoint.
+
+``--resume`` refuses, listing every difference in one line, a checkpoint of other data, another
+config or other settings (``--lr``, ``--batch-size``, ``--seed``, ``--imitation-only``,
+``--pretrain-epochs``, ``--max-train-batches``, ``--max-val-batches``; ``--threads`` only changes
+the speed and is not compared). ``--epochs`` may grow: the epochs trained keep the learning rates
+they had, the remaining ones follow the cosine schedule of the new total, so a run grown from N to
+M epochs matches an uninterrupted M-epoch run only where the schedules agree (N = 1, or M equal to
+the total the run was started with). Checkpoints written before the settings were stored, and
+exported checkpoints (no optimizer state), are refused for ``--resume``; both still load as models.
+
+Settings under which nothing would be trained (a ``--batch-size`` above the number of training
+samples, since the incomplete last batch is dropped; a resume whose ``--epochs`` the checkpoint has
+reached) and an ``--export`` path that cannot be written are refused before training starts.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import pickle
+import re
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,8 +49,20 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 import lanechange
-from lanechange.cli import CleanFailure, UsageError, ensure_writable_dir, git_commit, run_cli
+from lanechange.cli import (
+    ArgumentParser,
+    CleanFailure,
+    UsageError,
+    ensure_writable_dir,
+    ensure_writable_file,
+    git_commit,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+    run_cli,
+)
 from lanechange.data import Batch, DatasetError, SceneDataset, load_manifest
+from lanechange.errors import ModelFileError
 from lanechange.model import CONFIGS, Predictor, PredictorConfig
 from lanechange.model.losses import ade_fde, decision_loss, prediction_loss, score_loss
 from lanechange.planner import PlannerContext, PlannerWeights, decision_from_b, objective_residuals, solve
@@ -42,6 +71,21 @@ LAMBDAS = {"prediction": 0.5, "score": 1.0, "decision": 1.0, "imitation": 1.0, "
 HORIZONS_S = (1.0, 3.0, 5.0)
 CHECKPOINT_FORMAT = 1
 MAX_SKIPPED_STEPS = 20  # non-finite gradient steps tolerated per epoch
+MAX_SEED = 2**64 - 1  # the range torch.manual_seed accepts
+MAX_THREADS = 1024
+# keys of every checkpoint, exported ones included, and their types
+CHECKPOINT_KEYS: dict[str, type] = {
+    "model": dict,
+    "weights": dict,
+    "config": dict,
+    "epoch": int,
+    "config_name": str,
+    "data_hash": str,
+    "history": list,
+    "meta": dict,
+}
+# keys of a run's own checkpoint only (an export drops the first two); what --resume needs
+RESUME_KEYS: dict[str, type] = {"optimizer": dict, "torch_rng": torch.Tensor, "settings": dict}
 
 
 class TrainingError(CleanFailure):
@@ -136,38 +180,220 @@ def save_checkpoint(path: Path, state: dict) -> None:
 
 
 def load_checkpoint(path: str | Path) -> dict:
-    """Load a checkpoint safely (``weights_only=True``); a clear error if missing or unreadable."""
+    """Load a checkpoint safely (``weights_only=True``) and check its contents (:func:`check_checkpoint`);
+    a ModelFileError of one line naming the file (and the key) where it is unreadable, unsafe or incomplete."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(
             f"no checkpoint at {path}; train one with `python -m lanechange.train --config small --data data/synth --out runs/NAME`"
         )
+    if path.is_dir():
+        raise ModelFileError(f"checkpoint {path} is a directory, not a checkpoint file")
+    return check_checkpoint(_read_weights_only(path), path)
+
+
+def _read_weights_only(path: Path) -> object:
+    """``torch.load`` with ``weights_only=True``; its failures as one line of our own (torch's text for an
+    unsafe file advises loading it unsafely, which is not passed on)."""
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure is a bad file
-        raise UsageError(f"cannot read checkpoint {path}: {exc}") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise UsageError(f"{path} is not a lanechange checkpoint (format {CHECKPOINT_FORMAT})")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # e.g. about the pickle protocol of a foreign file
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
+        if not found:  # torch's text would advise an unsafe load: not passed on
+            raise _unreadable(path, "the safe loader does not read its contents") from None
+        raise ModelFileError(
+            f"checkpoint {path} is refused: it holds pickled Python objects (such as {found.group(1)}), not only tensors and "
+            "plain values, and unpickling those can run arbitrary code; use a checkpoint written by `python -m lanechange.train`"
+        ) from None
+    except Exception as exc:  # noqa: BLE001 - whatever torch raises on a truncated or foreign file
+        reason = " ".join(str(exc).split(". ")[0].split())[:120]  # the first sentence, on one line
+        raise _unreadable(path, f"{type(exc).__name__}: {reason}" if reason else type(exc).__name__) from None
+
+
+def _unreadable(path: Path, what: str) -> ModelFileError:
+    return ModelFileError(f"checkpoint {path} cannot be read ({what}); it is truncated, corrupt or not a checkpoint at all")
+
+
+def check_checkpoint(state: object, source: str | Path) -> dict:
+    """Refuse a checkpoint whose keys are missing or of the wrong type, whose tensors are not finite
+    or whose config is not a predictor config: a ModelFileError naming ``source`` and the key."""
+    if not isinstance(state, dict):
+        raise ModelFileError(f"checkpoint {source} holds a {type(state).__name__}, not a lanechange checkpoint (a dict)")
+    if "format" not in state:
+        raise ModelFileError(f"checkpoint {source} lacks the key 'format'; it is not a lanechange checkpoint")
+    if state["format"] != CHECKPOINT_FORMAT:
+        raise ModelFileError(f"checkpoint {source}: key 'format' is {state['format']!r}; this version reads format {CHECKPOINT_FORMAT}")
+    for key, kind in CHECKPOINT_KEYS.items():
+        _check_key(state, key, kind, source)
+    for key, kind in RESUME_KEYS.items():
+        if key in state:
+            _check_key(state, key, kind, source)
+    if state["epoch"] < 1 or len(state["history"]) != state["epoch"] or not all(isinstance(h, dict) for h in state["history"]):
+        raise ModelFileError(f"checkpoint {source}: key 'history' must hold one record (a dict) per epoch, {state['epoch']} epochs")
+    for key in ("model", "weights"):
+        for name, value in state[key].items():
+            if not isinstance(value, torch.Tensor):
+                raise ModelFileError(f"checkpoint {source}: key '{key}' entry {name!r} is a {type(value).__name__}, not a tensor")
+    for key in ("model", "weights", "optimizer"):
+        where = _nonfinite(state.get(key), key)
+        if where:
+            raise ModelFileError(f"checkpoint {source}: key '{key}' holds NaN or infinite values (at {where})")
+    if "torch_rng" in state and state["torch_rng"].dtype != torch.uint8:
+        raise ModelFileError(f"checkpoint {source}: key 'torch_rng' is a {state['torch_rng'].dtype} tensor, not torch.uint8")
+    config_from_checkpoint(state, source)
     return state
 
 
-def model_from_checkpoint(state: dict, expect: PredictorConfig | None = None) -> tuple[Predictor, PlannerWeights]:
-    """Rebuild the predictor and the cost weights; refuses a config that differs from ``expect``."""
-    config = PredictorConfig.from_dict(state["config"])
+def _check_key(state: dict, key: str, kind: type, source: str | Path) -> None:
+    if key not in state:
+        raise ModelFileError(f"checkpoint {source} lacks the key '{key}'")
+    value = state[key]
+    if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+        raise ModelFileError(f"checkpoint {source}: key '{key}' is of type {type(value).__name__}, expected {kind.__name__}")
+
+
+def _nonfinite(tree: object, where: str) -> str | None:
+    """The place (``model['layer.weight']``) of the first floating tensor in ``tree`` with a NaN or inf."""
+    if isinstance(tree, torch.Tensor):
+        return where if tree.is_floating_point() and not bool(torch.isfinite(tree).all()) else None
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, (list, tuple)) else ()
+    for k, v in items:
+        found = _nonfinite(v, f"{where}[{k!r}]")
+        if found:
+            return found
+    return None
+
+
+def config_from_checkpoint(state: dict, source: str | Path) -> PredictorConfig:
+    """The checkpoint's predictor config; a ModelFileError naming the field where it is not one."""
+    fields = {f.name: f for f in dataclasses.fields(PredictorConfig)}
+    for name, value in state["config"].items():
+        if name not in fields:
+            raise ModelFileError(f"checkpoint {source}: key 'config' has an unknown field {name!r}")
+        kind = type(fields[name].default)
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not (number and (math.isfinite(value) if kind is float else isinstance(value, int))):
+            raise ModelFileError(f"checkpoint {source}: key 'config' field {name!r} is {value!r}, not a finite {kind.__name__}")
+    try:
+        return PredictorConfig.from_dict(state["config"])
+    except (TypeError, ValueError) as exc:
+        raise ModelFileError(f"checkpoint {source}: key 'config' is not a valid predictor config ({exc})") from None
+
+
+def _load_into(module: torch.nn.Module, values: dict, key: str, source: str | Path) -> None:
+    """``module.load_state_dict(values)``; a mismatch as a ModelFileError naming the file and the key."""
+    try:
+        module.load_state_dict(values)
+    except (RuntimeError, TypeError, ValueError, KeyError) as exc:
+        first = str(exc).strip().splitlines()[-1].strip()
+        raise ModelFileError(
+            f"checkpoint {source}: key '{key}' does not fit this version of the model or planner ({first}); "
+            "retrain it with `python -m lanechange.train`"
+        ) from None
+
+
+def load_cost_weights(weights: PlannerWeights, state: dict, source: str | Path) -> None:
+    """Load the checkpoint's cost weights into ``weights``; each must come out finite and positive."""
+    _load_into(weights, state["weights"], "weights", source)
+    with torch.no_grad():
+        bad = [k for k, v in weights.values().items() if not (bool(torch.isfinite(v)) and float(v) > 0)]
+    if bad:
+        raise ModelFileError(f"checkpoint {source}: key 'weights' gives cost weights {bad} that are not finite and positive")
+
+
+def model_from_checkpoint(
+    state: dict, expect: PredictorConfig | None = None, source: str | Path = "(in memory)"
+) -> tuple[Predictor, PlannerWeights]:
+    """Rebuild the predictor and the cost weights (``source``: the file, for messages); refuses a
+    config that differs from ``expect``, and a state that :func:`check_checkpoint` refuses."""
+    check_checkpoint(state, source)
+    config = config_from_checkpoint(state, source)
     if expect is not None and config != expect:
-        raise UsageError("checkpoint config does not match: " + "; ".join(config.differences(expect)))
+        raise UsageError(f"checkpoint {source} config does not match: " + "; ".join(config.differences(expect)))
     model = Predictor(config)
     weights = PlannerWeights()
-    try:
-        model.load_state_dict(state["model"])
-        weights.load_state_dict(state["weights"])
-    except RuntimeError as exc:
-        first = str(exc).strip().splitlines()[-1].strip()
-        raise UsageError(
-            f"checkpoint does not fit this version of the model or planner ({first}); retrain it with `python -m lanechange.train`"
-        ) from None
+    _load_into(model, state["model"], "model", source)
+    load_cost_weights(weights, state, source)
     model.eval()
     return model, weights
+
+
+def run_settings(args: argparse.Namespace) -> dict:
+    """The arguments besides the data, the config and ``--epochs`` that change a run's result, as its
+    checkpoint stores them (``--pretrain-epochs`` is None where ``--imitation-only`` makes it unused)."""
+    return {
+        "lr": args.lr,
+        "batch_size": args.batch_size,
+        "seed": args.seed,
+        "imitation_only": args.imitation_only,
+        "pretrain_epochs": None if args.imitation_only else args.pretrain_epochs,
+        "max_train_batches": args.max_train_batches,
+        "max_val_batches": args.max_val_batches,
+    }
+
+
+def resume_differences(state: dict, args: argparse.Namespace, config: PredictorConfig, data_hash: str, source: Path) -> list[str]:
+    """``what: checkpoint's != now`` for the data, the config and each of :func:`run_settings`."""
+    diffs = []
+    if state["data_hash"] != data_hash:
+        diffs.append(f"data: {state['data_hash'][:12]} != {data_hash[:12]} ({args.data})")
+    changed = config_from_checkpoint(state, source).differences(config)
+    if changed:
+        diffs.append(f"--config: {state['config_name']!r} != {args.config!r} ({', '.join(changed)})")
+    stored = state["settings"]
+    for key, now in run_settings(args).items():
+        before = stored.get(key, "<not stored>")
+        if before != now:
+            diffs.append(f"--{key.replace('_', '-')}: {before!r} != {now!r}")
+    return diffs
+
+
+def resume_state(ckpt_path: Path, args: argparse.Namespace, config: PredictorConfig, data_hash: str) -> dict:
+    """The run's checkpoint, refused in one line where a resume could not continue it exactly with
+    these arguments: no optimizer state (an export), no stored settings (an older checkpoint), other
+    data, config or settings (all differences listed), or nothing left to train."""
+    state = load_checkpoint(ckpt_path)
+    missing = [k for k in ("optimizer", "torch_rng") if k not in state]
+    if missing:
+        raise ModelFileError(
+            f"checkpoint {ckpt_path} has no {' or '.join(missing)} (it is an exported checkpoint), so it cannot be resumed; "
+            "resume from the run's own checkpoint or start a new run"
+        )
+    if "settings" not in state:
+        raise ModelFileError(
+            f"checkpoint {ckpt_path} predates the training settings that checkpoints now store, so a resume cannot check "
+            "that it continues the same run; start a new run in another --out"
+        )
+    diffs = resume_differences(state, args, config, data_hash, ckpt_path)
+    if diffs:
+        raise UsageError(f"cannot resume {ckpt_path} with other settings than it was trained with (checkpoint != now): " + "; ".join(diffs))
+    if state["epoch"] >= args.epochs:
+        raise UsageError(
+            f"{ckpt_path} has already trained {state['epoch']} epoch(s), so --epochs {args.epochs} leaves nothing to train; "
+            f"pass --epochs above {state['epoch']} to continue it"
+        )
+    return state
+
+
+def restore_training(state: dict, model: Predictor, weights: PlannerWeights, optimizer: torch.optim.Optimizer, source: Path) -> None:
+    """Load a resumed checkpoint's model, cost weights, optimizer state and torch RNG state."""
+    _load_into(model, state["model"], "model", source)
+    load_cost_weights(weights, state, source)
+    try:
+        optimizer.load_state_dict(state["optimizer"])
+    except (RuntimeError, TypeError, ValueError, KeyError) as exc:
+        raise ModelFileError(f"checkpoint {source}: key 'optimizer' does not fit this model ({exc})") from None
+    for param, slots in optimizer.state.items():
+        for name, value in slots.items():
+            if isinstance(value, torch.Tensor) and value.dim() and value.shape != param.shape:
+                shapes = f"{tuple(value.shape)} for a parameter of {tuple(param.shape)}"
+                raise ModelFileError(f"checkpoint {source}: key 'optimizer' holds a {name} of shape {shapes}")
+    try:
+        torch.set_rng_state(state["torch_rng"])
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise ModelFileError(f"checkpoint {source}: key 'torch_rng' is not a torch RNG state ({exc})") from None
 
 
 def export_checkpoint(ckpt_path: Path, dest: Path) -> None:
@@ -180,22 +406,61 @@ def export_checkpoint(ckpt_path: Path, dest: Path) -> None:
     dest.with_suffix(".json").write_text(json.dumps(provenance, indent=1) + "\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m lanechange.train", description="Pretrain the predictor, then train it jointly with the optimizer."
-    )
+def check_export(dest: Path, out: Path) -> None:
+    """Refuse an ``--export`` path (or its provenance .json beside it) that cannot be written, or that
+    is one of the run's own files, before training starts."""
+    provenance = dest.with_suffix(".json")
+    own = {(out / name).resolve() for name in ("checkpoint.pt", "history.json")}
+    if dest.suffix == ".json" or dest.resolve() in own or provenance.resolve() in own:
+        raise UsageError(f"--export {dest} would overwrite the run's checkpoint.pt or history.json, or its own .json; pick models/NAME.pt")
+    try:
+        ensure_writable_file(dest)
+        ensure_writable_file(provenance)
+    except UsageError as exc:
+        raise UsageError(f"--export {dest}: {exc}") from None
+
+
+def check_steps(batch_size: int, n_train: int, folder: Path) -> None:
+    """Refuse a batch size under which an epoch runs no optimisation step (the incomplete last batch is dropped)."""
+    if n_train < batch_size:
+        raise UsageError(
+            f"--batch-size {batch_size} is larger than the {n_train} training samples in {folder}: the incomplete batch is dropped, "
+            f"so no training step would run; pass --batch-size {n_train} or less"
+        )
+
+
+def seed_value(text: str) -> int:
+    """argparse type: a seed torch accepts, an integer in [0, 2**64 - 1]."""
+    value = nonnegative_int(text)
+    if value > MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**64 - 1], got {text!r}")
+    return value
+
+
+def thread_count(text: str) -> int:
+    """argparse type: a number of torch threads in [1, MAX_THREADS]."""
+    value = positive_int(text)
+    if value > MAX_THREADS:
+        raise argparse.ArgumentTypeError(f"must be an integer in [1, {MAX_THREADS}], got {text!r}")
+    return value
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog="python -m lanechange.train", description="Pretrain the predictor, then train it jointly with the optimizer.")
     p.add_argument("--config", default="small", help=f"model size ({', '.join(CONFIGS)}); default small")
     p.add_argument("--data", default="data/synth", help="dataset folder with train/ and val/ (from lanechange.datagen); default data/synth")
     p.add_argument("--out", required=True, help="run folder (checkpoint.pt, TensorBoard logs, history.json)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
-    p.add_argument("--epochs", type=int, default=20, help="total epochs; default 20 (as in the paper)")
-    p.add_argument("--pretrain-epochs", type=int, default=3, help="epochs of pretraining first; default 3")
-    p.add_argument("--batch-size", type=int, default=32, help="default 32")
-    p.add_argument("--lr", type=float, default=2e-4, help="Adam learning rate; default 2e-4")
-    p.add_argument("--seed", type=int, default=0, help="default 0")
-    p.add_argument("--max-train-batches", type=int, default=None, help="cap batches per epoch (quick runs)")
-    p.add_argument("--max-val-batches", type=int, default=None, help="cap validation batches")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument(
+        "--epochs", type=positive_int, default=20, help="total epochs; default 20 (as in the paper); may grow on --resume (see the docs)"
+    )
+    p.add_argument("--pretrain-epochs", type=nonnegative_int, default=3, help="epochs of pretraining first, at most --epochs; default 3")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="at most the number of training samples; default 32")
+    p.add_argument("--lr", type=positive_float, default=2e-4, help="Adam learning rate; default 2e-4")
+    p.add_argument("--seed", type=seed_value, default=0, help="default 0")
+    p.add_argument("--max-train-batches", type=positive_int, default=None, help="cap batches per epoch (quick runs)")
+    p.add_argument("--max-val-batches", type=positive_int, default=None, help="cap validation batches")
+    p.add_argument("--threads", type=thread_count, default=None, help="torch threads (default: torch's choice); not compared on --resume")
     p.add_argument(
         "--imitation-only",
         action="store_true",
@@ -209,8 +474,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.config not in CONFIGS:
         raise UsageError(f"unknown config '{args.config}'; valid: {', '.join(CONFIGS)}")
-    if args.epochs < 1 or args.batch_size < 1 or not (args.imitation_only or 0 <= args.pretrain_epochs <= args.epochs):
-        raise UsageError("need --epochs >= 1, 0 <= --pretrain-epochs <= --epochs and --batch-size >= 1")
+    if not args.imitation_only and args.pretrain_epochs > args.epochs:
+        raise UsageError(f"--pretrain-epochs {args.pretrain_epochs} is more than --epochs {args.epochs}")
+    if args.export:
+        check_export(Path(args.export), Path(args.out))
     if args.threads:
         torch.set_num_threads(args.threads)
     data_root = Path(args.data)
@@ -230,22 +497,13 @@ def main(argv: list[str] | None = None) -> int:
     optimizer = torch.optim.Adam(params, lr=args.lr)
     start_epoch, history = 0, []
     if args.resume:
-        state = load_checkpoint(ckpt_path)
-        if state["data_hash"] != manifest["content_hash"]:
-            raise UsageError(
-                f"{ckpt_path} was trained on data {state['data_hash'][:12]}, but {data_root} is {manifest['content_hash'][:12]}"
-            )
-        stored = PredictorConfig.from_dict(state["config"])
-        if stored != config:
-            raise UsageError("checkpoint config does not match --config: " + "; ".join(stored.differences(config)))
-        model.load_state_dict(state["model"])
-        weights.load_state_dict(state["weights"])
-        optimizer.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
+        state = resume_state(ckpt_path, args, config, manifest["content_hash"])
+        restore_training(state, model, weights, optimizer, ckpt_path)
         start_epoch, history = state["epoch"], state["history"]
         print(f"resuming {ckpt_path} after epoch {start_epoch}", file=sys.stderr)
     elif ckpt_path.exists():
         raise UsageError(f"{ckpt_path} exists; pass --resume to continue it or choose another --out")
+    check_steps(args.batch_size, len(train_data), data_root / "train")
 
     from torch.utils.tensorboard import SummaryWriter
 
@@ -329,6 +587,7 @@ def main(argv: list[str] | None = None) -> int:
             "config": config.to_dict(),
             "config_name": args.config,
             "data_hash": manifest["content_hash"],
+            "settings": {**run_settings(args), "epochs": args.epochs},
             "history": history,
             "meta": meta,
         }

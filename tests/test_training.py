@@ -1,13 +1,19 @@
 import json
+import os
+import shutil
 
 import numpy as np
 import pytest
 import torch
+from cli_checks import bad_positive_floats, ints_below, refusal
 from conftest import QUICK_TRAIN_ARGS as QUICK
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agents.difflane import DiffLaneAgent, compliant
 from lanechange import evaluate, train
 from lanechange.cli import UsageError
+from lanechange.errors import ModelFileError
 from lanechange.harness import make_agent_env, run_episode
 
 
@@ -26,8 +32,18 @@ def run(tiny_dataset, tmp_path_factory):
 
 def test_checkpoint_holds_what_a_resume_needs_and_loads_weights_only(run, data):
     state = torch.load(run / "checkpoint.pt", weights_only=True)
-    for key in ("model", "weights", "optimizer", "config", "data_hash", "epoch", "history"):
+    for key in ("model", "weights", "optimizer", "config", "data_hash", "epoch", "history", "settings"):
         assert key in state
+    assert state["settings"] == {
+        "lr": 2e-4,
+        "batch_size": 8,
+        "seed": 0,
+        "imitation_only": False,
+        "pretrain_epochs": 1,
+        "max_train_batches": 2,
+        "max_val_batches": 1,
+        "epochs": 2,
+    }
     assert state["epoch"] == 2 and state["data_hash"] == json.loads((data / "manifest.json").read_text())["content_hash"]
     phases = [h["phase"] for h in state["history"]]
     assert phases == ["pretrain", "joint"]
@@ -61,7 +77,7 @@ def test_resume_continues_exactly(run, data, tmp_path):
 
 
 def test_checkpoint_of_another_config_is_refused_with_the_difference(run, data):
-    with pytest.raises(UsageError, match="d_model"):
+    with pytest.raises(UsageError, match="--config: 'tiny' != 'small' \\(d_model: 32 != 64"):
         train.main(["--config", "small", "--data", str(data), "--out", str(run), "--epochs", "3", "--resume", "--threads", "1"])
     state = train.load_checkpoint(run / "checkpoint.pt")
     with pytest.raises(UsageError, match="d_model"):
@@ -218,8 +234,8 @@ def test_only_lane_moves_the_reference_lane_into_the_current_slot():
 def test_checkpoint_from_an_incompatible_version_gives_a_clear_error(run, tmp_path):
     state = train.load_checkpoint(run / "export.pt")
     state["weights"]["hard"] = state["weights"]["hard"][:-1]  # as saved before a hard term was added
-    with pytest.raises(UsageError, match="does not fit this version.*retrain"):
-        train.model_from_checkpoint(state)
+    with pytest.raises(ModelFileError, match="export.pt: key 'weights' does not fit this version.*retrain"):
+        train.model_from_checkpoint(state, source=run / "export.pt")
 
 
 def test_tracking_control_follows_the_planned_path_not_its_first_wiggle():
@@ -263,3 +279,120 @@ def test_plan_off_route_measures_the_distance_to_the_centreline_not_to_its_point
     outside = along.clone()
     outside[0, 30:, 1] = -2.5  # beyond the right edge of the current lane, with no lane on the right
     assert bool(plan_off_route(outside, scene)[0])
+
+
+RUN_ARGS = ["--epochs", "2", "--pretrain-epochs", "1"]  # the ``run`` fixture's, besides QUICK
+
+
+@pytest.mark.parametrize(
+    "extra, flag",
+    [
+        (["--batch-size", "15"], "--batch-size"),
+        (["--max-train-batches", "0"], "--max-train-batches"),
+        (["--max-train-batches", "-1"], "--max-train-batches"),
+    ],
+)
+def test_a_run_that_would_train_nothing_is_refused_up_front(data, tmp_path, extra, flag):
+    out = tmp_path / "o"
+    line = refusal(train.main, [*QUICK, "--data", str(data), "--out", str(out), "--epochs", "1", "--pretrain-epochs", "1", *extra])
+    assert flag in line
+    if flag == "--batch-size":  # the tiny train split holds 14 samples, and the incomplete batch is dropped
+        assert "14 training samples" in line and "no training step" in line
+    assert not (out / "checkpoint.pt").exists()
+
+
+def test_resuming_a_finished_run_with_its_own_epochs_is_refused(run, data):
+    before = (run / "checkpoint.pt").read_bytes()
+    line = refusal(train.main, [*QUICK, *RUN_ARGS, "--data", str(data), "--out", str(run), "--resume"])
+    assert "already trained 2 epoch(s)" in line and "nothing to train" in line
+    assert (run / "checkpoint.pt").read_bytes() == before
+
+
+def test_resume_with_other_settings_is_refused_listing_every_difference(run, data):
+    before = (run / "checkpoint.pt").read_bytes()
+    changed = ["--lr", "1e-3", "--seed", "1", "--batch-size", "4", "--max-train-batches", "3", "--max-val-batches", "2"]
+    changed += ["--pretrain-epochs", "2"]
+    line = refusal(train.main, [*QUICK, *RUN_ARGS, *changed, "--epochs", "3", "--data", str(data), "--out", str(run), "--resume"])
+    for difference in (
+        "--lr: 0.0002 != 0.001",
+        "--seed: 0 != 1",
+        "--batch-size: 8 != 4",
+        "--max-train-batches: 2 != 3",
+        "--max-val-batches: 1 != 2",
+        "--pretrain-epochs: 1 != 2",
+    ):
+        assert difference in line, line
+    assert "--epochs" not in line  # may grow
+    line = refusal(train.main, [*QUICK, *RUN_ARGS, "--epochs", "3", "--imitation-only", "--data", str(data), "--out", str(run), "--resume"])
+    assert "--imitation-only: False != True" in line
+    assert (run / "checkpoint.pt").read_bytes() == before
+
+
+def test_resuming_an_exported_checkpoint_is_a_clear_error(run, data, tmp_path):
+    out = tmp_path / "x"
+    out.mkdir()
+    shutil.copy(run / "export.pt", out / "checkpoint.pt")
+    line = refusal(train.main, [*QUICK, *RUN_ARGS, "--epochs", "3", "--data", str(data), "--out", str(out), "--resume"])
+    assert str(out / "checkpoint.pt") in line and "no optimizer" in line and "exported" in line
+
+
+def test_a_checkpoint_without_stored_settings_is_refused_for_resume(run, data, tmp_path):
+    out = tmp_path / "old"
+    out.mkdir()
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    del state["settings"]  # as written before checkpoints stored them
+    torch.save(state, out / "checkpoint.pt")
+    line = refusal(train.main, [*QUICK, *RUN_ARGS, "--epochs", "3", "--data", str(data), "--out", str(out), "--resume"])
+    assert str(out / "checkpoint.pt") in line and "predates the training settings" in line
+    assert train.model_from_checkpoint(train.load_checkpoint(out / "checkpoint.pt"))  # still a model
+
+
+@pytest.mark.parametrize("where", ["a directory", "under a file", "the run's checkpoint", "a .json"])
+def test_an_unwritable_export_is_refused_before_training_starts(data, tmp_path, where):
+    out = tmp_path / "o"
+    (tmp_path / "file").write_text("")
+    dest = {"a directory": tmp_path, "under a file": tmp_path / "file" / "m.pt", "the run's checkpoint": out / "checkpoint.pt"}
+    dest["a .json"] = tmp_path / "m.json"
+    line = refusal(train.main, [*QUICK, *RUN_ARGS, "--data", str(data), "--out", str(out), "--export", str(dest[where])])
+    assert f"--export {dest[where]}" in line
+    assert not out.exists()
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into a read-only folder")
+def test_an_export_into_a_read_only_folder_is_refused_before_training_starts(data, tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    try:
+        line = refusal(train.main, [*QUICK, *RUN_ARGS, "--data", str(data), "--out", str(tmp_path / "o"), "--export", str(locked / "m.pt")])
+    finally:
+        locked.chmod(0o755)
+    assert "--export" in line and not (tmp_path / "o").exists()
+
+
+BAD_VALUES = {
+    "--epochs": ints_below(1),
+    "--pretrain-epochs": ints_below(0),
+    "--batch-size": ints_below(1),
+    "--lr": bad_positive_floats(),
+    "--seed": st.one_of(ints_below(0), st.integers(min_value=train.MAX_SEED + 1, max_value=10**30).map(str)),
+    "--threads": st.one_of(ints_below(1), st.integers(min_value=train.MAX_THREADS + 1, max_value=10**30).map(str)),
+    "--max-train-batches": ints_below(1),
+    "--max-val-batches": ints_below(1),
+}
+
+
+@pytest.mark.parametrize("flag", sorted(BAD_VALUES))
+@settings(max_examples=12, deadline=None)
+@given(data=st.data())
+def test_a_bad_numeric_argument_is_refused_in_one_line_naming_it(tmp_path_factory, flag, data):
+    value = data.draw(BAD_VALUES[flag], label=flag)
+    out = tmp_path_factory.getbasetemp() / "never-created"
+    line = refusal(train.main, ["--config", "tiny", "--data", str(out / "data"), "--out", str(out), flag, value])
+    assert f"argument {flag}:" in line, line
+    assert not out.exists()
+
+
+def test_more_pretraining_epochs_than_epochs_is_refused(tmp_path):
+    line = refusal(train.main, ["--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"), "--epochs", "2", "--pretrain-epochs", "3"])
+    assert "--pretrain-epochs 3" in line and "--epochs 2" in line and not (tmp_path / "o").exists()

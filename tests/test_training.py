@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from agents.difflane import DiffLaneAgent, compliant
 from lanechange import evaluate, train
 from lanechange.cli import UsageError
-from lanechange.errors import ModelFileError
+from lanechange.errors import DatasetError, ModelFileError
 from lanechange.harness import make_agent_env, run_episode
 
 
@@ -102,7 +102,7 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(data, tmp_pat
 
 
 def test_missing_dataset_gives_a_clear_error(tmp_path):
-    with pytest.raises(UsageError, match="no manifest.json"):
+    with pytest.raises(DatasetError, match="no manifest.json"):
         train.main([*QUICK, "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")])
 
 

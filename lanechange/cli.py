@@ -21,6 +21,12 @@ class ArgumentParser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"error: {message} (see {self.prog} --help)\n")
 
+    def _get_values(self, action: argparse.Action, arg_strings: list[str]) -> Any:
+        # ``--x=--``: argparse (3.11) drops the "--" and would give a one-value option an empty list
+        if action.option_strings and action.nargs is None and arg_strings == ["--"]:
+            self.error(f"argument {'/'.join(action.option_strings)}: expected one argument")
+        return super()._get_values(action, arg_strings)
+
 
 def _number(text: str, kind: type, what: str, ok: Callable[[Any], bool]) -> Any:
     try:
@@ -55,6 +61,32 @@ def finite_float(text: str) -> float:
 def fraction(text: str) -> float:
     """argparse type: a number in [0, 1]."""
     return _number(text, float, "a number in [0, 1]", lambda v: 0.0 <= v <= 1.0)
+
+
+def fraction_below_one(text: str) -> float:
+    """argparse type: a number in [0, 1) (a share that must leave something over)."""
+    return _number(text, float, "a number in [0, 1)", lambda v: 0.0 <= v < 1.0)
+
+
+def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def cap_workers(requested: int, tasks: int, what: str = "--workers") -> int:
+    """The worker processes to start: ``requested``, at most one per CPU and one per task (each worker
+    holds its own simulator and models, so extra ones only cost memory); says so on stderr when it
+    starts fewer. ``requested`` below 1 is refused."""
+    if requested < 1:
+        raise UsageError(f"{what} must be at least 1, got {requested}")
+    cpus = available_cpus()
+    workers = max(1, min(requested, cpus, tasks))
+    if workers < requested and tasks > 0:
+        print(f"{what} {requested} capped to {workers} ({cpus} CPU(s), {tasks} task(s) to run)", file=sys.stderr)
+    return workers
 
 
 def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> None:

@@ -22,7 +22,19 @@ import torch
 from tqdm import tqdm
 
 import lanechange
-from lanechange.cli import UsageError, ensure_writable_dir, git_commit, parse_json_object, run_cli, worker_pool
+from lanechange.cli import (
+    ArgumentParser,
+    UsageError,
+    cap_workers,
+    ensure_writable_dir,
+    fraction_below_one,
+    git_commit,
+    nonnegative_int,
+    parse_json_object,
+    positive_int,
+    run_cli,
+    worker_pool,
+)
 from lanechange.data import DatasetError, decision_from_lanes, file_hash, read_shard, write_shard
 from lanechange.dynamics import controls_from_states
 from lanechange.scene import FUTURE_STEPS, STATE_DIM
@@ -132,15 +144,17 @@ def _shard_task(args: tuple) -> dict:
 def build_parser() -> argparse.ArgumentParser:
     from envs import SCENARIOS
 
-    p = argparse.ArgumentParser(prog="python -m lanechange.datagen", description="Record expert (idm) demonstrations as Scene shards.")
+    p = ArgumentParser(prog="python -m lanechange.datagen", description="Record expert (idm) demonstrations as Scene shards.")
     p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
-    p.add_argument("--episodes", type=int, default=200, help="episodes; default 200")
-    p.add_argument("--seed", type=int, default=0, help="first episode seed; default 0")
+    p.add_argument("--episodes", type=positive_int, default=200, help="episodes; default 200")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="first episode seed; default 0")
     p.add_argument("--out", default="data/synth", help="dataset folder; default data/synth")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes; default 1")
-    p.add_argument("--stride", type=int, default=5, help="policy steps between samples of an episode; default 5 (0.5 s)")
-    p.add_argument("--episodes-per-shard", type=int, default=10, help="episodes per shard file; default 10")
-    p.add_argument("--val-fraction", type=float, default=0.1, help="share of shards (whole episodes) for validation; default 0.1")
+    p.add_argument("--workers", type=positive_int, default=1, help="parallel processes (at most one per CPU and shard); default 1")
+    p.add_argument("--stride", type=positive_int, default=5, help="policy steps between samples of an episode; default 5 (0.5 s)")
+    p.add_argument("--episodes-per-shard", type=positive_int, default=10, help="episodes per shard file; default 10")
+    p.add_argument(
+        "--val-fraction", type=fraction_below_one, default=0.1, help="share of shards (whole episodes) for validation; default 0.1"
+    )
     p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides")
     return p
 
@@ -149,10 +163,6 @@ def main(argv: list[str] | None = None) -> int:
     from envs import make_env
 
     args = build_parser().parse_args(argv)
-    if args.episodes < 1 or args.stride < 1 or args.episodes_per_shard < 1:
-        raise UsageError("--episodes, --stride and --episodes-per-shard must be at least 1")
-    if not 0.0 <= args.val_fraction < 1.0:
-        raise UsageError("--val-fraction must be in [0, 1)")
     config = parse_json_object(args.scenario_config, "--scenario-config")
     make_env(args.scenario, config).close()  # validates scenario and config before any work
     out = ensure_writable_dir(args.out)
@@ -193,11 +203,12 @@ def main(argv: list[str] | None = None) -> int:
             bar.update(res["episodes"])
             bar.set_postfix(samples=sum(r["samples"] for r in results), rate=f"{samples_new / (time.perf_counter() - start):.0f}/s")
 
-        if args.workers == 1:
+        workers = cap_workers(args.workers, len(tasks))
+        if workers == 1:
             for t in tasks:
                 collect(_shard_task(t))
         else:
-            with worker_pool(args.workers) as pool:
+            with worker_pool(workers) as pool:
                 for res in pool.imap_unordered(_shard_task, tasks):
                     collect(res)
 

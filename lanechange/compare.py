@@ -30,8 +30,16 @@ from typing import Any
 
 import numpy as np
 
-from lanechange.cli import UsageError, ensure_writable_dir, parse_json_object, run_cli
-from lanechange.evaluate import OPEN_LOOP_KEYS, checkpoints_by_agent, open_loop, plans_on_scene_batch, run_closed_loop
+from lanechange.cli import ArgumentParser, UsageError, ensure_writable_dir, nonnegative_int, parse_json_object, positive_int, run_cli
+from lanechange.evaluate import (
+    OPEN_LOOP_KEYS,
+    agent_list,
+    build_agents,
+    checkpoints_by_agent,
+    open_loop,
+    plans_on_scene_batch,
+    run_closed_loop,
+)
 from lanechange.metrics import AGGREGATE_KEYS, OPTIMIZER_KEYS, format_cell
 
 PRESETS: dict[str, list[str]] = {
@@ -93,7 +101,8 @@ DATAGEN_COMMAND = "python -m lanechange.datagen --scenario mixed --episodes 300 
 
 # ---------------------------------------------------------------------------------------- rows
 def resolve_rows(preset: str | None, extra: str | None) -> list[str]:
-    """The preset's rows, then the extra agents not already in it; unknown names list the valid ones."""
+    """The preset's rows, then the extra agents not already in it; unknown names list the valid ones,
+    and a name given twice in ``extra`` is refused."""
     from agents import AGENTS
 
     rows: list[str] = []
@@ -101,7 +110,7 @@ def resolve_rows(preset: str | None, extra: str | None) -> list[str]:
         if preset not in PRESETS:
             raise UsageError(f"unknown preset '{preset}'; valid: {', '.join(PRESETS)}")
         rows = list(PRESETS[preset])
-    for name in [a.strip() for a in (extra or "").split(",") if a.strip()]:
+    for name in agent_list(extra or "", "--agents"):
         if name not in AGENTS:
             raise UsageError(f"unknown agent '{name}'; valid: {', '.join(AGENTS)}")
         if name not in rows:
@@ -109,22 +118,6 @@ def resolve_rows(preset: str | None, extra: str | None) -> list[str]:
     if not rows:
         raise UsageError(f"no rows: give --preset ({', '.join(PRESETS)}) and/or --agents")
     return rows
-
-
-def build_agents(names: list[str], checkpoints: dict[str, str | None]) -> dict[str, Any]:
-    """Every agent built once, before anything runs; all missing models are reported together, each
-    with the command that trains it (the agents' FileNotFoundError text)."""
-    from agents import make_agent
-
-    built, missing = {}, []
-    for name in names:
-        try:
-            built[name] = make_agent(name, checkpoint=checkpoints.get(name))
-        except FileNotFoundError as exc:
-            missing.append(f"  {name}: {exc}")
-    if missing:
-        raise UsageError(f"{len(missing)} row(s) have no model; nothing was run:\n" + "\n".join(missing))
-    return built
 
 
 # ---------------------------------------------------------------------------------------- tables
@@ -380,7 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
     from agents import AGENTS
     from envs import SCENARIOS
 
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="python -m lanechange.compare",
         description="Run every row on the same seeds; write results.json, report.md (Tables II-V), plots and optionally a video.",
     )
@@ -388,22 +381,24 @@ def build_parser() -> argparse.ArgumentParser:
         "--preset", default="paper", help="row set (" + "; ".join(f"{k}: {', '.join(v)}" for k, v in PRESETS.items()) + "); default paper"
     )
     p.add_argument("--agents", default=None, help=f"extra rows after the preset's ({', '.join(AGENTS)})")
-    p.add_argument("--episodes", type=int, default=20, help="closed-loop episodes per row (seeds SEED .. SEED+EPISODES-1); default 20")
-    p.add_argument("--seed", type=int, default=100000, help="first episode seed; default 100000 (never used for training)")
+    p.add_argument(
+        "--episodes", type=positive_int, default=20, help="closed-loop episodes per row (seeds SEED .. SEED+EPISODES-1); default 20"
+    )
+    p.add_argument("--seed", type=nonnegative_int, default=100000, help="first episode seed; default 100000 (never used for training)")
     p.add_argument("--out", default="results/compare", help="output directory; default results/compare")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes for the closed loop; default 1")
+    p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes for the closed loop; default 1")
     p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
     p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides, e.g. '{\"duration\": 10.0}'")
     p.add_argument("--checkpoint", default=None, help="model files: PATH for every learned row, or AGENT=PATH[,AGENT=PATH]")
     p.add_argument("--data", default="data/synth/val", help="held-out split for Table II (skipped when missing); default data/synth/val")
-    p.add_argument("--batch-size", type=int, default=32, help="open-loop batch size; default 32")
-    p.add_argument("--max-open-loop-batches", type=int, default=None, help="cap on open-loop batches per row (default: all)")
-    p.add_argument("--fig3-seed", type=int, default=None, help="seed of the Fig. 3 scene; default --seed")
-    p.add_argument("--fig3-step", type=int, default=30, help="policy step (idm driving) of the Fig. 3 scene; default 30 (3 s)")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="open-loop batch size; default 32")
+    p.add_argument("--max-open-loop-batches", type=positive_int, default=None, help="cap on open-loop batches per row (default: all)")
+    p.add_argument("--fig3-seed", type=nonnegative_int, default=None, help="seed of the Fig. 3 scene; default --seed")
+    p.add_argument("--fig3-step", type=nonnegative_int, default=30, help="policy step (idm driving) of the Fig. 3 scene; default 30 (3 s)")
     p.add_argument("--video", action="store_true", help="also write a side-by-side mp4 of one seed for --video-agents")
     p.add_argument("--video-agents", default="difflane,dipp", help="agents of the video; default difflane,dipp")
-    p.add_argument("--video-seed", type=int, default=None, help="seed of the video; default --seed")
-    p.add_argument("--threads", type=int, default=1, help="torch threads of the main process (open loop, Fig. 3); default 1")
+    p.add_argument("--video-seed", type=nonnegative_int, default=None, help="seed of the video; default --seed")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads of the main process (open loop, Fig. 3); default 1")
     return p
 
 
@@ -414,11 +409,9 @@ def main(argv: list[str] | None = None) -> int:
     from envs import make_env, scenario_id
 
     rows = resolve_rows(args.preset, args.agents)
-    if args.episodes < 1:
-        raise UsageError("--episodes must be at least 1")
-    if args.workers < 1:
-        raise UsageError("--workers must be at least 1")
-    video_agents = [a.strip() for a in args.video_agents.split(",") if a.strip()] if args.video else []
+    video_agents = agent_list(args.video_agents, "--video-agents") if args.video else []
+    if args.video and not video_agents:
+        raise UsageError("--video needs at least one agent in --video-agents")
     for name in video_agents:
         if name not in AGENTS:
             raise UsageError(f"unknown agent '{name}' in --video-agents; valid: {', '.join(AGENTS)}")
@@ -428,11 +421,9 @@ def main(argv: list[str] | None = None) -> int:
     checkpoints = checkpoints_by_agent(args.checkpoint, list(dict.fromkeys(rows + video_agents)))
     import torch
 
-    torch.set_num_threads(max(1, args.threads))
-    built = build_agents(list(dict.fromkeys(rows + video_agents)), checkpoints)
+    torch.set_num_threads(args.threads)
+    built = build_agents(list(dict.fromkeys(rows + video_agents)), checkpoints, what="row")
     out = ensure_writable_dir(args.out)
-    if args.video and not video_agents:
-        raise UsageError("--video needs at least one agent in --video-agents")
     command = "python -m lanechange.compare " + " ".join(sys.argv[1:] if argv is None else argv)
     timing: dict[str, Any] = {}
 

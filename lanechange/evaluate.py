@@ -4,7 +4,8 @@
         --out results/x [--workers 2] [--scenario-config '{"lanes_count": 4}']
 
 Writes ``OUT/results.json`` (schema below), ``OUT/report.md`` and ``OUT/episodes.jsonl`` (one line
-per finished episode; an interrupted run with the same arguments continues from it).
+per finished episode; an interrupted run with the same arguments continues from it, see
+``read_journal``). ``--workers`` is capped to the CPUs and the episodes to run.
 The same loop as a function: ``run_closed_loop(agents, scenario, config, seed, episodes, out, ...)``;
 the open-loop metrics as ``open_loop(built_agents, dataset)`` (both used by lanechange.compare).
 
@@ -30,8 +31,21 @@ from typing import Any
 from tqdm import tqdm
 
 import lanechange
-from lanechange.cli import UsageError, ensure_writable_dir, git_commit, parse_json_object, run_cli, worker_pool
-from lanechange.metrics import AGGREGATE_KEYS, aggregate, format_cell
+from lanechange.cli import (
+    ArgumentParser,
+    UsageError,
+    cap_workers,
+    ensure_writable_dir,
+    ensure_writable_file,
+    git_commit,
+    nonnegative_int,
+    parse_json_object,
+    positive_int,
+    run_cli,
+    worker_pool,
+)
+from lanechange.errors import UserError
+from lanechange.metrics import AGGREGATE_KEYS, CORE_KEYS, aggregate, format_cell
 
 SCHEMA_VERSION = 1
 REPORT_KEYS = list(AGGREGATE_KEYS)
@@ -62,15 +76,15 @@ def build_parser() -> argparse.ArgumentParser:
     from agents import AGENTS
     from envs import SCENARIOS
 
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="python -m lanechange.evaluate", description="Run agents on the same scenario seeds; write results.json and report.md."
     )
     p.add_argument("--agents", default="idm", help=f"comma-separated agent names ({', '.join(AGENTS)}); default idm")
     p.add_argument("--scenario", default="mixed", help=f"scenario name ({', '.join(SCENARIOS)}) or gymnasium id; default mixed")
-    p.add_argument("--episodes", type=int, default=50, help="episodes per agent (seeds SEED .. SEED+EPISODES-1); default 50")
-    p.add_argument("--seed", type=int, default=1000, help="first episode seed; default 1000")
+    p.add_argument("--episodes", type=positive_int, default=50, help="episodes per agent (seeds SEED .. SEED+EPISODES-1); default 50")
+    p.add_argument("--seed", type=nonnegative_int, default=1000, help="first episode seed; default 1000")
     p.add_argument("--out", default="results/eval", help="output directory; default results/eval")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes; default 1")
+    p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes (at most one per CPU and episode); default 1")
     p.add_argument("--scenario-config", default=None, help="JSON object overriding scenario config keys, e.g. '{\"lanes_count\": 4}'")
     p.add_argument(
         "--checkpoint",
@@ -79,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--open-loop", action="store_true", help="evaluate plans against held-out expert data (--data) instead of driving")
     p.add_argument("--data", default="data/synth/val", help="held-out split for --open-loop; default data/synth/val")
-    p.add_argument("--batch-size", type=int, default=32, help="batch size for --open-loop; default 32")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="batch size for --open-loop; default 32")
     p.add_argument(
         "--report-from",
         metavar="DIR",
@@ -89,6 +103,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def agent_list(text: str, what: str = "--agents") -> list[str]:
+    """A comma-separated list of agent names (blanks dropped); a name given twice is refused (it
+    would count every seed twice)."""
+    names = [a.strip() for a in text.split(",") if a.strip()]
+    twice = sorted({a for a in names if names.count(a) > 1})
+    if twice:
+        raise UsageError(f"{what} names {', '.join(twice)} more than once; give each agent once")
+    return names
+
+
 def checkpoints_by_agent(spec: str | None, agents: list[str]) -> dict[str, str | None]:
     """``--checkpoint`` as a map agent -> model file: one PATH for every agent, or AGENT=PATH pairs."""
     if not spec:
@@ -96,22 +120,46 @@ def checkpoints_by_agent(spec: str | None, agents: list[str]) -> dict[str, str |
     if "=" not in spec:
         return {a: spec for a in agents}
     out: dict[str, str | None] = {a: None for a in agents}
+    seen: set[str] = set()
     for part in spec.split(","):
         name, _, path = part.partition("=")
         if name.strip() not in out or not path.strip():
             raise UsageError(f"--checkpoint entry '{part}' must be AGENT=PATH with AGENT one of {', '.join(agents)}")
+        if name.strip() in seen:
+            raise UsageError(f"--checkpoint gives agent '{name.strip()}' more than one model file")
+        seen.add(name.strip())
         out[name.strip()] = path.strip()
     return out
 
 
+def build_agents(names: list[str], checkpoints: dict[str, str | None], what: str = "agent") -> dict[str, Any]:
+    """Every agent built once, before anything runs. An unknown name is refused first; all agents
+    whose model file is missing, unreadable or unloadable are then reported together in one error,
+    each with its reason (a missing model's text names the command that trains it)."""
+    from agents import AGENTS, UnknownAgentError, make_agent
+
+    for name in names:
+        if name not in AGENTS:
+            raise UnknownAgentError(f"unknown agent '{name}'; valid: {', '.join(AGENTS)}")
+    built, failed = {}, []
+    for name in names:
+        try:
+            built[name] = make_agent(name, checkpoint=checkpoints.get(name))
+        except (UserError, FileNotFoundError) as exc:
+            failed.append(f"  {name}: {exc}")
+        except Exception as exc:  # noqa: BLE001 - a model file a loader cannot read (e.g. SB3's ValueError), named with its agent
+            failed.append(f"  {name}: cannot load its model {checkpoints.get(name) or '(the default)'}: {type(exc).__name__}: {exc}")
+    if failed:
+        raise UsageError(f"{len(failed)} {what}(s) cannot be built; nothing was run:\n" + "\n".join(failed))
+    return built
+
+
 def validate_inputs(agents: list[str], scenario: str, config: dict, checkpoints: dict[str, str | None]) -> None:
     """Fail fast, before any simulation: unknown names, config keys or models give a clear error."""
-    from agents import make_agent
     from envs import make_env, scenario_id
 
     scenario_id(scenario)
-    for name in agents:
-        make_agent(name, checkpoint=checkpoints[name])
+    build_agents(agents, checkpoints)
     make_env(scenario, config).close()
 
 
@@ -155,21 +203,103 @@ def render_report(doc: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+REPORT_DOC_KEYS = ("scenario", "episodes", "seed", "command", "git_commit", "lanechange_version", "results", "errors")
+
+
 def rewrite_report(out: Path) -> int:
     """Render ``out/report.md`` again from ``out/results.json`` (e.g. after the report gained a
-    section); the results themselves are not touched."""
+    section); the results themselves are not touched. Only a closed-loop evaluation's folder is
+    accepted: an open-loop one or a comparison's (which writes its own report) is refused."""
+    if not out.is_dir():
+        raise UsageError(f"--report-from: {out} is {'a file' if out.exists() else 'missing'}; give the folder of an evaluation")
     path = out / "results.json"
     try:
         doc = json.loads(path.read_text())
     except FileNotFoundError:
         raise UsageError(f"--report-from: no results.json in {out}") from None
-    except json.JSONDecodeError as e:
+    except (OSError, ValueError) as e:  # a directory, unreadable, not UTF-8 or not JSON
         raise UsageError(f"--report-from: {path} is not valid JSON ({e})") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("results"), dict) or "command" not in doc:
-        raise UsageError(f"--report-from: {path} is not a closed-loop evaluation's results.json")
-    (out / "report.md").write_text(render_report(doc))
+    not_closed_loop = f"--report-from: {path} is not a closed-loop evaluation's results.json"
+    if not isinstance(doc, dict):
+        raise UsageError(f"{not_closed_loop} (not a JSON object)")
+    if doc.get("mode") == "open_loop":
+        raise UsageError(f"--report-from: {path} is an open-loop evaluation's; only closed-loop reports are re-rendered")
+    if "preset" in doc:
+        raise UsageError(f"--report-from: {path} is a comparison's (python -m lanechange.compare writes its own report)")
+    missing = [k for k in REPORT_DOC_KEYS if k not in doc]
+    if missing or not isinstance(doc["results"], dict):
+        raise UsageError(f"{not_closed_loop} (no {', '.join(missing) or 'results by agent'})")
+    try:
+        report = render_report(doc)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+        raise UsageError(f"{not_closed_loop} ({type(e).__name__}: {e})") from None
+    ensure_writable_file(out / "report.md").write_text(report)
     print(f"wrote {out / 'report.md'}")
     return 0
+
+
+# what every finished episode's journal record carries (lanechange.harness.run_episode's record)
+JOURNAL_RECORD_KEYS = ("family", "steps", *(AGGREGATE_KEYS[k][0] for k in CORE_KEYS))
+
+
+def _record_problem(rec: Any, agents: list[str], seeds: range) -> str | None:
+    """Why a parsed journal line is not a record of this run, or None when it is one."""
+    if not isinstance(rec, dict):
+        return "is not a JSON object"
+    if rec.get("agent") not in agents:
+        return f"has agent {rec.get('agent')!r}, not one of this run's ({', '.join(agents)})"
+    seed = rec.get("seed")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed not in seeds:
+        return f"has seed {seed!r}, outside this run's seeds {seeds.start}..{seeds.stop - 1}"
+    missing = [k for k in JOURNAL_RECORD_KEYS if k not in rec] if "error" not in rec else []
+    return f"lacks {', '.join(missing)}" if missing else None
+
+
+def read_journal(path: Path, agents: list[str], seeds: range) -> list[dict[str, Any]]:
+    """The finished episodes recorded in the journal ``path``, one per (agent, seed), in file order;
+    failed episodes are left out (they are run again). A last line cut short (a run stopped while
+    writing it) is dropped and its episode run again; a repeated identical record is ignored; both
+    are said on stderr. Any other line that is not a record of this run (not JSON, another agent or
+    seed, missing metrics, a second and different record of an episode) is refused with the file
+    and line: the journal was changed by something else, and its episodes cannot be trusted."""
+    lines = [(n, line) for n, line in enumerate(path.read_bytes().split(b"\n"), start=1) if line.strip()]
+    records: dict[tuple[str, int], dict[str, Any]] = {}
+    duplicates = 0
+    keep = "; remove that line to keep the other episodes, or the file to start afresh"
+    for i, (n, line) in enumerate(lines):
+        try:
+            rec = json.loads(line)
+        except ValueError as exc:  # not JSON, or not UTF-8
+            if i == len(lines) - 1:
+                print(f"dropped line {n} of {path}: cut short (a run stopped while writing it); its episode is run again", file=sys.stderr)
+                break
+            raise UsageError(f"{path} line {n} is not a journal record ({exc}){keep}") from None
+        problem = _record_problem(rec, agents, seeds)
+        if problem:
+            raise UsageError(f"{path} line {n} {problem}{keep}")
+        if "error" in rec:
+            continue
+        key = (rec["agent"], rec["seed"])
+        if key in records:
+            if records[key] != rec:
+                raise UsageError(f"{path} line {n} is a second, different record of agent {key[0]} seed {key[1]}{keep}")
+            duplicates += 1
+            continue
+        records[key] = rec
+    if duplicates:
+        print(f"ignored {duplicates} repeated record(s) in {path}", file=sys.stderr)
+    return list(records.values())
+
+
+def _same_run(key_file: Path, run_key: dict[str, Any]) -> bool:
+    """Whether ``key_file`` (OUT/run.json) records ``run_key``; an unreadable one records no run."""
+    try:
+        return json.loads(key_file.read_text()) == run_key
+    except FileNotFoundError:
+        return False
+    except (OSError, ValueError):
+        print(f"{key_file} is unreadable; its journal cannot be matched to this run", file=sys.stderr)
+        return False
 
 
 def run_closed_loop(
@@ -191,13 +321,22 @@ def run_closed_loop(
 
     The journal ``episodes.jsonl`` makes an interrupted run resumable: a run with the same agents,
     scenario, config, seeds and ``checkpoint_spec`` continues from its finished episodes (failed ones
-    are retried). A failing episode does not stop the run: it is returned under ``errors`` with its
-    agent and seed, and every other episode is kept.
+    are retried; ``read_journal`` says which lines it drops or refuses). An agent given twice is
+    refused; ``workers`` is capped to the CPUs and the episodes to run. A failing episode does not
+    stop the run: it is returned under ``errors`` with its agent and seed, and every other episode
+    is kept.
     """
+    agent_list(",".join(agents))  # each agent once
+    if seed < 0 or episodes < 1:
+        raise UsageError(f"seeds must be >= 0 and episodes >= 1, got seed {seed}, episodes {episodes}")
+    if workers < 1:
+        raise UsageError(f"--workers must be at least 1, got {workers}")
     checkpoints = checkpoints if checkpoints is not None else {a: None for a in agents}
     if validate:
         validate_inputs(agents, scenario, config, checkpoints)
     out = ensure_writable_dir(out)
+    for name in ("episodes.jsonl", "run.json", "results.json", "report.md"):
+        ensure_writable_file(out / name)
     meta = {
         "schema": SCHEMA_VERSION,
         "scenario": scenario,
@@ -215,13 +354,12 @@ def run_closed_loop(
     journal = out / "episodes.jsonl"
     key_file = out / "run.json"
     records: list[dict[str, Any]] = []
-    if journal.exists() and key_file.exists() and json.loads(key_file.read_text()) == run_key:
-        records = [json.loads(line) for line in journal.read_text().splitlines() if line.strip()]
-        records = [r for r in records if "error" not in r]
+    if journal.exists() and _same_run(key_file, run_key):
+        records = read_journal(journal, agents, range(seed, seed + episodes))
         if records:
             print(f"resuming: {len(records)} episodes already done in {journal}", file=sys.stderr)
     else:
-        if journal.exists() and journal.read_text().strip():
+        if journal.exists() and journal.read_bytes().strip():
             print(f"starting afresh: {journal} holds another run (other agents, seeds, config or commit)", file=sys.stderr)
         journal.write_text("")
     key_file.write_text(json.dumps(run_key))
@@ -240,6 +378,7 @@ def run_closed_loop(
             if "error" in rec:
                 tqdm.write(f"episode failed: agent {rec['agent']} seed {rec['seed']}: {rec['error']}", file=sys.stderr)
 
+        workers = cap_workers(workers, len(tasks))
         if workers == 1:
             for t in tasks:
                 collect(_task(t))
@@ -256,13 +395,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.report_from:
         return rewrite_report(Path(args.report_from))
-    agents = [a.strip() for a in args.agents.split(",") if a.strip()]
+    agents = agent_list(args.agents)
     if not agents:
         raise UsageError("--agents needs at least one agent name")
-    if args.episodes < 1:
-        raise UsageError("--episodes must be at least 1")
-    if args.workers < 1:
-        raise UsageError("--workers must be at least 1")
     if args.open_loop:
         return open_loop_main(args, agents, argv)
     config = parse_json_object(args.scenario_config, "--scenario-config")
@@ -333,6 +468,8 @@ def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: in
     from lanechange.metrics import bootstrap_ci
     from lanechange.openloop import open_loop_metrics
 
+    if batch_size < 1:
+        raise UsageError(f"--batch-size must be at least 1, got {batch_size}")
     results: dict[str, Any] = {}
     n_batches = -(-len(data) // batch_size)
     if max_batches is not None:
@@ -359,11 +496,10 @@ def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: in
 
 def open_loop_main(args: argparse.Namespace, agents: list[str], argv: list[str] | None) -> int:
     """Plans of each learned agent on held-out samples, against the expert's futures."""
-    from agents import make_agent
     from lanechange.data import DatasetError, SceneDataset
 
     checkpoints = checkpoints_by_agent(args.checkpoint, agents)
-    built = {name: make_agent(name, checkpoint=checkpoints[name]) for name in agents}
+    built = build_agents(agents, checkpoints)
     no_plan = [a for a, agent in built.items() if not plans_on_scene_batch(agent)]
     if no_plan:
         raise UsageError(

@@ -153,9 +153,12 @@ def test_interrupted_compare_resumes_from_the_journal(report, models, capsys):
     args = ["--preset", "quick", "--episodes", "2", "--seed", str(SEED), "--scenario", "slow-leader", "--scenario-config", SHORT]
     args += ["--out", str(out / "r"), "--checkpoint", f"difflane={dl},dipp={dl}", "--data", str(out / "nowhere")]
     assert compare.main(args) == 0
-    (out / "r" / "episodes.jsonl").write_text("\n".join((out / "r" / "episodes.jsonl").read_text().splitlines()[:2]) + "\n")
+    journal = out / "r" / "episodes.jsonl"
+    lines = journal.read_text().splitlines()
+    journal.write_text("\n".join([*lines[:2], lines[2][:20]]))  # as if killed while writing the third record
     assert compare.main(args) == 0
-    assert "resuming: 2 episodes" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "resuming: 2 episodes" in err and f"dropped line 3 of {journal}: cut short" in err
     again = json.loads((out / "r" / "results.json").read_text())
     for name in ("idm", "dipp", "difflane"):
         assert again["results"][name]["aggregate"] == doc["results"][name]["aggregate"]
@@ -176,7 +179,7 @@ def test_every_missing_model_is_named_with_its_command_before_anything_runs(tmp_
     with pytest.raises(UsageError) as err:
         compare.main(["--preset", "quick", "--agents", "ppo,il", "--checkpoint", spec, "--out", str(tmp_path / "o")])
     msg = str(err.value)
-    assert "4 row(s) have no model" in msg
+    assert "4 row(s) cannot be built; nothing was run" in msg
     for cmd in ("lanechange.train_ppo", "--imitation-only", "lanechange.train --config small"):
         assert cmd in msg
     assert all(f"  {a}: " in msg for a in ("ppo", "il", "dipp", "difflane"))

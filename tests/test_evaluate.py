@@ -1,8 +1,10 @@
 import json
+import shutil
 import subprocess
 import sys
 
 import pytest
+from cli_checks import refusal
 
 from lanechange import evaluate
 from lanechange.metrics import CORE_KEYS, aggregate, bootstrap_ci, episode_metrics
@@ -10,25 +12,27 @@ from lanechange.metrics import CORE_KEYS, aggregate, bootstrap_ci, episode_metri
 SHORT = '{"duration": 3.0}'
 
 
+def _args(out, *extra) -> list[str]:
+    return [
+        "--agents",
+        "idm",
+        "--scenario",
+        "mixed",
+        "--episodes",
+        "4",
+        "--seed",
+        "1000",
+        "--out",
+        str(out),
+        "--scenario-config",
+        SHORT,
+        *extra,
+    ]
+
+
 def _run(tmp_path, name, *extra):
     out = tmp_path / name
-    code = evaluate.main(
-        [
-            "--agents",
-            "idm",
-            "--scenario",
-            "mixed",
-            "--episodes",
-            "4",
-            "--seed",
-            "1000",
-            "--out",
-            str(out),
-            "--scenario-config",
-            SHORT,
-            *extra,
-        ]
-    )
+    code = evaluate.main(_args(out, *extra))
     assert code == 0
     return json.loads((out / "results.json").read_text()), out
 
@@ -55,7 +59,7 @@ def test_report_from_rewrites_the_report_of_a_run_with_its_family_tables(tmp_pat
     assert evaluate.main(["--report-from", str(out)]) == 0
     assert (out / "report.md").read_text() == report
     assert json.loads((out / "results.json").read_text()) == doc  # the results are not touched
-    with pytest.raises(evaluate.UsageError, match="no results.json in"):
+    with pytest.raises(evaluate.UsageError, match="nowhere is missing; give the folder of an evaluation"):
         evaluate.main(["--report-from", str(tmp_path / "nowhere")])
     (out / "results.json").write_text("{")
     with pytest.raises(evaluate.UsageError, match="is not valid JSON"):
@@ -71,6 +75,80 @@ def test_interrupted_run_resumes_from_its_journal(tmp_path, capsys):
     again, _ = _run(tmp_path, "r")
     assert "resuming: 2 episodes" in capsys.readouterr().err
     assert again["results"]["idm"]["aggregate"] == first["results"]["idm"]["aggregate"]
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """A finished four-episode run: its results.json document and its folder (copy it to change it)."""
+    return _run(tmp_path_factory.mktemp("finished"), "run")
+
+
+def _with_journal(finished, tmp_path, lines: list[str], end: str = "\n"):
+    """A copy of the finished run whose journal holds ``lines``; returns the copy and its journal."""
+    out = tmp_path / "run"
+    shutil.copytree(finished[1], out)
+    (out / "results.json").unlink()
+    journal = out / "episodes.jsonl"
+    journal.write_text("\n".join(lines) + end)
+    return out, journal
+
+
+def _lines(finished) -> list[str]:
+    return (finished[1] / "episodes.jsonl").read_text().splitlines()
+
+
+def test_a_journal_cut_in_the_middle_of_its_last_line_is_resumed(finished, tmp_path, capsys):
+    lines = _lines(finished)
+    out, journal = _with_journal(finished, tmp_path, [*lines[:2], lines[2][:25]], end="")  # killed while writing line 3
+    again, _ = _run(tmp_path, "run")
+    err = capsys.readouterr().err
+    assert f"dropped line 3 of {journal}: cut short" in err and "resuming: 2 episodes" in err
+    assert again["results"] == finished[0]["results"]
+    assert len(journal.read_text().splitlines()) == 4 and all(json.loads(line) for line in journal.read_text().splitlines())
+
+
+def test_repeated_records_in_the_journal_count_once(finished, tmp_path, capsys):
+    lines = _lines(finished)
+    _with_journal(finished, tmp_path, lines + lines)
+    again, _ = _run(tmp_path, "run")
+    err = capsys.readouterr().err
+    assert "ignored 4 repeated record(s)" in err and "resuming: 4 episodes" in err
+    assert again["results"] == finished[0]["results"]
+    assert again["results"]["idm"]["aggregate"]["collision_rate"]["n"] == 4
+
+
+def _changed(line: str, **fields) -> str:
+    return json.dumps({**json.loads(line), **fields})
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (lambda line: "{not json", "line 2 is not a journal record (Expecting"),
+        (lambda line: b"\xff\xfe".decode("latin-1"), "line 2 is not a journal record"),
+        (lambda line: "[1, 2]", "line 2 is not a JSON object"),
+        (lambda line: _changed(line, agent="ppo"), "line 2 has agent 'ppo', not one of this run's (idm)"),
+        (lambda line: _changed(line, seed=5), "line 2 has seed 5, outside this run's seeds 1000..1003"),
+        (lambda line: json.dumps({"agent": "idm", "seed": 1003}), "line 2 lacks family, steps, collision"),
+        (lambda line: _changed(line, progress_m=-1.0), "line 2 is a second, different record of agent idm seed 1000"),
+    ],
+)
+def test_a_journal_line_that_is_no_record_of_the_run_is_refused_with_file_and_line(finished, tmp_path, bad, message):
+    lines = _lines(finished)
+    out, journal = _with_journal(finished, tmp_path, [lines[0], bad(lines[0]), *lines[1:]])
+    before = journal.read_bytes()
+    line = refusal(evaluate.main, _args(out))
+    assert f"{journal} {message}" in line and "remove that line to keep the other episodes, or the file to start afresh" in line
+    assert journal.read_bytes() == before and not (out / "results.json").exists()  # nothing rewritten, nothing run
+
+
+def test_an_unreadable_run_key_starts_afresh(finished, tmp_path, capsys):
+    out, _ = _with_journal(finished, tmp_path, _lines(finished))
+    (out / "run.json").write_text('{"scenario": "mi')
+    again, _ = _run(tmp_path, "run")
+    err = capsys.readouterr().err
+    assert "run.json is unreadable" in err and "starting afresh" in err and "resuming" not in err
+    assert again["results"] == finished[0]["results"]
 
 
 def test_a_journal_from_other_code_is_not_resumed(tmp_path, capsys, monkeypatch):

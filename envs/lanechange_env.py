@@ -106,9 +106,19 @@ class LaneChangeEnv(AbstractEnv):
         return {**copy.deepcopy(COMMON_DEFAULTS), **copy.deepcopy(FAMILIES[cls.FAMILY].defaults)}
 
     @classmethod
+    def check_config(cls, config: dict) -> dict[str, Any]:
+        """``config`` over :meth:`user_defaults`, checked by the common and this family's rules (envs.config)."""
+        from envs.scenarios import FAMILIES
+
+        family = FAMILIES[cls.FAMILY]
+        validated = validate_config(config, cls.user_defaults(), family.rules, family.unknown_hint)
+        family.refuse_unused(config)
+        return validated
+
+    @classmethod
     def default_config(cls) -> dict:
         config = super().default_config()
-        config.update(validate_config({}, cls.user_defaults()))
+        config.update(cls.check_config({}))
         config.update(cls._derived(config))
         return config
 
@@ -139,7 +149,7 @@ class LaneChangeEnv(AbstractEnv):
         config = dict(config or {})
         passthrough = {k: config.pop(k) for k in list(config) if k in PASSTHROUGH_KEYS}
         merged = {**self._user_config, **config}
-        validated = validate_config(merged, self.user_defaults())
+        validated = self.check_config(merged)
         self._user_config = merged
         self.config.update(validated)
         self.config.update(self._derived(validated))

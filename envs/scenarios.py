@@ -1,9 +1,10 @@
 """The scenario families: what each places around the ego, with its parameters drawn from the seed.
 
-A family has user-settable defaults (ranges are ``[low, high]`` lists, drawn uniformly per seed),
-a ``draw`` that turns config + seed into the episode's parameters, and a ``populate`` that puts its
-key vehicles on the road. Background traffic is added afterwards by the env, outside the family's
-exclusion zones ``(lane, x_from, x_to)`` relative to the ego.
+A family has user-settable defaults (ranges are ``[low, high]`` lists, drawn uniformly per seed)
+with a check for each of its own keys (see envs.config), a ``draw`` that turns config + seed into
+the episode's parameters, and a ``populate`` that puts its key vehicles on the road. Background
+traffic is added afterwards by the env, outside the family's exclusion zones ``(lane, x_from,
+x_to)`` relative to the ego.
 """
 
 from __future__ import annotations
@@ -15,7 +16,21 @@ from typing import Any
 
 import numpy as np
 
-from envs.config import COMMON_DEFAULTS, ConfigError, validate_config
+from envs.config import (
+    COMMON_DEFAULTS,
+    SIGNAL_GREEN,
+    SIGNAL_POSITION,
+    SIGNAL_RED,
+    SPEED_LIMITS,
+    TRAFFIC_DENSITY,
+    Check,
+    Choice,
+    ConfigError,
+    Number,
+    Optional,
+    Range,
+    validate_config,
+)
 
 Rng = np.random.Generator
 
@@ -37,22 +52,39 @@ def _adjacent(cfg: dict, lane: int) -> list[int]:
 
 @dataclass
 class Family:
+    """A scenario family; ``rules`` checks its own keys (and replaces common checks it overrides);
+    ``unknown_hint`` ends the message that refuses a key the family does not have; ``unused_with``
+    maps a key to the keys it makes unused (refused when both are given)."""
+
     name: str
     defaults: dict[str, Any]
     draw_fn: Callable[[dict, Rng], dict]
     populate_fn: Callable[[Any, dict, Rng], None]
-    choices: dict[str, list] = field(default_factory=dict)
+    rules: dict[str, Check] = field(default_factory=dict)
+    unknown_hint: str = ""
+    unused_with: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def refuse_unused(self, config: dict) -> None:
+        """Raise :class:`ConfigError` if ``config`` (the user's keys) sets a key that another one it sets makes unused."""
+        for key, unused in self.unused_with.items():
+            given = [k for k in unused if k in config]
+            if config.get(key) is not None and given:
+                raise ConfigError(f"scenario config key(s) {given} are not used when '{key}' is given; drop them or '{key}'")
 
     def draw(self, cfg: dict, rng: Rng) -> tuple[str, dict]:
-        for key, allowed in self.choices.items():
-            if cfg[key] not in allowed:
-                raise ConfigError(f"scenario config key '{key}' must be one of {allowed} (got {cfg[key]!r})")
         params = self.draw_fn(cfg, rng)
         params.setdefault("config", cfg)
         return self.name, params
 
     def populate(self, env, rng: Rng) -> None:
         self.populate_fn(env, env.params, rng)
+
+
+# Key vehicles start where an agent can still react and inside the traffic window (envs.config):
+# from the default initial speed (0.8 * 30 m/s) the ego brakes at 6 m/s^2 behind a leader at 0.3 of
+# the limit within 19 m, and before a stalled vehicle within 48 m (its centre lies 5 m further).
+LEADER_GAP = Range(Number(25, 140))  # m, bumper to bumper
+LEADER_SPEED_FACTOR = Range(Number(0.3, 1.0))  # share of the ego lane's limit
 
 
 # ---------------------------------------------------------------------- slow leader
@@ -88,7 +120,11 @@ SLOW_LEADER = Family(
     {"leader_gap": [30.0, 60.0], "leader_speed_factor": [0.35, 0.6], "adjacent": "random", "traffic_density": 0.6},
     _draw_slow_leader,
     _populate_slow_leader,
-    choices={"adjacent": ["random", "free", "partly", "blocked"]},
+    rules={
+        "leader_gap": LEADER_GAP,
+        "leader_speed_factor": LEADER_SPEED_FACTOR,
+        "adjacent": Choice(("random", "free", "partly", "blocked")),
+    },
 )
 
 
@@ -129,6 +165,12 @@ FAST_APPROACH = Family(
     },
     _draw_fast_approach,
     _populate_fast_approach,
+    rules={
+        "leader_gap": LEADER_GAP,
+        "leader_speed_factor": LEADER_SPEED_FACTOR,
+        "approach_gap": Range(Number(5, 40)),  # m behind the ego, inside the smallest window_behind
+        "approach_speed_factor": Range(Number(0, 1.5)),  # share of the tempting lane's limit
+    },
 )
 
 
@@ -151,7 +193,13 @@ def _populate_stalled(env, p: dict, rng: Rng) -> None:
     env.add_traffic(p["ego_lane"], p["stalled_distance"], 0.0, speed=0.0, lane_change=False, key=True)
 
 
-STALLED = Family("stalled", {"stalled_distance": [70.0, 140.0], "traffic_density": 0.6}, _draw_stalled, _populate_stalled)
+STALLED = Family(
+    "stalled",
+    {"stalled_distance": [70.0, 140.0], "traffic_density": 0.6},
+    _draw_stalled,
+    _populate_stalled,
+    rules={"stalled_distance": Range(Number(60, 150))},  # m from the ego's centre to the stalled vehicle's
+)
 
 
 # ---------------------------------------------------------------------- signal
@@ -173,10 +221,14 @@ SIGNAL = Family(
     {"signal_position": [120.0, 220.0], "signal_red": [8.0, 15.0], "signal_green": [8.0, 15.0], "traffic_density": 0.8},
     _draw_signal,
     lambda env, p, rng: None,
+    rules={"signal_position": Range(SIGNAL_POSITION), "signal_red": Range(SIGNAL_RED), "signal_green": Range(SIGNAL_GREEN)},
+    unused_with={"signal": ("signal_position", "signal_red", "signal_green")},  # a given signal is used as it is
 )
 
 
 # ---------------------------------------------------------------------- mixed
+# Mixed draws a family per seed with that family's defaults, and per seed the speed limits and the
+# traffic density, unless the user sets them (None = drawn); every other common key applies as given.
 MIXABLE = ("slow_leader", "fast_approach", "dense", "stalled", "signal")
 
 
@@ -185,13 +237,12 @@ def _draw_mixed(cfg: dict, rng: Rng) -> dict:
     fam = FAMILIES[name]
     n = cfg["lanes_count"]
     sub = {**copy.deepcopy(fam.defaults), **{k: v for k, v in cfg.items() if k in COMMON_DEFAULTS}}
-    top, step = _u(rng, [26.0, 32.0]), _u(rng, [2.0, 5.0])
-    sub["speed_limits"] = [round(top - step * i, 1) for i in range(n)]
-    if name == "dense":
-        sub["traffic_density"] = _u(rng, [2.5, 3.5])
-    else:
-        sub["traffic_density"] = _u(rng, [0.4, 1.0])
-    sub = validate_config(sub, {**COMMON_DEFAULTS, **fam.defaults})
+    top, step = _u(rng, [26.0, 32.0]), _u(rng, [2.0, 5.0])  # drawn in any case: the scene's later draws stay the same
+    limits = [round(top - step * i, 1) for i in range(n)]
+    density = _u(rng, [2.5, 3.5]) if name == "dense" else _u(rng, [0.4, 1.0])
+    sub["speed_limits"] = limits if cfg["speed_limits"] is None else cfg["speed_limits"]
+    sub["traffic_density"] = density if cfg["traffic_density"] is None else cfg["traffic_density"]
+    sub = validate_config(sub, {**COMMON_DEFAULTS, **fam.defaults}, fam.rules)
     _, params = fam.draw(sub, rng)
     params["family"] = name
     return params
@@ -201,6 +252,13 @@ def _populate_mixed(env, p: dict, rng: Rng) -> None:
     FAMILIES[p["family"]].populate_fn(env, p, rng)
 
 
-MIXED = Family("mixed", {}, _draw_mixed, _populate_mixed)
+MIXED = Family(
+    "mixed",
+    {"speed_limits": None, "traffic_density": None},
+    _draw_mixed,
+    _populate_mixed,
+    rules={"speed_limits": Optional(SPEED_LIMITS, "drawn per seed"), "traffic_density": Optional(TRAFFIC_DENSITY, "drawn per seed")},
+    unknown_hint=" (mixed uses each family's own keys at that family's defaults; set them on the family's own scenario)",
+)
 
 FAMILIES: dict[str, Family] = {f.name: f for f in (SLOW_LEADER, FAST_APPROACH, DENSE, STALLED, SIGNAL, MIXED)}

@@ -86,7 +86,7 @@ def test_timing_policy_10hz_and_truncation_at_duration():
 
 
 def test_collision_terminates_and_is_reported():
-    env = make_env("stalled", {"stalled_distance": [40.0, 40.0], "traffic_density": 0.0})
+    env = make_env("stalled", {"stalled_distance": [60.0, 60.0], "traffic_density": 0.0})
     env.reset(seed=0)
     full_throttle = normalize_continuous(env, 4.0, 0.0)
     for _ in range(100):

@@ -21,6 +21,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from envs.config import COMMON_DEFAULTS, ConfigError, validate_config
 from envs.road import StraightNetwork, StraightRoad, TrafficSignal
 from envs.vehicles import EgoMDPVehicle, EgoVehicle, TrafficVehicle
+from lanechange.errors import ActionError
 from lanechange.scene import HISTORY_STEPS
 
 DISCRETE_TARGET_SPEEDS = [0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0]
@@ -34,6 +35,9 @@ PASSTHROUGH_KEYS = (
     "show_trajectories",
 )
 SPEEDING_MARGIN = 1.0  # m/s over the limit that counts as speeding
+# A continuous action up to this far outside [-1, 1] (float rounding) is clipped, as highway-env does;
+# one further out is refused: it is a bug such as physical units where normalized ones belong.
+ACTION_TOLERANCE = 1e-5
 MIN_SPAWN_GAP = 25.0  # m between vehicles of one lane when traffic is placed
 
 
@@ -89,6 +93,34 @@ class LaneObservation(ObservationType):
                 v.lane.speed_limit / 40.0,
             )
         return np.clip(obs, -5.0, 5.0)
+
+
+def check_discrete_action(action: Any, space: spaces.Discrete, names: dict[int, str]) -> None:
+    """An integer (Python or NumPy, not a bool) from 0 to ``space.n - 1``; else :class:`ActionError`."""
+    scalar = isinstance(action, np.ndarray) and action.shape == () and action.dtype.kind in "iu"
+    integer = (isinstance(action, (int, np.integer)) or scalar) and not isinstance(action, (bool, np.bool_))
+    if not integer or not 0 <= int(action) < space.n:
+        valid = ", ".join(f"{k} {v}" for k, v in names.items())
+        raise ActionError(f"action {action!r} is not in the discrete action space: it must be an integer from 0 to {space.n - 1} ({valid})")
+
+
+def check_continuous_action(action: Any, space: spaces.Box) -> None:
+    """A finite numeric array of ``space.shape`` within its bounds (ACTION_TOLERANCE outside is clipped later,
+    by highway-env); else :class:`ActionError`."""
+    valid = (
+        f"an array of shape {space.shape} of finite numbers in [{space.low.min():g}, {space.high.max():g}] "
+        "([acceleration, steering] normalized onto the acceleration_range and steering_range; see agents.normalize_continuous)"
+    )
+    try:
+        arr = np.asarray(action)
+    except (TypeError, ValueError):  # e.g. a ragged list
+        arr = np.asarray(None)
+    if arr.dtype.kind not in "iuf" or arr.shape != space.shape:
+        raise ActionError(f"action {action!r} is not in the continuous action space: it must be {valid}")
+    if not np.all(np.isfinite(arr)):
+        raise ActionError(f"action {action!r} is not finite: it must be {valid}")
+    if np.any(arr < space.low - ACTION_TOLERANCE) or np.any(arr > space.high + ACTION_TOLERANCE):
+        raise ActionError(f"action {action!r} is outside the action space: it must be {valid}")
 
 
 class LaneChangeEnv(AbstractEnv):
@@ -292,7 +324,15 @@ class LaneChangeEnv(AbstractEnv):
         self.history[v].append(state)
 
     # ------------------------------------------------------------------ stepping
+    def check_action(self, action) -> None:
+        """Refuse, with :class:`ActionError`, an action outside the action space (nothing in the env changes)."""
+        if isinstance(self.action_space, spaces.Discrete):
+            check_discrete_action(action, self.action_space, self.action_type.actions)
+        else:
+            check_continuous_action(action, self.action_space)
+
     def step(self, action):
+        self.check_action(action)
         ego = self.vehicle
         self._prev_velocity = ego.velocity.copy()
         self._prev_front_x = ego.position[0] + ego.LENGTH / 2

@@ -16,7 +16,7 @@ from envs import ENV_CLASSES, SCENARIOS, LaneChangeEnv, make_env
 from envs.config import COMMON_RULES, MAX_DURATION, Choice, Fields, LaneIndex, MultipleOf, Number, Optional, Range, SpeedLimits
 from envs.road import ROAD_LENGTH, ROAD_START
 from envs.scenarios import FAMILIES
-from lanechange.errors import ConfigError
+from lanechange.errors import ActionError, ConfigError
 
 # sha256 (first 16 hex digits) of the first 15 steps (observations rounded to 1e-5, rewards to 1e-6)
 # at a constant zero action, recorded with the code before validation was tightened.
@@ -234,6 +234,70 @@ def test_mixed_honours_the_users_speed_limits_and_traffic_density():
         assert [net.get_lane(("0", "1", k)).speed_limit for k in range(3)] == [25.0, 22.0, 19.0]
     assert families == {"slow_leader", "fast_approach", "dense", "stalled", "signal"}
     assert drawn.config["speed_limits"] is None and drawn.config["traffic_density"] is None  # drawn per seed
+
+
+# ---------------------------------------------------------------------- actions
+def _stepped(action, config: dict | None = None):
+    env = make_env("dense", config or {})
+    env.reset(seed=4)
+    obs, reward, *_ = env.step(action)
+    return obs, reward
+
+
+@pytest.mark.parametrize(
+    ("bad", "message"),
+    [
+        ([NAN, 0.0], "is not finite"),
+        (np.array([0.0, INF], dtype=np.float32), "is not finite"),
+        ([0.0, 0.0, 0.0], "is not in the continuous action space"),
+        (np.zeros((1, 2)), "is not in the continuous action space"),
+        (0.5, "is not in the continuous action space"),
+        (None, "is not in the continuous action space"),
+        ("ab", "is not in the continuous action space"),
+        ([True, False], "is not in the continuous action space"),
+        ([[0.0], 1.0], "is not in the continuous action space"),
+        ([2.0, 0.0], "is outside the action space"),
+        ([0.0, -1.001], "is outside the action space"),
+    ],
+)
+def test_a_bad_continuous_action_is_refused_and_the_env_stays_usable(bad, message):
+    env = make_env("dense")
+    env.reset(seed=4)
+    time, x = env.time, env.vehicle.position[0]
+    with pytest.raises(ActionError) as err:
+        env.step(bad)
+    assert message in str(err.value) and "shape (2,)" in str(err.value) and "[-1, 1]" in str(err.value)
+    assert env.time == time and env.vehicle.position[0] == x
+    good = np.array([0.5, 0.0], dtype=np.float32)
+    obs, reward, *_ = env.step(good)
+    expected_obs, expected_reward = _stepped(good)
+    assert np.array_equal(obs, expected_obs) and reward == expected_reward
+
+
+def test_a_continuous_action_within_rounding_of_the_bounds_is_clipped_as_highway_env_does():
+    obs, reward = _stepped(np.array([1.0 + 1e-6, -1.0 - 1e-6]))
+    expected_obs, expected_reward = _stepped(np.array([1.0, -1.0]))
+    assert np.array_equal(obs, expected_obs) and reward == expected_reward
+
+
+@pytest.mark.parametrize("bad", [7, -1, 1.0, True, np.bool_(True), "1", None, np.array([1]), np.array(1.0), [1]])
+def test_a_bad_discrete_action_is_refused_and_the_env_stays_usable(bad):
+    env = make_env("dense", {"action_type": "discrete"})
+    env.reset(seed=4)
+    time = env.time
+    with pytest.raises(ActionError, match=r"must be an integer from 0 to 4 \(0 LANE_LEFT, 1 IDLE, 2 LANE_RIGHT, 3 FASTER, 4 SLOWER\)"):
+        env.step(bad)
+    assert env.time == time
+    obs, reward, *_ = env.step(np.int64(3))
+    expected_obs, expected_reward = _stepped(3, {"action_type": "discrete"})
+    assert np.array_equal(obs, expected_obs) and reward == expected_reward
+
+
+@pytest.mark.parametrize("good", [1, np.int64(1), np.int32(1), np.array(1), np.uint8(1)])
+def test_integer_discrete_actions_of_any_integer_type_are_taken(good):
+    obs, reward = _stepped(good, {"action_type": "discrete"})
+    expected_obs, expected_reward = _stepped(1, {"action_type": "discrete"})
+    assert np.array_equal(obs, expected_obs) and reward == expected_reward
 
 
 # ---------------------------------------------------------------------- properties over the rule table

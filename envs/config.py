@@ -135,7 +135,7 @@ class Choice:
 
 
 @dataclass(frozen=True)
-class Optional:
+class OrNone:
     """None (meaning ``none``) or a value that ``check`` accepts."""
 
     check: Check
@@ -255,24 +255,25 @@ PENALTY = Number(-1000, 0)
 COMMON_RULES: dict[str, Check] = {
     "lanes_count": Number(2, 5, integer=True),
     "speed_limits": SPEED_LIMITS,
-    "lane_width": Number(2.5, 6),  # m: vehicles are 2 m wide
+    "lane_width": Number(2.5, 6),  # m: vehicles (2 m wide) of adjacent lanes keep apart
     "duration": Number(0, MAX_DURATION, low_open=True),
     "policy_frequency": Number(1, 50, integer=True),
-    "simulation_frequency": MultipleOf(Number(1, 100, integer=True), "policy_frequency"),  # a step costs one frame per multiple
+    # a policy step runs simulation_frequency / policy_frequency frames; a simulated second costs one per Hz
+    "simulation_frequency": MultipleOf(Number(1, 100, integer=True), "policy_frequency"),
     "action_type": Choice(("continuous", "discrete")),
     "acceleration_range": Range(Number(-20, 20), around_zero=True),
     "steering_range": Range(Number(-1, 1), around_zero=True),
     "ego_speed_factor": Number(0, 1.5),
-    "ego_lane": Optional(LaneIndex(), "drawn from the seed"),
+    "ego_lane": OrNone(LaneIndex(), "drawn from the seed"),
     "traffic_density": TRAFFIC_DENSITY,
     "traffic_speed_factor": Range(Number(0, 1.5)),
     "idm": IDM_PARAMS,
-    "ego_idm": Optional(IDM_PARAMS, "same as idm"),
+    "ego_idm": OrNone(IDM_PARAMS, "same as idm"),
     # The window spans at most 1 km, which bounds the traffic (and the cost of a step); it reaches
     # far enough ahead and behind to hold every family's key vehicles.
     "window_behind": Number(40, 500),
     "window_ahead": Number(120, 500),
-    "signal": Optional(SIGNAL_FIELDS, "no signal"),
+    "signal": OrNone(SIGNAL_FIELDS, "no signal"),
     "observation_vehicles": Number(0, 50, integer=True),
     "collision_penalty": PENALTY,
     "speeding_penalty": PENALTY,

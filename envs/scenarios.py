@@ -27,7 +27,7 @@ from envs.config import (
     Choice,
     ConfigError,
     Number,
-    Optional,
+    OrNone,
     Range,
     validate_config,
 )
@@ -257,7 +257,7 @@ MIXED = Family(
     {"speed_limits": None, "traffic_density": None},
     _draw_mixed,
     _populate_mixed,
-    rules={"speed_limits": Optional(SPEED_LIMITS, "drawn per seed"), "traffic_density": Optional(TRAFFIC_DENSITY, "drawn per seed")},
+    rules={"speed_limits": OrNone(SPEED_LIMITS, "drawn per seed"), "traffic_density": OrNone(TRAFFIC_DENSITY, "drawn per seed")},
     unknown_hint=" (mixed uses each family's own keys at that family's defaults; set them on the family's own scenario)",
 )
 

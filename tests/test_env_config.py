@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from agents import normalize_continuous
 from envs import ENV_CLASSES, SCENARIOS, LaneChangeEnv, make_env
-from envs.config import COMMON_RULES, MAX_DURATION, Choice, Fields, LaneIndex, MultipleOf, Number, Optional, Range, SpeedLimits
+from envs.config import COMMON_RULES, MAX_DURATION, Choice, Fields, LaneIndex, MultipleOf, Number, OrNone, Range, SpeedLimits
 from envs.road import ROAD_LENGTH, ROAD_START
 from envs.scenarios import FAMILIES
 from lanechange.errors import ActionError, ConfigError
@@ -347,7 +347,7 @@ def _bad(rule, defaults: dict) -> st.SearchStrategy[tuple[str, object]]:
         return whole(st.one_of(bad))
     if isinstance(rule, Choice):
         return whole(st.one_of(st.text(max_size=8).filter(lambda v: v not in rule.options), st.none(), st.integers(), st.booleans()))
-    if isinstance(rule, Optional):
+    if isinstance(rule, OrNone):
         return _bad(rule.check, defaults).filter(lambda fv: fv[1] is not None)
     if isinstance(rule, Fields):
         filled = {k: 100.0 for k in rule.required}  # position, red, green of a signal
@@ -401,7 +401,7 @@ def _good(rule, cfg: dict) -> st.SearchStrategy:
         return st.tuples(_good(b, cfg), _good(b, cfg)).map(sorted)
     if isinstance(rule, Choice):
         return st.sampled_from(rule.options)
-    if isinstance(rule, Optional):
+    if isinstance(rule, OrNone):
         return st.one_of(st.none(), _good(rule.check, cfg))
     if isinstance(rule, Fields):
         required = {k: _good(rule.rules[k], cfg) for k in rule.required}

@@ -24,8 +24,14 @@ Writes into OUT:
     monitor/                 SB3 Monitor files, one per sub-env
     episodes.csv             every training episode: timesteps, reward, length, episode seed, rank
     learning_curve.csv/.png  per rollout: mean episode reward and length over the last 100 episodes
-``--export PATH`` copies the final model there (SB3 zip, loadable with ``PPO.load``) with a
+``--export PATH`` copies the final model there (SB3's zip, read by ``agents.ppo``) with a
 provenance ``PATH.json`` beside it (command, timesteps, wall time, seed, git commit, final reward).
+
+``--resume`` never unpickles the checkpoint (SB3's ``PPO.load`` would, and a crafted zip would run
+code): the model is built anew from the run's own settings, as a fresh run builds it, and only the
+checkpoint's tensors (``policy.pth``, ``policy.optimizer.pth``, weights-only torch loads) and plain
+JSON counters (``num_timesteps``, ``_n_updates``) are put back; the last episodes' statistics that
+SB3 logs come from OUT/episodes.csv.
 """
 
 from __future__ import annotations
@@ -45,7 +51,19 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from lanechange.cli import UsageError, ensure_writable_dir, ensure_writable_file, git_commit, parse_json_object, run_cli
+from lanechange.cli import (
+    ArgumentParser,
+    UsageError,
+    ensure_writable_dir,
+    ensure_writable_file,
+    git_commit,
+    nonnegative_int,
+    parse_json_object,
+    positive_float,
+    positive_int,
+    run_cli,
+)
+from lanechange.errors import ModelFileError
 
 TRAIN_SEED_LIMIT = 100_000  # training episodes use scenario seeds below this; evaluation uses seeds >= it
 CURVE_WINDOW = 100  # episodes averaged per learning-curve row (SB3's ep_rew_mean convention)
@@ -53,6 +71,7 @@ CHECKPOINT_PREFIX = "ppo"
 EPISODE_FIELDS = ["timesteps", "reward", "length", "episode_seed", "rank"]
 # arguments a resumed run must share with the run it continues
 RUN_IDENTITY = ("scenario", "scenario_config", "envs", "seed", "n_steps", "batch_size", "n_epochs", "learning_rate", "gamma", "net_arch")
+SEED_LIMIT = 2**32  # numpy's global seed (SB3 seeds it with --seed + the resumed step count) must stay below this
 
 
 # ---------------------------------------------------------------------- environments
@@ -244,6 +263,64 @@ def latest_checkpoint(out: Path) -> tuple[Path, int] | None:
     return path, steps
 
 
+def read_checkpoint(path: Path, steps: int, net_arch: list[int], obs_shape: tuple[int, ...]) -> Any:
+    """The checkpoint's tensors and counters (``agents.ppo.read_ppo_zip``: nothing is unpickled),
+    checked against this run's settings before any process starts."""
+    from agents.ppo import OBS_FEATURES, policy_shape, read_ppo_zip
+
+    ckpt = read_ppo_zip(path, optimizer=True)
+    shape = policy_shape(ckpt)
+    if shape.pi != net_arch or shape.vf != net_arch:
+        raise ModelFileError(f"checkpoint {path} holds layers pi={shape.pi}, vf={shape.vf}; this run's --net-arch is {net_arch}")
+    if (shape.obs_rows, OBS_FEATURES) != tuple(obs_shape):
+        raise ModelFileError(
+            f"checkpoint {path} reads observations of shape {(shape.obs_rows, OBS_FEATURES)}; the env gives {tuple(obs_shape)}"
+        )
+    for key, want in (("num_timesteps", steps), ("_n_updates", None)):
+        value = ckpt.data.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0 or (want is not None and value != want):
+            expected = f"{want} (its file name's step count)" if want is not None else "an integer >= 0"
+            raise ModelFileError(f"checkpoint {path}: '{key}' in its data is {value!r}; expected {expected}")
+    return ckpt
+
+
+def restore_model(model: Any, ckpt: Any, out: Path) -> None:
+    """Put a checkpoint read by :func:`read_checkpoint` into a freshly built PPO model: the policy
+    and optimizer state, the step and update counters, and SB3's window of recent episodes."""
+    from collections import deque
+
+    from agents.ppo import OPTIMIZER_ENTRY, load_policy_state
+
+    load_policy_state(model.policy, ckpt)
+    optimizer = model.policy.optimizer
+    fresh = [{k: v for k, v in g.items() if k not in ("params", "lr")} for g in optimizer.param_groups]
+    saved = ckpt.optimizer["param_groups"]
+    where = f"checkpoint {ckpt.path}: {OPTIMIZER_ENTRY}"
+    if not isinstance(saved, list) or len(saved) != len(fresh) or not all(isinstance(g, dict) for g in saved):
+        raise ModelFileError(
+            f"{where} has {len(saved) if isinstance(saved, list) else 'no'} parameter groups; this run's optimizer has {len(fresh)}"
+        )
+    for mine, theirs in zip(fresh, saved, strict=True):
+        differ = [k for k in mine if k in theirs and theirs[k] != mine[k]]
+        if differ or not isinstance(theirs.get("lr"), float):
+            raise ModelFileError(f"{where}: optimizer settings {differ or ['lr']} differ from this run's")
+    try:
+        optimizer.load_state_dict(ckpt.optimizer)
+    except (ValueError, KeyError, TypeError, IndexError, RuntimeError) as exc:
+        raise ModelFileError(f"{where} does not fit this run's optimizer ({type(exc).__name__})") from None
+    for param, state in optimizer.state.items():
+        for key, value in state.items():
+            if key != "step" and getattr(value, "shape", param.shape) != param.shape:
+                raise ModelFileError(
+                    f"{where}: optimizer state '{key}' has shape {tuple(value.shape)}; its parameter has {tuple(param.shape)}"
+                )
+    model.num_timesteps = ckpt.data["num_timesteps"]
+    model._n_updates = ckpt.data["_n_updates"]
+    window = model._stats_window_size
+    model.ep_info_buffer = deque(({"r": e["reward"], "l": int(e["length"])} for e in read_episodes(out)[-window:]), maxlen=window)
+    model.ep_success_buffer = deque(maxlen=window)  # the env reports no "is_success"
+
+
 def read_episodes(out: Path) -> list[dict[str, float]]:
     path = out / "episodes.csv"
     if not path.exists():
@@ -313,63 +390,125 @@ def write_curve(out: Path, rows: list[dict[str, float]], title: str) -> None:
 
 
 # ---------------------------------------------------------------------- CLI
+def int_at_least_2(text: str) -> int:
+    """argparse type: an integer >= 2 (SB3's PPO needs a minibatch of two samples or more)."""
+    value = positive_int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 2, got {text!r}")
+    return value
+
+
+def discount(text: str) -> float:
+    """argparse type: a discount factor in (0, 1]."""
+    value = positive_float(text)
+    if value > 1.0:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1], got {text!r}")
+    return value
+
+
+def layer_sizes(text: str) -> list[int]:
+    """argparse type: comma-separated hidden layer sizes >= 1, e.g. 256,256."""
+    try:
+        sizes = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        sizes = []
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"must be comma-separated layer sizes >= 1 like 256,256, got {text!r}")
+    return sizes
+
+
 def build_parser() -> argparse.ArgumentParser:
     from envs import SCENARIOS
 
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="python -m lanechange.train_ppo",
         description="Train the PPO baseline (stable-baselines3, MlpPolicy) on the discrete-action testbed.",
         epilog=f"Training episodes draw scenario seeds in [0, {TRAIN_SEED_LIMIT}); evaluation seeds are >= {TRAIN_SEED_LIMIT}.",
     )
     p.add_argument("--scenario", default="mixed", help=f"scenario name ({', '.join(SCENARIOS)}) or gymnasium id; default mixed")
-    p.add_argument("--timesteps", type=int, required=True, help="total env steps to train (with --resume: the total, steps done included)")
+    p.add_argument(
+        "--timesteps", type=positive_int, required=True, help="total env steps to train (with --resume: the total, steps done included)"
+    )
     p.add_argument("--out", required=True, help="run folder: checkpoints/, tb/, monitor/, episodes.csv, learning_curve.csv/.png, run.json")
-    p.add_argument("--envs", type=int, default=2, help="parallel sub-envs (SubprocVecEnv processes; 1 runs in-process); default 2")
-    p.add_argument("--seed", type=int, default=0, help="sub-env RANK draws its episode seeds from SEED + RANK; also seeds torch; default 0")
+    p.add_argument("--envs", type=positive_int, default=2, help="parallel sub-envs (SubprocVecEnv processes; 1 runs in-process); default 2")
+    p.add_argument(
+        "--seed", type=nonnegative_int, default=0, help="sub-env RANK draws its episode seeds from SEED + RANK; also seeds torch; default 0"
+    )
     p.add_argument("--export", default=None, help="at the end, write the final model here (SB3 zip) with a provenance .json beside it")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in OUT/checkpoints (same settings)")
     p.add_argument("--scenario-config", default=None, help="JSON object overriding scenario config keys, e.g. '{\"duration\": 10}'")
-    p.add_argument("--checkpoint-freq", type=int, default=50_000, help="save a checkpoint at least this many steps apart; default 50000")
-    p.add_argument("--n-steps", type=int, default=512, help="PPO rollout length per sub-env; default 512")
-    p.add_argument("--batch-size", type=int, default=64, help="PPO minibatch size; default 64")
-    p.add_argument("--n-epochs", type=int, default=10, help="PPO epochs per rollout; default 10")
-    p.add_argument("--learning-rate", type=float, default=5e-4, help="Adam learning rate; default 5e-4")
-    p.add_argument("--gamma", type=float, default=0.98, help="discount per 0.1 s policy step (0.98: a ~5 s horizon); default 0.98")
-    p.add_argument("--net-arch", default="256,256", help="hidden layer sizes of the policy and value MLPs; default 256,256")
+    p.add_argument(
+        "--checkpoint-freq", type=positive_int, default=50_000, help="save a checkpoint at least this many steps apart; default 50000"
+    )
+    p.add_argument("--n-steps", type=int_at_least_2, default=512, help="PPO rollout length per sub-env; default 512")
+    p.add_argument("--batch-size", type=int_at_least_2, default=64, help="PPO minibatch size; default 64")
+    p.add_argument("--n-epochs", type=positive_int, default=10, help="PPO epochs per rollout; default 10")
+    p.add_argument("--learning-rate", type=positive_float, default=5e-4, help="Adam learning rate; default 5e-4")
+    p.add_argument("--gamma", type=discount, default=0.98, help="discount per 0.1 s policy step (0.98: a ~5 s horizon); default 0.98")
+    p.add_argument(
+        "--net-arch", type=layer_sizes, default="256,256", help="hidden layer sizes of the policy and value MLPs; default 256,256"
+    )
     return p
 
 
-def _validate(args: argparse.Namespace) -> tuple[dict, list[int]]:
+def _validate(args: argparse.Namespace) -> tuple[dict, tuple[int, ...]]:
+    """Settings the argument types cannot check alone; returns the scenario config and the
+    env's observation shape."""
     from envs import make_env, scenario_id
 
-    for name, low in (("timesteps", 1), ("envs", 1), ("checkpoint_freq", 1), ("n_steps", 2), ("batch_size", 2), ("n_epochs", 1)):
-        if getattr(args, name) < low:
-            raise UsageError(f"--{name.replace('_', '-')} must be at least {low} (got {getattr(args, name)})")
     if args.batch_size > args.n_steps * args.envs:
         raise UsageError(f"--batch-size ({args.batch_size}) must not exceed --n-steps x --envs ({args.n_steps * args.envs})")
-    if not 0.0 < args.gamma <= 1.0:
-        raise UsageError(f"--gamma must be in (0, 1] (got {args.gamma})")
-    if not args.learning_rate > 0:
-        raise UsageError(f"--learning-rate must be positive (got {args.learning_rate})")
-    try:
-        net_arch = [int(v) for v in args.net_arch.split(",") if v.strip()]
-    except ValueError:
-        net_arch = []
-    if not net_arch or min(net_arch) < 1:
-        raise UsageError(f"--net-arch must be comma-separated positive layer sizes like 256,256 (got {args.net_arch!r})")
+    if args.seed + args.timesteps >= SEED_LIMIT:
+        raise UsageError(
+            f"--seed + --timesteps must be below 2**32 (SB3 seeds numpy with --seed + steps done), got {args.seed + args.timesteps}"
+        )
     if args.export and not args.export.endswith(".zip"):
         raise UsageError(f"--export must name a .zip file (SB3's format), e.g. models/ppo.zip (got {args.export!r})")
     scenario_id(args.scenario)  # unknown names list the valid ones
     config = parse_json_object(args.scenario_config, "--scenario-config")
     if "action_type" in config and config["action_type"] != "discrete":
         raise UsageError("the PPO baseline uses discrete meta-actions; drop 'action_type' from --scenario-config")
-    make_env(args.scenario, env_config(config)).close()  # bad config keys fail here, before any process starts
-    return config, net_arch
+    env = make_env(args.scenario, env_config(config))  # bad config keys fail here, before any process starts
+    obs_shape = tuple(env.observation_space.shape)
+    env.close()
+    return config, obs_shape
+
+
+def _read_run(path: Path) -> dict[str, Any]:
+    """OUT/run.json of the run being resumed."""
+    try:
+        run = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UsageError(f"--resume: cannot read {path} ({exc})") from None
+    if not isinstance(run, dict) or not isinstance(run.get("args"), dict) or not isinstance(run.get("segments"), list):
+        raise UsageError(f"--resume: {path} is not a run record of this tool (no 'args' and 'segments')")
+    return run
+
+
+def new_model(args: argparse.Namespace, venv: Any, out: Path) -> Any:
+    """SB3's PPO (MlpPolicy) with this run's settings, on the CPU."""
+    from stable_baselines3 import PPO
+
+    return PPO(
+        "MlpPolicy",
+        venv,
+        n_steps=args.n_steps,
+        batch_size=args.batch_size,
+        n_epochs=args.n_epochs,
+        learning_rate=args.learning_rate,
+        gamma=args.gamma,
+        policy_kwargs={"net_arch": args.net_arch},
+        tensorboard_log=str(out / "tb"),
+        seed=args.seed,
+        device="cpu",
+        verbose=0,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    config, net_arch = _validate(args)
+    config, obs_shape = _validate(args)
+    net_arch = args.net_arch
     out = ensure_writable_dir(args.out)
     export = ensure_writable_file(args.export) if args.export else None
     identity = {
@@ -389,11 +528,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.resume:
         if latest is None:
             raise UsageError(f"--resume: no checkpoint in {out / 'checkpoints'}; start the run without --resume")
-        run = json.loads(run_path.read_text()) if run_path.exists() else {"args": identity, "segments": []}
+        run = _read_run(run_path) if run_path.exists() else {"args": identity, "segments": []}
         changed = [k for k in RUN_IDENTITY if run["args"].get(k) != identity[k]]
         if changed:
             was = ", ".join(f"{k}={run['args'].get(k)!r}" for k in changed)
             raise UsageError(f"--resume: {out} was trained with {was}; pass the same values (or start a new --out)")
+        if args.seed + latest[1] >= SEED_LIMIT:
+            raise UsageError(f"--resume: --seed + the checkpoint's {latest[1]} steps must be below 2**32")
+        checkpoint = read_checkpoint(latest[0], latest[1], net_arch, obs_shape)
     else:
         if latest is not None:
             raise UsageError(f"{out} already holds checkpoints of a run; pass --resume to continue it, or choose another --out")
@@ -404,7 +546,6 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m lanechange.train_ppo " + shlex.join(sys.argv[1:] if argv is None else argv)
 
     import torch
-    from stable_baselines3 import PPO
 
     torch.set_num_threads(1)  # a small MLP: more threads only contend with the env processes on 2 cores
     resume_steps = latest[1] if (args.resume and latest) else 0
@@ -417,24 +558,10 @@ def main(argv: list[str] | None = None) -> int:
     segment = {"command": command, "start_timesteps": resume_steps, "git_commit": git_commit()}
     ckpt_cb, interrupted = None, False
     try:
+        model = new_model(args, venv, out)
         if resume_steps:
-            model = PPO.load(latest[0], env=venv, device="cpu", tensorboard_log=str(out / "tb"))
+            restore_model(model, checkpoint, out)
             model.set_random_seed(args.seed + resume_steps)
-        else:
-            model = PPO(
-                "MlpPolicy",
-                venv,
-                n_steps=args.n_steps,
-                batch_size=args.batch_size,
-                n_epochs=args.n_epochs,
-                learning_rate=args.learning_rate,
-                gamma=args.gamma,
-                policy_kwargs={"net_arch": net_arch},
-                tensorboard_log=str(out / "tb"),
-                seed=args.seed,
-                device="cpu",
-                verbose=0,
-            )
         ckpt_cb, *others = _callbacks(out, args.checkpoint_freq, args.timesteps, args.envs, resume_steps)
         remaining = args.timesteps - resume_steps
         if remaining > 0:

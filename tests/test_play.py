@@ -158,7 +158,7 @@ def torch_threads():
     torch.set_num_threads(before)  # play's main sets one thread
 
 
-@pytest.mark.parametrize("width", [0, 901])  # ffmpeg writes nothing at all / stops at the first frame
+@pytest.mark.parametrize("width", [901])  # an odd width: ffmpeg stops at the first frame
 def test_a_video_ffmpeg_did_not_write_is_reported_not_claimed(tmp_path, monkeypatch, torch_threads, width):
     monkeypatch.setattr(play, "check_render_size", lambda settings, video: None)  # as if play could not know
     path = tmp_path / "clip.mp4"

@@ -14,11 +14,9 @@ tensors' shapes give.
 
 from __future__ import annotations
 
-import io
 import json
 import lzma
 import math
-import pickle
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -29,6 +27,7 @@ import numpy as np
 
 from agents.base import PlanInfo
 from lanechange.errors import ModelFileError
+from lanechange.tensor_file import load_tensor_file
 
 if TYPE_CHECKING:
     from gymnasium import spaces
@@ -122,20 +121,9 @@ def _plain_fields(raw: bytes, path: Path) -> tuple[dict[str, Any], frozenset[str
 
 
 def _load_tensor_file(archive: zipfile.ZipFile, name: str, path: Path) -> Any:
-    """torch's weights-only loader on one entry; its refusal text (which suggests turning the check
-    off) is not passed on."""
-    import torch
-
+    """One tensor entry of the zip, through the weights-only loader (lanechange.tensor_file)."""
     raw = _read_entry(archive, name, MAX_TENSOR_FILE_BYTES, path)
-    try:
-        return torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        raise ModelFileError(
-            f"ppo model {path}: {name} is not a plain tensor file: it is corrupt or holds pickled Python objects, "
-            "which are never loaded (they could run code)"
-        ) from None
-    except Exception as exc:  # noqa: BLE001 - any failure of an untrusted file is the file's, reported as one line
-        raise ModelFileError(f"ppo model {path}: {name} is not a readable torch tensor file ({type(exc).__name__})") from None
+    return load_tensor_file(raw, f"ppo model {path}: {name}")
 
 
 def _check_tensors(obj: Any, where: str) -> None:

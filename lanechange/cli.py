@@ -48,6 +48,22 @@ def nonnegative_int(text: str) -> int:
     return _number(text, int, "an integer >= 0", lambda v: v >= 0)
 
 
+def int_in_range(low: int, high: int) -> Callable[[str], int]:
+    """argparse type factory: an integer from ``low`` to ``high``."""
+
+    def parse(text: str) -> int:
+        return _number(text, int, f"an integer from {low} to {high}", lambda v: low <= v <= high)
+
+    parse.__name__ = f"int_{low}_to_{high}"
+    return parse
+
+
+MAX_SEED = 2**32 - 1  # numpy's legacy seeding (used by SB3) accepts no more; one bound for every CLI
+MAX_THREADS = 1024  # far above any useful count; torch's own limit (2**31 - 1) fails with a traceback
+seed_value = int_in_range(0, MAX_SEED)
+thread_count = int_in_range(1, MAX_THREADS)
+
+
 def positive_float(text: str) -> float:
     """argparse type: a finite number > 0."""
     return _number(text, float, "a finite number > 0", lambda v: math.isfinite(v) and v > 0)

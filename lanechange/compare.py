@@ -30,7 +30,17 @@ from typing import Any
 
 import numpy as np
 
-from lanechange.cli import ArgumentParser, UsageError, ensure_writable_dir, nonnegative_int, parse_json_object, positive_int, run_cli
+from lanechange.cli import (
+    ArgumentParser,
+    UsageError,
+    ensure_writable_dir,
+    nonnegative_int,
+    parse_json_object,
+    positive_int,
+    run_cli,
+    seed_value,
+    thread_count,
+)
 from lanechange.evaluate import (
     OPEN_LOOP_KEYS,
     agent_list,
@@ -384,7 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--episodes", type=positive_int, default=20, help="closed-loop episodes per row (seeds SEED .. SEED+EPISODES-1); default 20"
     )
-    p.add_argument("--seed", type=nonnegative_int, default=100000, help="first episode seed; default 100000 (never used for training)")
+    p.add_argument("--seed", type=seed_value, default=100000, help="first episode seed; default 100000 (never used for training)")
     p.add_argument("--out", default="results/compare", help="output directory; default results/compare")
     p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes for the closed loop; default 1")
     p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
@@ -394,12 +404,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default="data/synth/val", help="held-out split for Table II (skipped when missing); default data/synth/val")
     p.add_argument("--batch-size", type=positive_int, default=32, help="open-loop batch size; default 32")
     p.add_argument("--max-open-loop-batches", type=positive_int, default=None, help="cap on open-loop batches per row (default: all)")
-    p.add_argument("--fig3-seed", type=nonnegative_int, default=None, help="seed of the Fig. 3 scene; default --seed")
+    p.add_argument("--fig3-seed", type=seed_value, default=None, help="seed of the Fig. 3 scene; default --seed")
     p.add_argument("--fig3-step", type=nonnegative_int, default=30, help="policy step (idm driving) of the Fig. 3 scene; default 30 (3 s)")
     p.add_argument("--video", action="store_true", help="also write a side-by-side mp4 of one seed for --video-agents")
     p.add_argument("--video-agents", default="difflane,dipp", help="agents of the video; default difflane,dipp")
-    p.add_argument("--video-seed", type=nonnegative_int, default=None, help="seed of the video; default --seed")
-    p.add_argument("--threads", type=positive_int, default=1, help="torch threads of the main process (open loop, Fig. 3); default 1")
+    p.add_argument("--video-seed", type=seed_value, default=None, help="seed of the video; default --seed")
+    p.add_argument("--threads", type=thread_count, default=1, help="torch threads of the main process (open loop, Fig. 3); default 1")
     return p
 
 

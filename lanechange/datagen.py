@@ -29,10 +29,10 @@ from lanechange.cli import (
     ensure_writable_dir,
     fraction_below_one,
     git_commit,
-    nonnegative_int,
     parse_json_object,
     positive_int,
     run_cli,
+    seed_value,
     worker_pool,
 )
 from lanechange.data import (
@@ -156,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="python -m lanechange.datagen", description="Record expert (idm) demonstrations as Scene shards.")
     p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
     p.add_argument("--episodes", type=positive_int, default=200, help="episodes; default 200")
-    p.add_argument("--seed", type=nonnegative_int, default=0, help="first episode seed; default 0")
+    p.add_argument("--seed", type=seed_value, default=0, help="first episode seed; default 0")
     p.add_argument("--out", default="data/synth", help="dataset folder; default data/synth")
     p.add_argument("--workers", type=positive_int, default=1, help="parallel processes (at most one per CPU and shard); default 1")
     p.add_argument("--stride", type=positive_int, default=5, help="policy steps between samples of an episode; default 5 (0.5 s)")

@@ -38,10 +38,10 @@ from lanechange.cli import (
     ensure_writable_dir,
     ensure_writable_file,
     git_commit,
-    nonnegative_int,
     parse_json_object,
     positive_int,
     run_cli,
+    seed_value,
     worker_pool,
 )
 from lanechange.errors import UserError
@@ -82,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents", default="idm", help=f"comma-separated agent names ({', '.join(AGENTS)}); default idm")
     p.add_argument("--scenario", default="mixed", help=f"scenario name ({', '.join(SCENARIOS)}) or gymnasium id; default mixed")
     p.add_argument("--episodes", type=positive_int, default=50, help="episodes per agent (seeds SEED .. SEED+EPISODES-1); default 50")
-    p.add_argument("--seed", type=nonnegative_int, default=1000, help="first episode seed; default 1000")
+    p.add_argument("--seed", type=seed_value, default=1000, help="first episode seed; default 1000")
     p.add_argument("--out", default="results/eval", help="output directory; default results/eval")
     p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes (at most one per CPU and episode); default 1")
     p.add_argument("--scenario-config", default=None, help="JSON object overriding scenario config keys, e.g. '{\"lanes_count\": 4}'")

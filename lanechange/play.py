@@ -21,7 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from lanechange.cli import ArgumentParser, ensure_writable_file, nonnegative_int, parse_json_object, positive_int, run_cli
+from lanechange.cli import (
+    ArgumentParser,
+    ensure_writable_file,
+    int_in_range,
+    parse_json_object,
+    positive_int,
+    run_cli,
+    seed_value,
+)
 from lanechange.errors import CleanFailure, ConfigError, UsageError
 
 KEYS_HELP = __doc__.split("Keys in the window:")[1].strip("\n")
@@ -265,14 +273,6 @@ def run_window(player: Player, fps: int) -> None:
     pygame.quit()
 
 
-def fps_value(text: str) -> int:
-    """argparse type: frames per second, an integer from 1 to MAX_FPS."""
-    value = positive_int(text)
-    if value > MAX_FPS:
-        raise argparse.ArgumentTypeError(f"must be an integer from 1 to {MAX_FPS}, got {text!r}")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     from agents import AGENTS
     from envs import SCENARIOS
@@ -285,12 +285,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--agent", default=DEFAULT_AGENT, help=f"agent ({', '.join(AGENTS)}); default {DEFAULT_AGENT}")
     p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
-    p.add_argument("--seed", type=nonnegative_int, default=0, help="first episode seed; default 0")
+    p.add_argument("--seed", type=seed_value, default=0, help="first episode seed; default 0")
     p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides")
     p.add_argument("--headless", action="store_true", help="no window: render offscreen into --video")
     p.add_argument("--video", default=None, help="mp4 path for --headless (e.g. videos/demo.mp4)")
     p.add_argument("--episodes", type=positive_int, default=1, help="episodes to record with --headless; default 1")
-    p.add_argument("--fps", type=fps_value, default=10, help=f"frames per second, 1 to {MAX_FPS} (the policy runs at 10 Hz); default 10")
+    p.add_argument(
+        "--fps", type=int_in_range(1, MAX_FPS), default=10, help=f"frames per second, 1 to {MAX_FPS} (the policy runs at 10 Hz); default 10"
+    )
     return p
 
 

@@ -35,11 +35,8 @@ import argparse
 import dataclasses
 import json
 import math
-import pickle
-import re
 import sys
 import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,19 +57,20 @@ from lanechange.cli import (
     positive_float,
     positive_int,
     run_cli,
+    seed_value,
+    thread_count,
 )
 from lanechange.data import Batch, SceneDataset, open_dataset
 from lanechange.errors import ModelFileError
 from lanechange.model import CONFIGS, Predictor, PredictorConfig
 from lanechange.model.losses import ade_fde, decision_loss, prediction_loss, score_loss
 from lanechange.planner import PlannerContext, PlannerWeights, decision_from_b, objective_residuals, solve
+from lanechange.tensor_file import load_tensor_file
 
 LAMBDAS = {"prediction": 0.5, "score": 1.0, "decision": 1.0, "imitation": 1.0, "planning": 0.1}
 HORIZONS_S = (1.0, 3.0, 5.0)
 CHECKPOINT_FORMAT = 1
 MAX_SKIPPED_STEPS = 20  # non-finite gradient steps tolerated per epoch
-MAX_SEED = 2**64 - 1  # the range torch.manual_seed accepts
-MAX_THREADS = 1024
 # keys of every checkpoint, exported ones included, and their types
 CHECKPOINT_KEYS: dict[str, type] = {
     "model": dict,
@@ -189,31 +187,7 @@ def load_checkpoint(path: str | Path) -> dict:
         )
     if path.is_dir():
         raise ModelFileError(f"checkpoint {path} is a directory, not a checkpoint file")
-    return check_checkpoint(_read_weights_only(path), path)
-
-
-def _read_weights_only(path: Path) -> object:
-    """``torch.load`` with ``weights_only=True``; its failures as one line of our own (torch's text for an
-    unsafe file advises loading it unsafely, which is not passed on)."""
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # e.g. about the pickle protocol of a foreign file
-            return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
-        if not found:  # torch's text would advise an unsafe load: not passed on
-            raise _unreadable(path, "the safe loader does not read its contents") from None
-        raise ModelFileError(
-            f"checkpoint {path} is refused: it holds pickled Python objects (such as {found.group(1)}), not only tensors and "
-            "plain values, and unpickling those can run arbitrary code; use a checkpoint written by `python -m lanechange.train`"
-        ) from None
-    except Exception as exc:  # noqa: BLE001 - whatever torch raises on a truncated or foreign file
-        reason = " ".join(str(exc).split(". ")[0].split())[:120]  # the first sentence, on one line
-        raise _unreadable(path, f"{type(exc).__name__}: {reason}" if reason else type(exc).__name__) from None
-
-
-def _unreadable(path: Path, what: str) -> ModelFileError:
-    return ModelFileError(f"checkpoint {path} cannot be read ({what}); it is truncated, corrupt or not a checkpoint at all")
+    return check_checkpoint(load_tensor_file(path, f"checkpoint {path}"), path)
 
 
 def check_checkpoint(state: object, source: str | Path) -> dict:
@@ -427,22 +401,6 @@ def check_steps(batch_size: int, n_train: int, folder: Path) -> None:
             f"--batch-size {batch_size} is larger than the {n_train} training samples in {folder}: the incomplete batch is dropped, "
             f"so no training step would run; pass --batch-size {n_train} or less"
         )
-
-
-def seed_value(text: str) -> int:
-    """argparse type: a seed torch accepts, an integer in [0, 2**64 - 1]."""
-    value = nonnegative_int(text)
-    if value > MAX_SEED:
-        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**64 - 1], got {text!r}")
-    return value
-
-
-def thread_count(text: str) -> int:
-    """argparse type: a number of torch threads in [1, MAX_THREADS]."""
-    value = positive_int(text)
-    if value > MAX_THREADS:
-        raise argparse.ArgumentTypeError(f"must be an integer in [1, {MAX_THREADS}], got {text!r}")
-    return value
 
 
 def build_parser() -> ArgumentParser:

@@ -57,11 +57,11 @@ from lanechange.cli import (
     ensure_writable_dir,
     ensure_writable_file,
     git_commit,
-    nonnegative_int,
     parse_json_object,
     positive_float,
     positive_int,
     run_cli,
+    seed_value,
 )
 from lanechange.errors import ModelFileError
 
@@ -432,7 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run folder: checkpoints/, tb/, monitor/, episodes.csv, learning_curve.csv/.png, run.json")
     p.add_argument("--envs", type=positive_int, default=2, help="parallel sub-envs (SubprocVecEnv processes; 1 runs in-process); default 2")
     p.add_argument(
-        "--seed", type=nonnegative_int, default=0, help="sub-env RANK draws its episode seeds from SEED + RANK; also seeds torch; default 0"
+        "--seed", type=seed_value, default=0, help="sub-env RANK draws its episode seeds from SEED + RANK; also seeds torch; default 0"
     )
     p.add_argument("--export", default=None, help="at the end, write the final model here (SB3 zip) with a provenance .json beside it")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in OUT/checkpoints (same settings)")

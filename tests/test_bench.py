@@ -19,8 +19,8 @@ from hypothesis import strategies as st
 import lanechange.planner.objective as objective
 import lanechange.planner.solver as solver
 from lanechange.bench.__main__ import main as bench_main
-from lanechange.bench.planner import MAX_THREADS, PROFILE_STAGES, _scene, profile_inference
-from lanechange.cli import ArgumentParser
+from lanechange.bench.planner import PROFILE_STAGES, _scene, profile_inference
+from lanechange.cli import MAX_THREADS, ArgumentParser
 from lanechange.planner import PlannerWeights, solve
 from lanechange.scene import constant_velocity_prediction
 

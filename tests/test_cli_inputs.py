@@ -173,7 +173,7 @@ def test_checkpoint_refuses_two_model_files_for_one_agent():
     "agent, content, message",
     [
         ("difflane", None, "no difflane checkpoint at"),
-        ("difflane", b"not a model", "is truncated, corrupt or not a checkpoint"),
+        ("difflane", b"not a model", "is truncated, corrupt or of another kind"),
         ("ppo", b"not a zip", ""),  # the loader's own words; one line, with the agent and the file
     ],
 )

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from agents.difflane import DiffLaneAgent, compliant
 from lanechange import evaluate, train
-from lanechange.cli import UsageError
+from lanechange.cli import MAX_SEED, MAX_THREADS, UsageError
 from lanechange.errors import DatasetError, ModelFileError
 from lanechange.harness import make_agent_env, run_episode
 
@@ -375,8 +375,8 @@ BAD_VALUES = {
     "--pretrain-epochs": ints_below(0),
     "--batch-size": ints_below(1),
     "--lr": bad_positive_floats(),
-    "--seed": st.one_of(ints_below(0), st.integers(min_value=train.MAX_SEED + 1, max_value=10**30).map(str)),
-    "--threads": st.one_of(ints_below(1), st.integers(min_value=train.MAX_THREADS + 1, max_value=10**30).map(str)),
+    "--seed": st.one_of(ints_below(0), st.integers(min_value=MAX_SEED + 1, max_value=10**30).map(str)),
+    "--threads": st.one_of(ints_below(1), st.integers(min_value=MAX_THREADS + 1, max_value=10**30).map(str)),
     "--max-train-batches": ints_below(1),
     "--max-val-batches": ints_below(1),
 }

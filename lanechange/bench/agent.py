@@ -13,8 +13,7 @@ import statistics
 import time
 from pathlib import Path
 
-from lanechange.bench.planner import thread_count
-from lanechange.cli import nonnegative_int, positive_int
+from lanechange.cli import positive_int, seed_value, thread_count
 from lanechange.errors import ConfigError
 
 
@@ -45,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", type=model_file, default=None, help="difflane model (default: the shipped one in models/)")
     p.add_argument("--steps", type=positive_int, default=100, help="closed-loop steps timed; default 100")
     p.add_argument("--scenario", type=scenario_name, default="mixed", help="scenario; default mixed")
-    p.add_argument("--seed", type=nonnegative_int, default=0, help="default 0")
+    p.add_argument("--seed", type=seed_value, default=0, help="default 0")
     p.add_argument("--threads", type=thread_count, default=1, help="torch threads; default 1")
 
 

@@ -12,7 +12,6 @@ solve), the number of torch calls per solve and their mean cost.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import contextlib
 import statistics
@@ -21,18 +20,8 @@ import time
 import numpy as np
 import torch
 
-from lanechange.cli import positive_int
+from lanechange.cli import positive_int, thread_count
 from lanechange.scene import Scene, constant_velocity_prediction, make_straight_scene
-
-MAX_THREADS = 1024  # far above any useful count; torch's own limit (2**31 - 1) fails with a traceback
-
-
-def thread_count(text: str) -> int:
-    """argparse type: torch threads, an integer from 1 to MAX_THREADS."""
-    value = positive_int(text)
-    if value > MAX_THREADS:
-        raise argparse.ArgumentTypeError(f"must be an integer from 1 to {MAX_THREADS}, got {text!r}")
-    return value
 
 
 def add_arguments(parser) -> None:
@@ -99,6 +88,7 @@ def _stage_timer(totals: dict):
                 totals[label] += dt - child
                 if stack:
                     stack[-1] += dt
+
         return timed
 
     for module_name, name, label in PROFILE_STAGES:
@@ -202,6 +192,7 @@ def run(args) -> dict:
         sol = sols[-1]
         profile = {}
         if args.profile:
+
             def infer_once():
                 return solve(scene1, pred1, u1, b1, weights, mode="infer", iterations=10)
 

@@ -434,6 +434,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     built = build_agents(list(dict.fromkeys(rows + video_agents)), checkpoints, what="row")
+    held_out = open_held_out(args)  # verified before the closed loop, so a bad --data costs no episodes
     out = ensure_writable_dir(args.out)
     command = "python -m lanechange.compare " + " ".join(sys.argv[1:] if argv is None else argv)
     timing: dict[str, Any] = {}
@@ -460,7 +461,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # Table II: open loop on held-out data, for the rows that plan on a Scene batch
     t = time.perf_counter()
-    doc["open_loop"] = open_loop_section(args, {r: built[r] for r in rows})
+    doc["open_loop"] = open_loop_section(args, {r: built[r] for r in rows}, held_out)
     timing["open_loop_s"] = time.perf_counter() - t
 
     # plots
@@ -501,20 +502,24 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def open_loop_section(args: argparse.Namespace, built: dict[str, Any]) -> dict[str, Any]:
-    """Table II's part of results.json; a missing or unreadable --data skips it with the reason."""
-    from lanechange.data import DatasetError, SceneDataset
+def open_held_out(args: argparse.Namespace):
+    """The held-out split of ``--data`` for Table II, verified (lanechange.data); a one-line reason
+    (str) where there is none to open. Data that are there but fail verification raise DatasetError."""
+    from lanechange.data import SceneDataset
 
+    if not Path(args.data).exists():
+        return f"no held-out data at `{args.data}` (make it with `{DATAGEN_COMMAND}`, then pass --data data/synth/val)"
+    return SceneDataset(args.data, verify_hash=not args.no_verify)
+
+
+def open_loop_section(args: argparse.Namespace, built: dict[str, Any], data) -> dict[str, Any]:
+    """Table II's part of results.json, on ``data`` (from :func:`open_held_out`; a str skips the table with that reason)."""
     planning = {n: a for n, a in built.items() if plans_on_scene_batch(a)}
     not_planning = [n for n in built if n not in planning]
     if not planning:
         return {"skipped": "no row plans on a Scene batch (difflane and its variants, dipp, il, il-opt)"}
-    if not Path(args.data).exists():
-        return {"skipped": f"no held-out data at `{args.data}` (make it with `{DATAGEN_COMMAND}`, then pass --data data/synth/val)"}
-    try:
-        data = SceneDataset(args.data, verify_hash=not args.no_verify)
-    except DatasetError as exc:
-        return {"skipped": f"held-out data at `{args.data}` is not usable: {exc}"}
+    if isinstance(data, str):
+        return {"skipped": data}
     results, errors = {}, {}
     for name, agent in planning.items():
         try:

@@ -266,7 +266,7 @@ def test_no_verify_skips_only_the_hash(forged_run, data, tmp_path):
 
 def test_open_loop_evaluation_and_compare_verify_the_data_unless_told_not_to(forged_run, tmp_path):
     from agents import make_agent
-    from lanechange.compare import open_loop_section
+    from lanechange.compare import open_held_out, open_loop_section
 
     root, out = forged_run
     base = ["--open-loop", "--agents", "difflane", "--checkpoint", str(out / "model.pt"), "--data", str(root / "val")]
@@ -277,6 +277,17 @@ def test_open_loop_evaluation_and_compare_verify_the_data_unless_told_not_to(for
 
     built = {"difflane": make_agent("difflane", checkpoint=str(out / "model.pt"))}
     args = Namespace(data=str(root / "val"), batch_size=8, max_open_loop_batches=1, no_verify=False)
-    assert "content_hash ffffffffffff... does not match" in open_loop_section(args, built)["skipped"]
+    with pytest.raises(DatasetError, match=r"content_hash ffffffffffff\.\.\. does not match"):
+        open_held_out(args)
     args.no_verify = True
-    assert "difflane" in open_loop_section(args, built)["results"]
+    assert "difflane" in open_loop_section(args, built, open_held_out(args))["results"]
+
+
+def test_compare_refuses_tampered_data_before_running_any_episode(forged_run, tmp_path, monkeypatch):
+    from lanechange import compare
+
+    root, out = forged_run
+    monkeypatch.setattr(compare, "run_closed_loop", lambda *a, **k: pytest.fail("the closed loop ran before --data was verified"))
+    argv = ["--preset", "quick", "--episodes", "1", "--data", str(root / "val"), "--out", str(tmp_path / "cmp")]
+    line = refusal(compare.main, [*argv, "--checkpoint", f"difflane={out / 'model.pt'},dipp={out / 'model.pt'}"])
+    assert "content_hash ffffffffffff... does not match" in line and not (tmp_path / "cmp").exists()

@@ -115,7 +115,10 @@ def agent_list(text: str, what: str = "--agents") -> list[str]:
 
 
 def checkpoints_by_agent(spec: str | None, agents: list[str]) -> dict[str, str | None]:
-    """``--checkpoint`` as a map agent -> model file: one PATH for every agent, or AGENT=PATH pairs."""
+    """``--checkpoint`` as a map agent -> model file: one PATH for every agent, or AGENT=PATH pairs
+    (each AGENT one of ``agents`` that loads a model)."""
+    from agents import LEARNED
+
     if not spec:
         return {a: None for a in agents}
     if "=" not in spec:
@@ -128,6 +131,8 @@ def checkpoints_by_agent(spec: str | None, agents: list[str]) -> dict[str, str |
             raise UsageError(f"--checkpoint entry '{part}' must be AGENT=PATH with AGENT one of {', '.join(agents)}")
         if name.strip() in seen:
             raise UsageError(f"--checkpoint gives agent '{name.strip()}' more than one model file")
+        if name.strip() not in LEARNED:
+            raise UsageError(f"--checkpoint names agent '{name.strip()}', which loads no model file")
         seen.add(name.strip())
         out[name.strip()] = path.strip()
     return out

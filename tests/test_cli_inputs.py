@@ -221,3 +221,8 @@ def test_report_from_refuses_a_results_json_with_broken_rows(tmp_path):
     line = refusal(evaluate.main, ["--report-from", str(tmp_path)])
     assert "is not a closed-loop evaluation's results.json (KeyError" in line
     assert not (tmp_path / "report.md").exists()
+
+
+def test_checkpoint_for_an_agent_without_a_model_is_refused(tmp_path):
+    line = refusal(evaluate.main, ["--agents", "idm", "--checkpoint", "idm=models/ppo.zip", "--out", str(tmp_path / "o")])
+    assert "--checkpoint" in line and "'idm'" in line and "loads no model" in line and not (tmp_path / "o").exists()

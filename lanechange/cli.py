@@ -105,6 +105,35 @@ def cap_workers(requested: int, tasks: int, what: str = "--workers") -> int:
     return workers
 
 
+LOG_PROGRESS_S = 30.0  # seconds between progress lines when stderr is not a terminal
+
+
+class _LineStream:
+    """A stream for tqdm off a terminal: each refresh is written as one whole line (a log file gets
+    no carriage returns and no half-drawn bars)."""
+
+    def __init__(self, stream) -> None:
+        self.stream = stream
+
+    def write(self, text: str) -> None:
+        line = text.replace("\r", "").rstrip("\n")
+        if line.strip():
+            self.stream.write(line + "\n")
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+
+def progress_bar(**kwargs):
+    """A tqdm bar on stderr for long work: live on a terminal; elsewhere (a log file, CI) one line
+    when it starts, one every LOG_PROGRESS_S seconds, and one at the end."""
+    from tqdm import tqdm
+
+    if sys.stderr.isatty():
+        return tqdm(**kwargs)
+    return tqdm(file=_LineStream(sys.stderr), mininterval=LOG_PROGRESS_S, maxinterval=LOG_PROGRESS_S, ascii=True, **kwargs)
+
+
 def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> None:
     """Run ``main``; turn user errors into 'error: ...' on stderr with exit code 2."""
     try:

@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 import lanechange
 from lanechange.cli import (
@@ -31,6 +30,7 @@ from lanechange.cli import (
     git_commit,
     parse_json_object,
     positive_int,
+    progress_bar,
     run_cli,
     seed_value,
     worker_pool,
@@ -203,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     results = list(done)
     samples_new = 0
-    with tqdm(total=len(seeds), initial=sum(d["episodes"] for d in done), desc="episodes", unit="ep", disable=None) as bar:
+    with progress_bar(total=len(seeds), initial=sum(d["episodes"] for d in done), desc="episodes", unit="ep") as bar:
 
         def collect(res: dict) -> None:
             nonlocal samples_new

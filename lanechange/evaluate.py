@@ -40,6 +40,7 @@ from lanechange.cli import (
     git_commit,
     parse_json_object,
     positive_int,
+    progress_bar,
     run_cli,
     seed_value,
     worker_pool,
@@ -374,7 +375,7 @@ def run_closed_loop(
     done = {(r["agent"], r["seed"]) for r in records}
     config_json = json.dumps(config, sort_keys=True)
     tasks = [(a, scenario, config_json, s, checkpoints[a]) for a in agents for s in range(seed, seed + episodes) if (a, s) not in done]
-    with open(journal, "a") as fh, tqdm(total=len(tasks), desc=progress, unit="ep", disable=None) as bar:
+    with open(journal, "a") as fh, progress_bar(total=len(tasks), desc=progress, unit="ep") as bar:
 
         def collect(rec: dict[str, Any]) -> None:
             records.append(rec)
@@ -482,7 +483,7 @@ def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: in
         n_batches = min(n_batches, max_batches)
     for name, agent in built.items():
         per_sample: dict[str, list] = {}
-        for i, batch in enumerate(tqdm(data.batches(batch_size), total=n_batches, desc=f"open loop {name}", unit="batch", disable=None)):
+        for i, batch in enumerate(progress_bar(iterable=data.batches(batch_size), total=n_batches, desc=f"open loop {name}", unit="batch")):
             if i >= n_batches:
                 break
             plan = plan_batch(agent, batch)

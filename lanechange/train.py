@@ -56,6 +56,7 @@ from lanechange.cli import (
     nonnegative_int,
     positive_float,
     positive_int,
+    progress_bar,
     run_cli,
     seed_value,
     thread_count,
@@ -487,7 +488,7 @@ def main(argv: list[str] | None = None) -> int:
         model.train()
         sums: dict[str, float] = {}
         skipped = 0
-        bar = tqdm(total=n_batches, desc=f"epoch {epoch + 1}/{args.epochs} {phase}", unit="batch", disable=None)
+        bar = progress_bar(total=n_batches, desc=f"epoch {epoch + 1}/{args.epochs} {phase}", unit="batch")
         for i, batch in enumerate(train_data.batches(args.batch_size, shuffle=True, seed=args.seed * 1000 + epoch, drop_last=True)):
             if i >= n_batches:
                 break

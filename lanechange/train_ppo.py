@@ -60,6 +60,7 @@ from lanechange.cli import (
     parse_json_object,
     positive_float,
     positive_int,
+    progress_bar,
     run_cli,
     seed_value,
 )
@@ -218,9 +219,7 @@ def _callbacks(out: Path, checkpoint_freq: int, total: int, n_envs: int, resume_
         """A tqdm bar over env steps (SB3's own progress bar needs rich, which is not a dependency)."""
 
         def _on_training_start(self) -> None:
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=total, initial=resume_steps, unit="step", desc="ppo", disable=None, smoothing=0.05)
+            self.bar = progress_bar(total=total, initial=resume_steps, unit="step", desc="ppo", smoothing=0.05)
 
         def _on_step(self) -> bool:
             self.bar.update(n_envs)

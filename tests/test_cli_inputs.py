@@ -226,3 +226,18 @@ def test_report_from_refuses_a_results_json_with_broken_rows(tmp_path):
 def test_checkpoint_for_an_agent_without_a_model_is_refused(tmp_path):
     line = refusal(evaluate.main, ["--agents", "idm", "--checkpoint", "idm=models/ppo.zip", "--out", str(tmp_path / "o")])
     assert "--checkpoint" in line and "'idm'" in line and "loads no model" in line and not (tmp_path / "o").exists()
+
+
+def test_progress_off_a_terminal_is_written_as_whole_lines(monkeypatch):
+    import io
+    import sys
+
+    err = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", err)
+    with cli.progress_bar(total=3, desc="work", unit="ep") as bar:
+        for _ in range(3):
+            bar.update(1)
+    text = err.getvalue()
+    lines = text.splitlines()
+    assert "\r" not in text and text.endswith("\n")
+    assert lines[0].startswith("work:") and "0/3" in lines[0] and "3/3" in lines[-1]

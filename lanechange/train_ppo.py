@@ -610,7 +610,7 @@ def main(argv: list[str] | None = None) -> int:
             "episodes": episodes,
             "final_mean_reward": final_reward,
             "final_mean_reward_window": CURVE_WINDOW,
-            "git_commit": git_commit(),
+            "git_commit": segment["git_commit"],  # stamped when this invocation started, before the export rewrote models/
             "stable_baselines3": version("stable-baselines3"),
             "run": str(out),
         }

@@ -71,6 +71,14 @@ def test_training_seeds_are_deterministic_and_below_the_evaluation_seeds(run):
     assert info["episode_seed"] == seeds[0]
 
 
+def test_export_records_the_commit_the_run_started_at(tmp_path, monkeypatch):
+    stamps = iter(["abc123", "abc123-dirty"])  # the export itself rewrites a tracked models/ppo.zip
+    monkeypatch.setattr(train_ppo, "git_commit", lambda *a, **k: next(stamps, "abc123-dirty"))
+    _train(tmp_path / "run", "--export", str(tmp_path / "ppo.zip"), timesteps=64)
+    assert json.loads((tmp_path / "ppo.json").read_text())["git_commit"] == "abc123"
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["segments"][-1]["git_commit"] == "abc123"
+
+
 def test_exported_model_drives_the_harness_deterministically(run):
     from stable_baselines3 import PPO
 

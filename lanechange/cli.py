@@ -131,7 +131,8 @@ def progress_bar(**kwargs):
 
     if sys.stderr.isatty():
         return tqdm(**kwargs)
-    return tqdm(file=_LineStream(sys.stderr), mininterval=LOG_PROGRESS_S, maxinterval=LOG_PROGRESS_S, ascii=True, **kwargs)
+    # miniters=1: tqdm would otherwise learn to skip checks from a fast start and go quiet when work slows
+    return tqdm(file=_LineStream(sys.stderr), mininterval=LOG_PROGRESS_S, maxinterval=LOG_PROGRESS_S, miniters=1, ascii=True, **kwargs)
 
 
 def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> None:

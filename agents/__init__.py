@@ -4,8 +4,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
+from agents import external
 from agents.base import Agent, PlanInfo, normalize_continuous
+from agents.external import AgentSpecError
 from agents.idm import IDMAgent
 from lanechange.errors import UnknownAgentError
 
@@ -55,14 +58,43 @@ AGENTS: dict[str, Callable[..., Agent]] = {
 LEARNED = {name for name in AGENTS if name != "idm"}
 
 
-
-
 def make_agent(name: str, checkpoint: str | Path | None = None) -> Agent:
     """Build an agent by name; an unknown name gives an error listing the valid ones. ``checkpoint``
-    overrides a learned agent's default model file."""
+    overrides a learned agent's default model file. A name that is not built in is a third-party
+    spec (``module:Class[{JSON kwargs}]`` or a ``lanechange.agents`` entry point, see
+    agents.external); it loads what it needs from its own keyword arguments, not ``checkpoint``."""
+    if name in AGENTS:
+        return AGENTS[name](checkpoint=checkpoint)
+    return external.build(name, builtin=AGENTS)
+
+
+def check_agent_name(name: str) -> None:
+    """Refuse, in one line, a name that is neither built in nor a third-party spec that resolves
+    (its module imported, its attribute found); nothing is built."""
     if name not in AGENTS:
-        raise UnknownAgentError(f"unknown agent '{name}'; valid: {', '.join(AGENTS)}")
-    return AGENTS[name](checkpoint=checkpoint)
+        external.resolve(name, builtin=AGENTS)
 
 
-__all__ = ["AGENTS", "LEARNED", "Agent", "PlanInfo", "make_agent", "normalize_continuous", "UnknownAgentError"]
+def agent_source(name: str) -> dict[str, Any]:
+    """Where an agent comes from, for a run's provenance: built in, or the third-party spec's module,
+    attribute, file and sha256 (and entry point and distribution) with its keyword arguments."""
+    if name in AGENTS:
+        return {"source": "built-in"}
+    return {"spec": name, **external.resolve(name, builtin=AGENTS).source}
+
+
+split_agent_list = external.split_agent_list
+
+__all__ = [
+    "AGENTS",
+    "LEARNED",
+    "Agent",
+    "AgentSpecError",
+    "PlanInfo",
+    "UnknownAgentError",
+    "agent_source",
+    "check_agent_name",
+    "make_agent",
+    "normalize_continuous",
+    "split_agent_list",
+]

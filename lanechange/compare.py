@@ -113,7 +113,8 @@ DATAGEN_COMMAND = "python -m lanechange.datagen --scenario mixed --episodes 300 
 def resolve_rows(preset: str | None, extra: str | None) -> list[str]:
     """The preset's rows, then the extra agents not already in it; unknown names list the valid ones,
     and a name given twice in ``extra`` is refused."""
-    from agents import AGENTS
+    from agents import check_agent_name
+    from lanechange.errors import UserError
 
     rows: list[str] = []
     if preset:
@@ -121,8 +122,10 @@ def resolve_rows(preset: str | None, extra: str | None) -> list[str]:
             raise UsageError(f"unknown preset '{preset}'; valid: {', '.join(PRESETS)}")
         rows = list(PRESETS[preset])
     for name in agent_list(extra or "", "--agents"):
-        if name not in AGENTS:
-            raise UsageError(f"unknown agent '{name}'; valid: {', '.join(AGENTS)}")
+        try:
+            check_agent_name(name)  # a built-in name, or a third-party MODULE:CLASS spec
+        except UserError as exc:
+            raise UsageError(str(exc)) from None
         if name not in rows:
             rows.append(name)
     if not rows:
@@ -390,7 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--preset", default="paper", help="row set (" + "; ".join(f"{k}: {', '.join(v)}" for k, v in PRESETS.items()) + "); default paper"
     )
-    p.add_argument("--agents", default=None, help=f"extra rows after the preset's ({', '.join(AGENTS)})")
+    p.add_argument("--agents", default=None, help=f"extra rows after the preset's ({', '.join(AGENTS)}, or MODULE:CLASS[{{JSON kwargs}}])")
     p.add_argument(
         "--episodes", type=positive_int, default=20, help="closed-loop episodes per row (seeds SEED .. SEED+EPISODES-1); default 20"
     )
@@ -416,16 +419,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     args = build_parser().parse_args(argv)
-    from agents import AGENTS
+    from agents import check_agent_name
     from envs import make_env, scenario_id
+    from lanechange.errors import UserError
 
     rows = resolve_rows(args.preset, args.agents)
     video_agents = agent_list(args.video_agents, "--video-agents") if args.video else []
     if args.video and not video_agents:
         raise UsageError("--video needs at least one agent in --video-agents")
     for name in video_agents:
-        if name not in AGENTS:
-            raise UsageError(f"unknown agent '{name}' in --video-agents; valid: {', '.join(AGENTS)}")
+        try:
+            check_agent_name(name)
+        except UserError as exc:
+            raise UsageError(f"--video-agents: {exc}") from None
     config = parse_json_object(args.scenario_config, "--scenario-config")
     scenario_id(args.scenario)
     make_env(args.scenario, config).close()

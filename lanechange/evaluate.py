@@ -11,6 +11,8 @@ the open-loop metrics as ``open_loop(built_agents, dataset)`` (both used by lane
 
 results.json schema (version 1):
     {"schema": 1, "scenario", "scenario_config", "seed", "episodes", "agents": [names],
+     "agent_sources": {agent: {"source": "built-in"} or a third-party agent's {"source": "module" |
+                       "entry point", "spec", "module", "attribute", "file", "sha256", "kwargs", ...}},
      "lanechange_version", "git_commit", "command",
      "results": {agent: {"episodes": [{"seed", "family", <metric>: value, ...}],
                          "aggregate": {<key>: {"mean", "ci95": [lo, hi], "n"}}}},
@@ -80,7 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
         prog="python -m lanechange.evaluate", description="Run agents on the same scenario seeds; write results.json and report.md."
     )
-    p.add_argument("--agents", default="idm", help=f"comma-separated agent names ({', '.join(AGENTS)}); default idm")
+    p.add_argument(
+        "--agents",
+        default="idm",
+        help=f"comma-separated agent names ({', '.join(AGENTS)}) or your own MODULE:CLASS[{{JSON kwargs}}]; default idm",
+    )
     p.add_argument("--scenario", default="mixed", help=f"scenario name ({', '.join(SCENARIOS)}) or gymnasium id; default mixed")
     p.add_argument("--episodes", type=positive_int, default=50, help="episodes per agent (seeds SEED .. SEED+EPISODES-1); default 50")
     p.add_argument("--seed", type=seed_value, default=1000, help="first episode seed; default 1000")
@@ -106,9 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def agent_list(text: str, what: str = "--agents") -> list[str]:
-    """A comma-separated list of agent names (blanks dropped); a name given twice is refused (it
-    would count every seed twice)."""
-    names = [a.strip() for a in text.split(",") if a.strip()]
+    """A comma-separated list of agent names (blanks dropped; commas inside a spec's JSON keyword
+    arguments do not split); a name given twice is refused (it would count every seed twice)."""
+    from agents import split_agent_list
+
+    names = split_agent_list(text, what)
     twice = sorted({a for a in names if names.count(a) > 1})
     if twice:
         raise UsageError(f"{what} names {', '.join(twice)} more than once; give each agent once")
@@ -143,15 +151,16 @@ def build_agents(names: list[str], checkpoints: dict[str, str | None], what: str
     """Every agent built once, before anything runs. An unknown name is refused first; all agents
     whose model file is missing, unreadable or unloadable are then reported together in one error,
     each with its reason (a missing model's text names the command that trains it)."""
-    from agents import AGENTS, UnknownAgentError, make_agent
+    from agents import AgentSpecError, check_agent_name, make_agent
 
     for name in names:
-        if name not in AGENTS:
-            raise UnknownAgentError(f"unknown agent '{name}'; valid: {', '.join(AGENTS)}")
+        check_agent_name(name)
     built, failed = {}, []
     for name in names:
         try:
             built[name] = make_agent(name, checkpoint=checkpoints.get(name))
+        except AgentSpecError:  # a third-party agent that builds no agent: one line, at once
+            raise
         except (UserError, FileNotFoundError) as exc:
             failed.append(f"  {name}: {exc}")
         except Exception as exc:  # noqa: BLE001 - a model file a loader cannot read (e.g. SB3's ValueError), named with its agent
@@ -159,6 +168,13 @@ def build_agents(names: list[str], checkpoints: dict[str, str | None], what: str
     if failed:
         raise UsageError(f"{len(failed)} {what}(s) cannot be built; nothing was run:\n" + "\n".join(failed))
     return built
+
+
+def agent_sources(agents: list[str]) -> dict[str, dict[str, Any]]:
+    """Where each agent comes from (agents.agent_source), for results.json."""
+    from agents import agent_source
+
+    return {a: agent_source(a) for a in agents}
 
 
 def validate_inputs(agents: list[str], scenario: str, config: dict, checkpoints: dict[str, str | None]) -> None:
@@ -356,8 +372,12 @@ def run_closed_loop(
         "command": command or "python -m lanechange.evaluate " + " ".join(sys.argv[1:]),
     }
     meta["checkpoint"] = checkpoint_spec
+    meta["agent_sources"] = agent_sources(agents)
     # the code's commit is part of the key: episodes driven by other code are never mixed in
     run_key = {k: meta[k] for k in ("scenario", "scenario_config", "seed", "episodes", "agents", "checkpoint", "git_commit")}
+    external = {a: src for a, src in meta["agent_sources"].items() if src["source"] != "built-in"}
+    if external:  # a third-party agent's file (its sha256) is part of the key too
+        run_key["agent_sources"] = external
     journal = out / "episodes.jsonl"
     key_file = out / "run.json"
     records: list[dict[str, Any]] = []
@@ -525,6 +545,7 @@ def open_loop_main(args: argparse.Namespace, agents: list[str], argv: list[str] 
         "data_hash": data.content_hash,
         "checkpoint": args.checkpoint,
         "agents": agents,
+        "agent_sources": agent_sources(agents),
         "lanechange_version": lanechange.__version__,
         "git_commit": git_commit(),
         "command": "python -m lanechange.evaluate " + " ".join(sys.argv[1:] if argv is None else argv),

@@ -283,7 +283,11 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Keys in the window:\n" + KEYS_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--agent", default=DEFAULT_AGENT, help=f"agent ({', '.join(AGENTS)}); default {DEFAULT_AGENT}")
+    p.add_argument(
+        "--agent",
+        default=DEFAULT_AGENT,
+        help=f"agent ({', '.join(AGENTS)}) or your own MODULE:CLASS[{{JSON kwargs}}]; default {DEFAULT_AGENT}",
+    )
     p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
     p.add_argument("--seed", type=seed_value, default=0, help="first episode seed; default 0")
     p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides")

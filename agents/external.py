@@ -93,11 +93,13 @@ def split_spec(spec: str) -> tuple[str, dict[str, Any]]:
     return base.strip(), kwargs
 
 
-def agent_entry_points() -> dict[str, metadata.EntryPoint]:
-    """The installed distributions' ``lanechange.agents`` entry points, by name (the first of a name wins)."""
+def agent_entry_points(builtin: Iterable[str] = ()) -> dict[str, metadata.EntryPoint]:
+    """The installed distributions' ``lanechange.agents`` entry points, by name (the first of a name
+    wins; a built-in name is left out: it always means the built-in agent)."""
     found: dict[str, metadata.EntryPoint] = {}
     for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
-        found.setdefault(ep.name, ep)
+        if ep.name not in builtin:
+            found.setdefault(ep.name, ep)
     return found
 
 
@@ -143,7 +145,7 @@ def resolve(spec: str, builtin: Iterable[str] = ()) -> ExternalAgent:
         factory, module_name, attribute = _load_target(spec, target)
         source = {"source": "module", "module": module_name, "attribute": attribute, **_file_record(module_name)}
         return ExternalAgent(spec, factory, kwargs, {**source, "kwargs": kwargs})
-    entry_points = agent_entry_points()
+    entry_points = agent_entry_points(builtin)
     if target in entry_points:
         ep = entry_points[target]
         if not _TARGET.fullmatch(ep.value.strip()):

@@ -223,11 +223,12 @@ def video_frames(path: str | Path) -> int:
 
 def render_settings(scenario: str, config: dict) -> dict:
     """The scenario's user settings (its defaults with ``config`` over them), without building an env."""
-    from envs import ENV_CLASSES, SCENARIOS, scenario_id
+    from envs import ENV_CLASSES, SCENARIOS, LaneChangeEnv, scenario_id
 
     gym_id = scenario_id(scenario)
-    name = next(n for n, (gid, _) in SCENARIOS.items() if gid == gym_id)
-    return {**ENV_CLASSES[name].user_defaults(), **config}
+    name = next((n for n, (gid, _) in SCENARIOS.items() if gid == gym_id), None)
+    cls = ENV_CLASSES[name] if name else LaneChangeEnv  # an installed scenario: the testbed's defaults
+    return {**cls.user_defaults(), **config}
 
 
 def check_render_size(settings: dict, video: bool) -> tuple[int, int]:

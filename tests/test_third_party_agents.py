@@ -200,3 +200,15 @@ def test_an_installed_scenario_is_made_by_its_registration_callable(installed):
 def test_a_bad_installed_scenario_is_refused_in_one_line(installed, tmp_path, name, message):
     line = refusal(evaluate.main, ["--scenario", name, "--episodes", "1", "--out", str(tmp_path / "o")])
     assert message in line
+
+
+def test_a_changed_agent_file_starts_a_resumed_run_afresh(installed, tmp_path, capsys):
+    args = ["--agents", "thirdparty_pkg:Idle", "--episodes", "1", "--scenario", "slow-leader", "--scenario-config", SHORT]
+    args += ["--out", str(tmp_path / "out")]
+    assert evaluate.main(args) == 0
+    assert evaluate.main(args) == 0
+    assert "starting afresh" not in capsys.readouterr().err
+    with open(installed / "thirdparty_pkg.py", "a") as fh:
+        fh.write("# changed\n")
+    assert evaluate.main(args) == 0
+    assert "starting afresh" in capsys.readouterr().err

@@ -90,6 +90,7 @@ def installed(tmp_path, monkeypatch) -> Path:
     (site / "thirdparty-0.1.dist-info" / "entry_points.txt").write_text(ENTRY_POINTS)
     monkeypatch.syspath_prepend(str(site))
     monkeypatch.syspath_prepend(str(ROOT))  # examples/ is importable from the repository root
+    monkeypatch.delitem(sys.modules, "thirdparty_pkg", raising=False)  # this test's copy, not an earlier test's
     return site
 
 

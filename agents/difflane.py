@@ -110,8 +110,8 @@ class DiffLaneAgent:
         starts: str = "lanes",
         name: str | None = None,
     ) -> None:
+        from lanechange.model.checkpoint import load_checkpoint, model_from_checkpoint
         from lanechange.planner import PlannerWeights
-        from lanechange.train import load_checkpoint, model_from_checkpoint
 
         if execute not in EXECUTE_MODES:
             raise ValueError(f"execute must be one of {EXECUTE_MODES}, got {execute!r}")

@@ -41,7 +41,7 @@ class ILAgent:
     action_type = "continuous"
 
     def __init__(self, checkpoint: str | Path | None = None) -> None:
-        from lanechange.train import load_checkpoint, model_from_checkpoint
+        from lanechange.model.checkpoint import load_checkpoint, model_from_checkpoint
 
         path = il_checkpoint(checkpoint)
         self.model, _ = model_from_checkpoint(load_checkpoint(path), source=path)

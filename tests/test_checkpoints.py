@@ -1,5 +1,5 @@
 """Checkpoint files: every malformed, non-finite, unsafe or unreadable file is refused at load, in one
-line naming the file (and the key), by lanechange.train and by every agent that loads one."""
+line naming the file (and the key), by lanechange.model.checkpoint (the trainer's loader) and by every agent that loads one."""
 
 import copy
 import os
@@ -9,9 +9,8 @@ import torch
 from cli_checks import refusal
 
 from agents import make_agent
-from lanechange import train
 from lanechange.errors import ModelFileError
-from lanechange.model import CONFIGS, Predictor
+from lanechange.model import CONFIGS, Predictor, checkpoint
 from lanechange.planner import PlannerWeights
 
 AGENTS_WITH_CHECKPOINTS = ("difflane", "il", "il-opt")
@@ -23,7 +22,7 @@ def state() -> dict:
     torch.manual_seed(0)
     model, weights = Predictor(CONFIGS["tiny"]), PlannerWeights()
     return {
-        "format": train.CHECKPOINT_FORMAT,
+        "format": checkpoint.CHECKPOINT_FORMAT,
         "model": model.state_dict(),
         "weights": weights.state_dict(),
         "epoch": 1,
@@ -41,8 +40,8 @@ def saved(state: dict, path) -> str:
 
 
 def load_line(path) -> str:
-    """The one line a user sees where lanechange.train.load_checkpoint refuses ``path``."""
-    return refusal(lambda _argv: train.model_from_checkpoint(train.load_checkpoint(path), source=path) and 0, [])
+    """The one line a user sees where lanechange.model.checkpoint.load_checkpoint refuses ``path``."""
+    return refusal(lambda _argv: checkpoint.model_from_checkpoint(checkpoint.load_checkpoint(path), source=path) and 0, [])
 
 
 def agent_line(name: str, path) -> str:
@@ -51,7 +50,7 @@ def agent_line(name: str, path) -> str:
 
 def test_a_valid_checkpoint_loads_for_every_agent(state, tmp_path):
     path = saved(state, tmp_path / "ok.pt")
-    model, weights = train.model_from_checkpoint(train.load_checkpoint(path), source=path)
+    model, weights = checkpoint.model_from_checkpoint(checkpoint.load_checkpoint(path), source=path)
     for k, v in state["model"].items():
         assert torch.equal(model.state_dict()[k], v)
     for name in AGENTS_WITH_CHECKPOINTS:
@@ -118,7 +117,7 @@ def test_a_malformed_checkpoint_is_refused_at_load_naming_the_file_and_the_key(s
     line = load_line(path)
     assert path in line and key in line, line
     with pytest.raises(ModelFileError, match=key):
-        train.model_from_checkpoint(bad, source="state")  # also when handed the dict itself
+        checkpoint.model_from_checkpoint(bad, source="state")  # also when handed the dict itself
 
 
 @pytest.mark.parametrize("name", AGENTS_WITH_CHECKPOINTS)

@@ -15,6 +15,7 @@ from lanechange import evaluate, train
 from lanechange.cli import MAX_SEED, MAX_THREADS, UsageError
 from lanechange.errors import DatasetError, ModelFileError
 from lanechange.harness import make_agent_env, run_episode
+from lanechange.model.checkpoint import load_checkpoint, model_from_checkpoint
 
 
 @pytest.fixture
@@ -79,9 +80,9 @@ def test_resume_continues_exactly(run, data, tmp_path):
 def test_checkpoint_of_another_config_is_refused_with_the_difference(run, data):
     with pytest.raises(UsageError, match="--config: 'tiny' != 'small' \\(d_model: 32 != 64"):
         train.main(["--config", "small", "--data", str(data), "--out", str(run), "--epochs", "3", "--resume", "--threads", "1"])
-    state = train.load_checkpoint(run / "checkpoint.pt")
+    state = load_checkpoint(run / "checkpoint.pt")
     with pytest.raises(UsageError, match="d_model"):
-        train.model_from_checkpoint(state, expect=train.CONFIGS["small"])
+        model_from_checkpoint(state, expect=train.CONFIGS["small"])
 
 
 def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(data, tmp_path, monkeypatch):
@@ -232,10 +233,10 @@ def test_only_lane_moves_the_reference_lane_into_the_current_slot():
 
 
 def test_checkpoint_from_an_incompatible_version_gives_a_clear_error(run, tmp_path):
-    state = train.load_checkpoint(run / "export.pt")
+    state = load_checkpoint(run / "export.pt")
     state["weights"]["hard"] = state["weights"]["hard"][:-1]  # as saved before a hard term was added
     with pytest.raises(ModelFileError, match="export.pt: key 'weights' does not fit this version.*retrain"):
-        train.model_from_checkpoint(state, source=run / "export.pt")
+        model_from_checkpoint(state, source=run / "export.pt")
 
 
 def test_tracking_control_follows_the_planned_path_not_its_first_wiggle():
@@ -344,7 +345,7 @@ def test_a_checkpoint_without_stored_settings_is_refused_for_resume(run, data, t
     torch.save(state, out / "checkpoint.pt")
     line = refusal(train.main, [*QUICK, *RUN_ARGS, "--epochs", "3", "--data", str(data), "--out", str(out), "--resume"])
     assert str(out / "checkpoint.pt") in line and "predates the training settings" in line
-    assert train.model_from_checkpoint(train.load_checkpoint(out / "checkpoint.pt"))  # still a model
+    assert model_from_checkpoint(load_checkpoint(out / "checkpoint.pt"))  # still a model
 
 
 @pytest.mark.parametrize("where", ["a directory", "under a file", "the run's checkpoint", "a .json"])

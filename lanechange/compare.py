@@ -41,16 +41,10 @@ from lanechange.cli import (
     seed_value,
     thread_count,
 )
-from lanechange.evaluate import (
-    OPEN_LOOP_KEYS,
-    agent_list,
-    build_agents,
-    checkpoints_by_agent,
-    open_loop,
-    plans_on_scene_batch,
-    run_closed_loop,
-)
-from lanechange.metrics import AGGREGATE_KEYS, OPTIMIZER_KEYS, format_cell
+from lanechange.evaluate import agent_list, build_agents, checkpoints_by_agent, run_closed_loop
+from lanechange.metrics import AGGREGATE_KEYS, OPTIMIZER_KEYS
+from lanechange.openloop import OPEN_LOOP_KEYS, open_loop, plans_on_scene_batch
+from lanechange.report import HIGHER, LOWER, failed_episode_lines, family_section, format_cell, render_table
 
 PRESETS: dict[str, list[str]] = {
     "paper": [
@@ -73,7 +67,6 @@ PRESETS: dict[str, list[str]] = {
 # the rows of the paper's Table V, (w_bi, w_eq); difflane itself is (10, 1000)
 TABLE_V_ROWS = {"difflane-wbi1-weq1000": "(1, 1000)", "difflane-wbi10-weq100": "(10, 100)", "difflane": "(10, 1000)"}
 FIG3_AGENTS = ("difflane", "dipp")
-LOWER, HIGHER = -1, 1
 
 # (key, header, better): the columns of each table
 TABLE_II = [
@@ -105,7 +98,6 @@ TABLE_V = [
     ("completion_rate", "completion", HIGHER),
     ("progress_m", "progress (m)", HIGHER),
 ]
-FAMILY_METRICS = [("collision_rate", "collision rate", LOWER), ("progress_m", "progress (m)", HIGHER)]
 DATAGEN_COMMAND = "python -m lanechange.datagen --scenario mixed --episodes 300 --seed 0 --out data/synth --workers 2"
 
 
@@ -131,17 +123,6 @@ def resolve_rows(preset: str | None, extra: str | None) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------- tables
-def best_rows(stats: dict[str, dict | None], better: int, digits: int = 2) -> set[str]:
-    """The rows whose mean is the best of the column (ties all); none when fewer than two rows have a
-    value or when every row has the same mean (nothing to tell apart)."""
-    vals = {n: round(s["mean"], digits) for n, s in stats.items() if s and np.isfinite(s["mean"])}  # as the table shows them
-    if len(vals) < 2:
-        return set()
-    best = max(vals.values()) if better == HIGHER else min(vals.values())
-    winners = {n for n, v in vals.items() if v == best}
-    return set() if len(winners) == len(vals) else winners
-
-
 TARGET_BASELINES = ("idm", "ppo", "il", "il-opt", "dipp")
 
 
@@ -166,39 +147,6 @@ def target_lines(closed: dict[str, dict]) -> list[str]:
     if "speeding_rate" in me:
         out.append(f"- difflane speeding rate: {format_cell(me['speeding_rate'], 3)} (share of time over its lane's limit + 1 m/s)")
     return out
-
-
-def render_table(rows: dict[str, dict], columns: list[tuple[str, str, int]], labels: dict[str, str] | None = None) -> list[str]:
-    """A markdown table: one line per row (agent -> aggregate), "mean [lo, hi]" cells, the best bold."""
-    labels = labels or {}
-    bold = {key: best_rows({n: agg.get(key) for n, agg in rows.items()}, better) for key, _, better in columns}
-    arrows = {LOWER: "↓", HIGHER: "↑"}
-    lines = ["| row | " + " | ".join(f"{h} {arrows[b]}" for _, h, b in columns) + " |", "|---" * (len(columns) + 1) + "|"]
-    for name, agg in rows.items():
-        cells = []
-        for key, _, _ in columns:
-            cell = format_cell(agg.get(key))
-            cells.append(f"**{cell}**" if name in bold[key] else cell)
-        lines.append(f"| {labels.get(name, name)} | " + " | ".join(cells) + " |")
-    return lines
-
-
-def family_section(doc: dict[str, Any]) -> list[str]:
-    """Markdown lines: per scenario family, a table of each metric in FAMILY_METRICS by row."""
-    from lanechange.plots import family_aggregates
-
-    results = doc["results"]
-    fams = family_aggregates(doc)
-    if not fams:
-        return ["No episodes."]
-    lines = []
-    for key, title, better in FAMILY_METRICS:
-        per_row = {n: {f: fams[f][n].get(key) for f in fams} for n in results}
-        cols = [(f, f, better) for f in fams]
-        lines += [f"{title}:", ""] + render_table(per_row, cols) + [""]
-    counts = {f: len([e for e in results[next(iter(results))]["episodes"] if e.get("family") == f]) for f in fams}
-    lines.append("Episodes per family (first row): " + ", ".join(f"{f} {c}" for f, c in counts.items()) + ".")
-    return lines
 
 
 def render_report(doc: dict[str, Any]) -> str:
@@ -265,8 +213,7 @@ def render_report(doc: dict[str, Any]) -> str:
     if doc.get("fig3"):
         lines += ["", f"Fig. 3 scene: {doc['fig3']}."]
 
-    if doc["errors"]:
-        lines += ["", "## Failed episodes", ""] + [f"- {e['agent']} seed {e['seed']}: {e['error']}" for e in doc["errors"]]
+    lines += failed_episode_lines(doc["errors"])
     keys = [k for k, _, _ in TABLE_III + TABLE_IV + TABLE_V]
     lines += ["", "Metrics: " + "; ".join(f"`{k}` {AGGREGATE_KEYS[k][1]}" for k in dict.fromkeys(keys)) + "."]
     lines += ["Open loop: " + "; ".join(f"`{k}` {v}" for k, v in OPEN_LOOP_KEYS.items()) + "."]

@@ -6,8 +6,8 @@
 Writes ``OUT/results.json`` (schema below), ``OUT/report.md`` and ``OUT/episodes.jsonl`` (one line
 per finished episode; an interrupted run with the same arguments continues from it, see
 ``read_journal``). ``--workers`` is capped to the CPUs and the episodes to run.
-The same loop as a function: ``run_closed_loop(agents, scenario, config, seed, episodes, out, ...)``;
-the open-loop metrics as ``open_loop(built_agents, dataset)`` (both used by lanechange.compare).
+The same loop as a function: ``run_closed_loop(agents, scenario, config, seed, episodes, out, ...)``
+(used by lanechange.compare); ``--open-loop`` runs lanechange.openloop's ``open_loop(built_agents, dataset)``.
 
 results.json schema (version 1):
     {"schema": 1, "scenario", "scenario_config", "seed", "episodes", "agents": [names],
@@ -46,7 +46,9 @@ from lanechange.cli import (
     worker_pool,
 )
 from lanechange.errors import UserError
-from lanechange.metrics import AGGREGATE_KEYS, CORE_KEYS, aggregate, format_cell
+from lanechange.metrics import AGGREGATE_KEYS, CORE_KEYS, aggregate
+from lanechange.openloop import OPEN_LOOP_KEYS, open_loop, plans_on_scene_batch
+from lanechange.report import failed_episode_lines, family_section, format_cell
 
 SCHEMA_VERSION = 1
 REPORT_KEYS = list(AGGREGATE_KEYS)
@@ -202,11 +204,8 @@ def render_report(doc: dict[str, Any]) -> str:
     lines += ["", "Metrics: " + "; ".join(f"`{k}` {AGGREGATE_KEYS[k][1]}" for k in keys) + "."]
     families = {ep.get("family") for r in doc["results"].values() for ep in r["episodes"]}
     if len(families) > 1:
-        from lanechange.compare import family_section  # compare imports this module
-
         lines += ["", "## Per scenario family", ""] + family_section(doc)
-    if doc["errors"]:
-        lines += ["", "## Failed episodes", ""] + [f"- {e['agent']} seed {e['seed']}: {e['error']}" for e in doc["errors"]]
+    lines += failed_episode_lines(doc["errors"])
     return "\n".join(lines) + "\n"
 
 
@@ -429,76 +428,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{len(doc['errors'])} episode(s) failed; see {out / 'results.json'}", file=sys.stderr)
         return 1
     return 0
-
-
-OPEN_LOOP_KEYS = {
-    "plan_err_1s": "position error of the plan to the expert at 1 s (m)",
-    "plan_err_3s": "at 3 s (m)",
-    "plan_err_5s": "at 5 s (m)",
-    "collision_rate": "share of plans overlapping a neighbour's ground-truth future",
-    "off_route_rate": "share of plans leaving every available lane",
-    "acc_mps2": "mean |acceleration| of the plan (m/s^2)",
-    "lat_acc_mps2": "mean |lateral acceleration| of the plan (m/s^2)",
-    "decision_accuracy": "share of optimized decisions equal to the expert's",
-}
-_OPEN_LOOP_SOURCE = {
-    "collision_rate": "collision",
-    "off_route_rate": "off_route",
-    "acc_mps2": "acc",
-    "lat_acc_mps2": "lat_acc",
-    "decision_accuracy": "decision_acc",
-}
-
-
-def plans_on_scene_batch(agent) -> bool:
-    """Whether an agent can plan on a Scene batch (difflane and its variants, dipp, il, il-opt)."""
-    return hasattr(agent, "plan")
-
-
-def plan_batch(agent, batch):
-    """The agent's plan for a data Batch. dipp (``reference_lane``) tracks the lane the expert drove,
-    as in closed loop, so its scene keeps that lane only."""
-    scene = batch.scene
-    if getattr(agent, "reference_lane", False):
-        from lanechange.scene import only_lane
-
-        scene = only_lane(scene, batch.expert_alpha)
-    plan, _, _ = agent.plan(scene)
-    return plan
-
-
-def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: int | None = None) -> dict[str, Any]:
-    """Open-loop metrics (OPEN_LOOP_KEYS) of each agent's plans on a SceneDataset, as results
-    ``{agent: {"aggregate": {key: {"mean", "ci95", "n"}}}}``. Every agent must plan on a Scene batch."""
-    import numpy as np
-
-    from lanechange.metrics import bootstrap_ci
-    from lanechange.openloop import open_loop_metrics
-
-    if batch_size < 1:
-        raise UsageError(f"--batch-size must be at least 1, got {batch_size}")
-    results: dict[str, Any] = {}
-    n_batches = -(-len(data) // batch_size)
-    if max_batches is not None:
-        n_batches = min(n_batches, max_batches)
-    for name, agent in built.items():
-        per_sample: dict[str, list] = {}
-        for i, batch in enumerate(progress_bar(iterable=data.batches(batch_size), total=n_batches, desc=f"open loop {name}", unit="batch")):
-            if i >= n_batches:
-                break
-            plan = plan_batch(agent, batch)
-            m = open_loop_metrics(plan.trajectory, plan.controls, plan.alpha_star, batch.scene, batch.expert_alpha)
-            for k, v in m.items():
-                per_sample.setdefault(k, []).extend(v.tolist())
-        agg = {}
-        for key in OPEN_LOOP_KEYS:
-            vals = np.asarray(per_sample.get(_OPEN_LOOP_SOURCE.get(key, key), []))
-            if len(vals) == 0:
-                continue
-            lo, hi = bootstrap_ci(vals)
-            agg[key] = {"mean": float(vals.mean()), "ci95": [lo, hi], "n": len(vals)}
-        results[name] = {"aggregate": agg}
-    return results
 
 
 def open_loop_main(args: argparse.Namespace, agents: list[str], argv: list[str] | None) -> int:

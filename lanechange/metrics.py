@@ -105,11 +105,3 @@ def aggregate(episodes: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         lo, hi = bootstrap_ci(vals)
         out[key] = {"mean": float(np.mean(vals)), "ci95": [lo, hi], "n": len(vals)}
     return out
-
-
-def format_cell(stat: dict[str, Any] | None, digits: int = 2) -> str:
-    """'mean [lo, hi]' for a report table."""
-    if not stat:
-        return "n/a"
-    lo, hi = stat["ci95"]
-    return f"{stat['mean']:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"

@@ -7,16 +7,42 @@ futures of the neighbours:
     off_route           the plan leaves every available lane (|offset| > half a lane) at some step
     acc, lat_acc        mean |a| and |v^2 tan(delta) / L| of the plan (m/s^2)
     decision_acc        alpha* equals the expert's decision
+
+:func:`open_loop` runs agents over a SceneDataset and aggregates these per sample, with 95%
+bootstrap intervals, under ``OPEN_LOOP_KEYS`` (used by lanechange.evaluate --open-loop and by
+lanechange.compare's Table II).
 """
 
 from __future__ import annotations
 
+from typing import Any
+
+import numpy as np
 import torch
 
+from lanechange.cli import UsageError, progress_bar
 from lanechange.dynamics import DT, WHEELBASE
-from lanechange.scene import Scene
+from lanechange.metrics import bootstrap_ci
+from lanechange.scene import Scene, only_lane
 
 HORIZONS_S = (1.0, 3.0, 5.0)
+OPEN_LOOP_KEYS = {
+    "plan_err_1s": "position error of the plan to the expert at 1 s (m)",
+    "plan_err_3s": "at 3 s (m)",
+    "plan_err_5s": "at 5 s (m)",
+    "collision_rate": "share of plans overlapping a neighbour's ground-truth future",
+    "off_route_rate": "share of plans leaving every available lane",
+    "acc_mps2": "mean |acceleration| of the plan (m/s^2)",
+    "lat_acc_mps2": "mean |lateral acceleration| of the plan (m/s^2)",
+    "decision_accuracy": "share of optimized decisions equal to the expert's",
+}
+_OPEN_LOOP_SOURCE = {
+    "collision_rate": "collision",
+    "off_route_rate": "off_route",
+    "acc_mps2": "acc",
+    "lat_acc_mps2": "lat_acc",
+    "decision_accuracy": "decision_acc",
+}
 
 
 def plan_collisions(traj: torch.Tensor, scene: Scene) -> torch.Tensor:
@@ -64,3 +90,47 @@ def open_loop_metrics(
         decision_acc=(alpha == expert_alpha).float(),
     )
     return out
+
+
+def plans_on_scene_batch(agent) -> bool:
+    """Whether an agent can plan on a Scene batch (difflane and its variants, dipp, il, il-opt)."""
+    return hasattr(agent, "plan")
+
+
+def plan_batch(agent, batch):
+    """The agent's plan for a data Batch. dipp (``reference_lane``) tracks the lane the expert drove,
+    as in closed loop, so its scene keeps that lane only."""
+    scene = batch.scene
+    if getattr(agent, "reference_lane", False):
+        scene = only_lane(scene, batch.expert_alpha)
+    plan, _, _ = agent.plan(scene)
+    return plan
+
+
+def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: int | None = None) -> dict[str, Any]:
+    """Open-loop metrics (OPEN_LOOP_KEYS) of each agent's plans on a SceneDataset, as results
+    ``{agent: {"aggregate": {key: {"mean", "ci95", "n"}}}}``. Every agent must plan on a Scene batch."""
+    if batch_size < 1:
+        raise UsageError(f"--batch-size must be at least 1, got {batch_size}")
+    results: dict[str, Any] = {}
+    n_batches = -(-len(data) // batch_size)
+    if max_batches is not None:
+        n_batches = min(n_batches, max_batches)
+    for name, agent in built.items():
+        per_sample: dict[str, list] = {}
+        for i, batch in enumerate(progress_bar(iterable=data.batches(batch_size), total=n_batches, desc=f"open loop {name}", unit="batch")):
+            if i >= n_batches:
+                break
+            plan = plan_batch(agent, batch)
+            m = open_loop_metrics(plan.trajectory, plan.controls, plan.alpha_star, batch.scene, batch.expert_alpha)
+            for k, v in m.items():
+                per_sample.setdefault(k, []).extend(v.tolist())
+        agg = {}
+        for key in OPEN_LOOP_KEYS:
+            vals = np.asarray(per_sample.get(_OPEN_LOOP_SOURCE.get(key, key), []))
+            if len(vals) == 0:
+                continue
+            lo, hi = bootstrap_ci(vals)
+            agg[key] = {"mean": float(vals.mean()), "ci95": [lo, hi], "n": len(vals)}
+        results[name] = {"aggregate": agg}
+    return results

@@ -12,6 +12,7 @@ from conftest import QUICK_TRAIN_ARGS as QUICK
 
 from lanechange import compare, harness, train
 from lanechange.cli import UsageError
+from lanechange.report import HIGHER, LOWER, best_rows, render_table
 
 SHORT = '{"duration": 2.0}'
 SEED = 100
@@ -107,7 +108,7 @@ def test_tables_contain_every_row_and_bold_marks_the_best_cell(report):
     assert [r[0] for r in table3] == ROWS
     for col, (key, _, better) in enumerate(compare.TABLE_III, start=1):
         means = {n: round(doc["results"][n]["aggregate"][key]["mean"], 2) for n in ROWS}  # compared as shown
-        best = max(means.values()) if better == compare.HIGHER else min(means.values())
+        best = max(means.values()) if better == HIGHER else min(means.values())
         winners = {n for n, m in means.items() if m == best}
         for row in table3:
             is_best = row[0] in winners and len(winners) < len(means)  # no mark when every row ties
@@ -126,11 +127,11 @@ def test_tables_contain_every_row_and_bold_marks_the_best_cell(report):
 
 def test_best_cell_marking():
     stat = lambda m: {"mean": m, "ci95": [m, m], "n": 1}  # noqa: E731
-    assert compare.best_rows({"a": stat(1.0), "b": stat(2.0), "c": None}, compare.LOWER) == {"a"}
-    assert compare.best_rows({"a": stat(1.0), "b": stat(2.0), "c": stat(2.0)}, compare.HIGHER) == {"b", "c"}
-    assert compare.best_rows({"a": stat(0.0), "b": stat(0.0)}, compare.LOWER) == set()
-    assert compare.best_rows({"a": stat(0.831), "b": stat(0.829), "c": stat(0.9)}, compare.LOWER) == {"a", "b"}  # equal as shown
-    lines = compare.render_table({"a": {"x": stat(1.0)}, "b": {"x": stat(3.0)}}, [("x", "x", compare.HIGHER)])
+    assert best_rows({"a": stat(1.0), "b": stat(2.0), "c": None}, LOWER) == {"a"}
+    assert best_rows({"a": stat(1.0), "b": stat(2.0), "c": stat(2.0)}, HIGHER) == {"b", "c"}
+    assert best_rows({"a": stat(0.0), "b": stat(0.0)}, LOWER) == set()
+    assert best_rows({"a": stat(0.831), "b": stat(0.829), "c": stat(0.9)}, LOWER) == {"a", "b"}  # equal as shown
+    lines = render_table({"a": {"x": stat(1.0)}, "b": {"x": stat(3.0)}}, [("x", "x", HIGHER)])
     assert lines[2] == "| a | 1.00 [1.00, 1.00] |" and lines[3] == "| b | **3.00 [3.00, 3.00]** |"
 
 

@@ -39,7 +39,6 @@ CHECKPOINT_KEYS: dict[str, type] = {
 RESUME_KEYS: dict[str, type] = {"optimizer": dict, "torch_rng": torch.Tensor, "settings": dict}
 
 
-
 def save_checkpoint(path: Path, state: dict) -> None:
     """Write ``state`` to ``path`` atomically (to a .tmp file beside it, then renamed)."""
     tmp = path.with_name(path.name + ".tmp")

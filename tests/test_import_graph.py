@@ -3,7 +3,9 @@
 The graph is built from the source with `ast`: every `import` and `from ... import` anywhere in a module
 (inside functions, under TYPE_CHECKING, in try blocks) counts, resolved to the project module it names;
 a package's `__init__` is a module of its own. `from pkg import name` points at `pkg.name` when that is
-a module and at `pkg` otherwise.
+a module and at `pkg` otherwise. `import pkg.mod` points at `pkg.mod` only: that Python runs
+`pkg/__init__` first is not an edge (it would make every package whose `__init__` re-exports a
+submodule a cycle with it).
 """
 
 from __future__ import annotations

@@ -1,21 +1,17 @@
 """difflane: the paper's agent. Scene -> predictor -> optimizer (inference mode) -> first control.
 
-Two settings of the default agent are not the paper's, both measured on the tuning seeds
-5000-5039 (`python -m lanechange.evaluate --agents idm,difflane,difflane-single-start --episodes 40
---seed 5000`; the lane starts with beta 0.5 were ``DiffLaneAgent(beta=None)``; progress in m, idm
-543):
+Two settings of the default agent are not the paper's, both chosen on tuning seeds (the
+measurements: docs/design-notes.md, section agents/difflane.py):
     starts="lanes"       one solve per available lane in one batch, from the predicted decision and
                          from every other lane's vertex; the lowest final cost wins
                          (:func:`lanechange.planner.solve_lane_starts`, which says why). From the
                          predicted decision alone (the paper's Algorithm 1, ``starts="predicted"``)
-                         the solve almost never left the current lane: 538 m vs 595 m.
+                         the solve almost never left the current lane, and progressed less.
     beta=1.0             the solver's step size; the paper's 0.5 (the solver's inference default)
-                         converged in 56% of the solves within the 10 iterations, 1.0 in 99%, at
-                         the same progress (596 m). The Levenberg-Marquardt damping and the
+                         converges far less often within the 10 iterations, at the same
+                         progress. The Levenberg-Marquardt damping and the
                          step's acceptance test already keep each step from raising the cost.
 ``difflane-single-start`` is the paper's own setting (one start, beta 0.5), for comparison.
-These figures predate the efficiency term measured against the fastest candidate lane
-(:mod:`lanechange.planner.objective`), which took difflane on the same seeds from 605 to 668 m.
 
 Variants (the paper's ablations and baselines share this loop):
     decision_init=False  the optimizer starts from lane keeping instead of the predicted decision
@@ -32,8 +28,8 @@ Variants (the paper's ablations and baselines share this loop):
                          0.5 s ahead (registered as ``difflane-track``). The first control of a
                          solve that stops before converging is poorly determined (with the learned
                          weights lateral offsets are cheap, so it keeps the predictor's initial
-                         steering); the pursuit follows the plan's shape instead. Tuning seeds:
-                         622 m, against the first control's 596 m.
+                         steering); the pursuit follows the plan's shape instead (tuning-seed
+                         figures: docs/design-notes.md).
 
 The neighbours' predicted futures are anchored at their current state
 (:func:`lanechange.scene.anchor_predictions`) before they reach the optimizer.

@@ -130,7 +130,7 @@ TARGET_BASELINES = ("idm", "ppo", "il", "il-opt", "dipp")
 
 
 def target_lines(closed: dict[str, dict]) -> list[str]:
-    """The issue's target: difflane has the lowest collision rate and the highest progress among the
+    """The comparison target: difflane has the lowest collision rate and the highest progress among the
     baselines present, within its speeding bound. Stated as measured, met or not."""
     base = [n for n in TARGET_BASELINES if n in closed and closed[n]]
     if "difflane" not in closed or not closed["difflane"] or not base:

@@ -17,7 +17,7 @@ results.json schema (version 1):
      "results": {agent: {"episodes": [{"seed", "family", <metric>: value, ...}],
                          "aggregate": {<key>: {"mean", "ci95": [lo, hi], "n"}}}},
      "errors": [{"agent", "seed", "error"}]}
-Aggregate keys: see lanechange.metrics.AGGREGATE_KEYS (later issues add keys; agents may add
+Aggregate keys: see lanechange.metrics.AGGREGATE_KEYS (agents may add
 per-episode keys, which are aggregated too).
 """
 

@@ -60,11 +60,9 @@ def plan_collisions(traj: torch.Tensor, scene: Scene) -> torch.Tensor:
 
 def plan_off_route(traj: torch.Tensor, scene: Scene) -> torch.Tensor:
     """(B,) bool: at some step the plan is more than half a lane from every available lane centre
-    (the perpendicular distance to the centreline's nearest segment, as the planner measures it).
-
-    (A first version measured the distance to the nearest polyline *point*: with points 4 m apart
-    and lanes 4 m wide, a plan on a centreline midway between two points was already 2 m away, and
-    off route at any lateral offset.)"""
+    (the perpendicular distance to the centreline's nearest segment, as the planner measures it:
+    with centreline points 4 m apart, the nearest *point* would be up to 2 m off; see
+    docs/design-notes.md)."""
     from lanechange.planner.context import lateral_offsets
 
     offsets = lateral_offsets(traj[..., :2], scene.lanes).abs()  # (B, 3, T)

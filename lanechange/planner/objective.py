@@ -51,7 +51,7 @@ such as scipy's; :func:`objective_residuals` takes b; they are the same residual
 
 Binary and equality terms. The printed Eq. (17)-(18), ``max(0, b(b-1))`` and
 ``max(0, sum b - 1)``, only keep b in [0, 1] with sum <= 1, and since every soft cost is weighted
-by b they would let every b fall to 0. We implement the intent (DESIGN.md): a binary cost
+by b they would let every b fall to 0. We implement their intent: a binary cost
 ``w_bi * b (1 - b)`` per lane, zero only at b in {0, 1}, and a **two-sided** equality residual
 ``sqrt(w_eq) (sum(b) - 1)``, with the paper's w_bi = 10 and w_eq = 1000. Like Eq. (17) the binary
 cost is ``w_bi b (1 - b)`` itself, not its square: on the simplex ``sum_k b_k (1 - b_k) =
@@ -65,10 +65,9 @@ residual is 0 along its iterates; it matters for generic solvers of the residual
 
 Efficiency with per-lane speed limits (Eq. 16). The printed residual ``v_x - v_limit_k``, weighted
 by b_k, prices each lane by the distance to *its own* limit, so whenever the ego cannot reach every
-limit a lane with a lower limit looks cheaper: from 20 m/s the free 30 m/s lane cost more than a
-22 m/s lane behind a leader at 17.6 m/s (tuning seed signal 5001), and at a red light, which slows
-every lane alike, the plan moved into the slowest lane on approach and then missed the green
-behind slower traffic (signal 5001 and 5019). Here the term is two residuals per lane:
+limit a lane with a lower limit looks cheaper, and at a red light, which slows every lane alike,
+the plan moves into the slowest lane (the episodes: docs/design-notes.md). Here the term is two
+residuals per lane:
 ``sqrt(w_velo) (v_x - v_top)``, with v_top the highest limit among the candidate lanes, the same
 for every lane (lanes are ranked by the speed they allow), and the speeding hinge
 ``sqrt(w_velo) G max(0, v_x - v_limit_k)``, G = 4, so the plan's steady speed in lane k is
@@ -76,15 +75,14 @@ for every lane (lanes are ranked by the speed they allow), and the speeding hing
 8 m/s apart. While the light is red v_top is capped by :func:`red_light_speed_cap`, the highest
 constant speed the ego could hold over the horizon and still stop at ``RED_DECEL`` before the line.
 With one candidate lane, or equal limits, and no red light, the first residual is the paper's.
-Tuning seeds, difflane: mixed 5000-5039 605 -> 668 m (idm 543), signal 5000-5019 482 -> 570 m.
 
 Other choices, documented: the LV/NV velocity indicators xi of Eq. (9), (13) times the velocity
 difference are written as the equivalent hinges ``min(0, .)`` / ``max(0, .)`` (continuous); the
 distance gap dd is clamped at 0 (the printed ``1 / (dd^2 + eps^2)`` would *decrease* as vehicles
 overlap more).
 
-No passing through a vehicle (not in the paper, added after closed-loop failures on the testbed's
-tuning seeds): the paper's distance terms and the collision hinge are symmetric, so a plan whose
+No passing through a vehicle (not in the paper; the closed-loop episodes behind this and the
+choices below: docs/design-notes.md): the paper's distance terms and the collision hinge are symmetric, so a plan whose
 initial guess runs *through* a slow leader is pushed out in front of it by the Gauss-Newton step
 (accelerating into the leader) rather than back behind it. Two changes break the symmetry, both
 zero whenever the ego stays on its side: the current lane's LV distance residual adds
@@ -93,23 +91,20 @@ the sum of the two half-lengths); the collision hinge clamps the longitudinal of
 the ego's path now (ahead of it: ``PlannerContext.obs_side``) at 0 once the plan is past it, so
 inside the ellipse it pushes back or sideways, never through. A vehicle *behind* the ego in its
 path is left out of the collision hinge: it follows the ego and brakes for it, and its predicted
-future running into a braking ego made the plan dodge sideways off the road at red lights
-(tuning seed 5015). Both are limited to what is in the
-ego's lane now: a first version applied them to the adjacent lanes' LV / NV and to every agent,
-which forbade merging behind a vehicle that passes the ego and overtaking one before merging in
-front of it, and measurably cut lane changes on the tuning seeds. The ego's longitudinal velocity
-for lane k is its velocity along the lane's tangent at the ego, ``v_x = v cos(theta - theta_k)`` (an
-earlier ``v cos(theta)``, along the ego frame's x axis, made the speed terms hold the ego's current
-heading: with the small learned tracking weights the ego drifted off the road on tuning seed 5015),
+future running into a braking ego would make the plan dodge sideways. Both are limited to what is
+in the ego's lane now: applied to the adjacent lanes' LV / NV and to every agent, they would forbid
+merging behind a vehicle that passes the ego and overtaking one before merging in front of it. The
+ego's longitudinal velocity for lane k is its velocity along the lane's tangent at the ego,
+``v_x = v cos(theta - theta_k)`` (along the ego frame's x axis, the speed terms would hold the
+ego's current heading),
 the neighbours' is the x component of the finite-difference velocity of their predicted
 positions; tracking uses the perpendicular offset to the nearest centreline segment (the paper's x
 and y errors to the lane centre, with the reference point the foot of the perpendicular); the
 collision distance is measured in the ego frame's axes (the Frenet frame of a straight road); the
 red-light hinge is on the ego's front bumper x *plus its braking distance at 4 m/s^2* against the
-stop line minus a margin (on the position alone, the optimum of the 5 s horizon reached the line
-at 7.6 m/s as the horizon ended, from 10 m/s and 40 m out), with its corner smoothed over 0.5 m
-(a sharp hinge is blind until entered: the speed terms' full Gauss-Newton steps ran the plan far
-over the line, were rejected, and the solve stalled on tuning seed 5015). A lane that does not
+stop line minus a margin (on the position alone, a plan can reach the line at speed as the
+horizon ends), with its corner smoothed over 0.5 m (a sharp hinge is blind until entered, and full
+Gauss-Newton steps can then run the plan far over the line). A lane that does not
 exist contributes zeros (its b is held at 0 by the solver).
 """
 
@@ -188,9 +183,8 @@ class PlannerWeights(nn.Module):
     Constants (not learned): ``eps`` (m) of the LV/NV distance terms, ``gap_lon`` / ``gap_lat``
     (m) added to the half-sizes of ego and agent for the collision ellipse, ``stop_margin`` (m)
     kept before the stop line. ``gap_lat`` 0.9 puts the corners of two 5 x 2 m footprints inside
-    the ellipse ((5 / 7)^2 + (2 / 2.9)^2 < 1); at 0.5 the hinge was blind to an overlap near a
-    corner, and the ego hit a slow leader it was pulling out from behind (tuning seed slow-leader
-    5027).
+    the ellipse ((5 / 7)^2 + (2 / 2.9)^2 < 1), so the hinge sees an overlap near a corner (the
+    episode that showed it: docs/design-notes.md).
     """
 
     def __init__(

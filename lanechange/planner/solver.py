@@ -257,13 +257,9 @@ def decision_step(b: torch.Tensor, lane_cost: torch.Tensor, lane_mask: torch.Ten
     ``(1 - gamma)^n``. At gamma = 1 it is the exact minimiser, the cheapest lane of every step. The
     binary term's barrier ``2 w_bi (1 - gamma) (b_k - b_j)`` keeps the current majority lane of a
     step unless another is cheaper by more. (The conditional-gradient step alone, with the barrier
-    ``2 w_bi (b_k - b_j)``, changed lane later: on random test scene 2, :func:`solve_lane_starts`
-    ended at 224.3 against the 215.3 of scipy's least squares; with this step, at 217.3. Both
-    figures are from before the efficiency term was measured against the fastest lane's limit.)
-
-    (A variant that restricted the targets to sequences with at most one lane change over the
-    horizon raised compliance on random scenes but cost progress in closed loop, around stalled
-    vehicles above all: tuning seeds 5000-5039, 491 vs 532 m; it was dropped.)
+    ``2 w_bi (b_k - b_j)``, changes lane later and ends at higher costs; restricting the targets to
+    at most one lane change over the horizon costs progress in closed loop. Measurements:
+    docs/design-notes.md, section lanechange/planner/solver.py.)
     Returns the new b and the largest distance (B,) of any b(t) to its target vertex.
     """
     key = torch.where(lane_mask[:, None, :], lane_cost - (2 * (1 - gamma)) * w_bi * b, float("inf"))
@@ -397,9 +393,8 @@ def solve_lane_starts(
     cost is returned (a failed start never wins unless all fail). Why: from the predicted lane
     keeping, the first decision step sees the plan still in the current lane, where every other
     lane costs its full tracking error and its follower's speed penalty, so a lane change that the
-    objective prefers is never reached (tuning seed 5001: behind a leader at 10 m/s, the start in
-    the free faster lane ends at cost 355 against the lane keeping's 462; from the prediction the
-    solve never leaves the lane). Each solve steps the controls before the decisions, so a start's
+    objective prefers is never reached (an example episode: docs/design-notes.md). Each solve
+    steps the controls before the decisions, so a start's
     lane is tried by the controls before the decision step judges it.
 
     ``b_init`` is (B, 3). The returned ``b_init`` is the start that won.

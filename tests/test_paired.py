@@ -1,0 +1,50 @@
+"""lanechange.paired: per-seed differences between two evaluations, and its refusals."""
+
+import json
+
+import pytest
+from cli_checks import refusal
+
+from lanechange import paired
+
+
+def _results(path, agent, progress, collision):
+    episodes = [{"seed": 100 + i, "progress_m": p, "collision": c} for i, (p, c) in enumerate(zip(progress, collision, strict=True))]
+    path.write_text(json.dumps({"results": {agent: {"episodes": episodes}}}))
+    return f"{path}:{agent}"
+
+
+def test_a_shift_on_every_seed_is_real_and_noise_around_zero_is_not(tmp_path):
+    rng = [3.0, -2.0, 1.0, -1.0, 2.0, -3.0, 0.5, -0.5, 1.5, -1.5] * 3
+    a = _results(tmp_path / "a.json", "x", [500.0 + 10 * i for i in range(30)], [0] * 30)
+    b = _results(tmp_path / "b.json", "x", [510.0 + 10 * i + r for i, r in enumerate(rng)], [int(i == 4) for i in range(30)])
+    (_, sa), (_, sb) = paired.load_side(a), paired.load_side(b)
+    out = paired.compare_sides(sa, sb, ("progress_m", "collision"))
+    progress, collision = out["metrics"]["progress_m"], out["metrics"]["collision"]
+    assert out["seeds"] == 30 and not out["identical"]
+    assert progress["diff"] == pytest.approx(10.0) and progress["real"] and progress["ci95"][0] > 8 and progress["ci95"][1] < 12
+    assert not collision["real"] and collision["ci95"][0] <= 0 <= collision["ci95"][1]
+
+
+def test_identical_evaluations_differ_by_exactly_zero(tmp_path):
+    a = _results(tmp_path / "a.json", "x", [500.0, 620.0, 580.0], [0, 1, 0])
+    out = paired.compare_sides(paired.load_side(a)[1], paired.load_side(a)[1], ("progress_m",))
+    assert out["identical"] and out["metrics"]["progress_m"]["diff"] == 0 and out["metrics"]["progress_m"]["ci95"] == [0, 0]
+
+
+def test_only_shared_seeds_are_paired(tmp_path):
+    a = _results(tmp_path / "a.json", "x", [500.0, 600.0, 700.0], [0, 0, 0])
+    b = json.loads((tmp_path / "a.json").read_text())
+    b["results"]["x"]["episodes"] = b["results"]["x"]["episodes"][1:]
+    (tmp_path / "b.json").write_text(json.dumps(b))
+    out = paired.compare_sides(paired.load_side(a)[1], paired.load_side(f"{tmp_path / 'b.json'}:x")[1], ("progress_m",))
+    assert out["seeds"] == 2 and out["identical"]
+
+
+def test_bad_sides_are_one_line(tmp_path):
+    a = _results(tmp_path / "a.json", "x", [500.0], [0])
+    assert "RESULTS_JSON:AGENT" in refusal(paired.main, ["nocolon", a])
+    assert "no results file" in refusal(paired.main, [f"{tmp_path / 'missing.json'}:x", a])
+    assert "no episodes of agent 'y'" in refusal(paired.main, [f"{tmp_path / 'a.json'}:y", a])
+    (tmp_path / "bad.json").write_text("{not json")
+    assert "not a readable results.json" in refusal(paired.main, [f"{tmp_path / 'bad.json'}:x", a])

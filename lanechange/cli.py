@@ -14,9 +14,27 @@ from typing import Any, NoReturn
 from lanechange.errors import CleanFailure, UsageError, UserError
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with each option's default appended by argparse, ``(default: X)``; options whose
+    default is None or a flag's False show none (their help says what happens without them)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.default is None or action.default is False:
+            return action.help or ""
+        return super()._get_help_string(action)
+
+
+class RawHelpFormatter(argparse.RawDescriptionHelpFormatter, HelpFormatter):
+    """:class:`HelpFormatter` that keeps the description and epilog as written (e.g. a table of keys)."""
+
+
 class ArgumentParser(argparse.ArgumentParser):
     """argparse with one-line errors: ``error: argument --fps: must be a positive number, got '0'``
-    on stderr and exit code 2, with no usage block before it (``--help`` still prints the usage)."""
+    on stderr and exit code 2, with no usage block before it (``--help`` still prints the usage).
+    ``--help`` shows every default through :class:`HelpFormatter` (help texts do not repeat them)."""
+
+    def __init__(self, *args: Any, formatter_class: type[argparse.HelpFormatter] = HelpFormatter, **kwargs: Any) -> None:
+        super().__init__(*args, formatter_class=formatter_class, **kwargs)
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"error: {message} (see {self.prog} --help)\n")

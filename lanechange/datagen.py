@@ -154,15 +154,15 @@ def build_parser() -> argparse.ArgumentParser:
     from envs import SCENARIOS
 
     p = ArgumentParser(prog="python -m lanechange.datagen", description="Record expert (idm) demonstrations as Scene shards.")
-    p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
-    p.add_argument("--episodes", type=positive_int, default=200, help="episodes; default 200")
-    p.add_argument("--seed", type=seed_value, default=0, help="first episode seed; default 0")
-    p.add_argument("--out", default="data/synth", help="dataset folder; default data/synth")
-    p.add_argument("--workers", type=positive_int, default=1, help="parallel processes (at most one per CPU and shard); default 1")
-    p.add_argument("--stride", type=positive_int, default=5, help="policy steps between samples of an episode; default 5 (0.5 s)")
-    p.add_argument("--episodes-per-shard", type=positive_int, default=10, help="episodes per shard file; default 10")
+    p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)})")
+    p.add_argument("--episodes", type=positive_int, default=200, help="episodes")
+    p.add_argument("--seed", type=seed_value, default=0, help="first episode seed")
+    p.add_argument("--out", default="data/synth", help="dataset folder")
+    p.add_argument("--workers", type=positive_int, default=1, help="parallel processes (at most one per CPU and shard)")
+    p.add_argument("--stride", type=positive_int, default=5, help="policy steps (0.1 s each) between samples of an episode")
+    p.add_argument("--episodes-per-shard", type=positive_int, default=10, help="episodes per shard file")
     p.add_argument(
-        "--val-fraction", type=fraction_below_one, default=0.1, help="share of shards (whole episodes) for validation; default 0.1"
+        "--val-fraction", type=fraction_below_one, default=0.1, help="share of shards (whole episodes) for validation"
     )
     p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides")
     return p

@@ -87,13 +87,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--agents",
         default="idm",
-        help=f"comma-separated agent names ({', '.join(AGENTS)}) or your own MODULE:CLASS[{{JSON kwargs}}]; default idm",
+        help=f"comma-separated agent names ({', '.join(AGENTS)}) or your own MODULE:CLASS[{{JSON kwargs}}]",
     )
-    p.add_argument("--scenario", default="mixed", help=f"scenario name ({', '.join(SCENARIOS)}) or gymnasium id; default mixed")
-    p.add_argument("--episodes", type=positive_int, default=50, help="episodes per agent (seeds SEED .. SEED+EPISODES-1); default 50")
-    p.add_argument("--seed", type=seed_value, default=1000, help="first episode seed; default 1000")
-    p.add_argument("--out", default="results/eval", help="output directory; default results/eval")
-    p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes (at most one per CPU and episode); default 1")
+    p.add_argument("--scenario", default="mixed", help=f"scenario name ({', '.join(SCENARIOS)}) or gymnasium id")
+    p.add_argument("--episodes", type=positive_int, default=50, help="episodes per agent (seeds SEED .. SEED+EPISODES-1)")
+    p.add_argument("--seed", type=seed_value, default=1000, help="first episode seed")
+    p.add_argument("--out", default="results/eval", help="output directory")
+    p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes (at most one per CPU and episode)")
     p.add_argument("--scenario-config", default=None, help="JSON object overriding scenario config keys, e.g. '{\"lanes_count\": 4}'")
     p.add_argument(
         "--checkpoint",
@@ -102,8 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--open-loop", action="store_true", help="evaluate plans against held-out expert data (--data) instead of driving")
     p.add_argument("--no-verify", action="store_true", help="--open-loop: skip the dataset's content-hash check (every other check stays)")
-    p.add_argument("--data", default="data/synth/val", help="held-out split for --open-loop; default data/synth/val")
-    p.add_argument("--batch-size", type=positive_int, default=32, help="batch size for --open-loop; default 32")
+    p.add_argument("--data", default="data/synth/val", help="held-out split for --open-loop")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="batch size for --open-loop")
     p.add_argument(
         "--report-from",
         metavar="DIR",

@@ -266,18 +266,18 @@ def check_steps(batch_size: int, n_train: int, folder: Path) -> None:
 
 def build_parser() -> ArgumentParser:
     p = ArgumentParser(prog="python -m lanechange.train", description="Pretrain the predictor, then train it jointly with the optimizer.")
-    p.add_argument("--config", default="small", help=f"model size ({', '.join(CONFIGS)}); default small")
-    p.add_argument("--data", default="data/synth", help="dataset folder with train/ and val/ (from lanechange.datagen); default data/synth")
+    p.add_argument("--config", default="small", choices=list(CONFIGS), help="model size")
+    p.add_argument("--data", default="data/synth", help="dataset folder with train/ and val/ (from lanechange.datagen)")
     p.add_argument("--no-verify", action="store_true", help="skip the dataset's content-hash check (every other check stays)")
     p.add_argument("--out", required=True, help="run folder (checkpoint.pt, TensorBoard logs, history.json)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.add_argument(
-        "--epochs", type=positive_int, default=20, help="total epochs; default 20 (as in the paper); may grow on --resume (see the docs)"
+        "--epochs", type=positive_int, default=20, help="total epochs (the paper: 20); may grow on --resume (see the docs)"
     )
-    p.add_argument("--pretrain-epochs", type=nonnegative_int, default=3, help="epochs of pretraining first, at most --epochs; default 3")
-    p.add_argument("--batch-size", type=positive_int, default=32, help="at most the number of training samples; default 32")
-    p.add_argument("--lr", type=positive_float, default=2e-4, help="Adam learning rate; default 2e-4")
-    p.add_argument("--seed", type=seed_value, default=0, help="default 0")
+    p.add_argument("--pretrain-epochs", type=nonnegative_int, default=3, help="epochs of pretraining first, at most --epochs")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="at most the number of training samples")
+    p.add_argument("--lr", type=positive_float, default=2e-4, help="Adam learning rate")
+    p.add_argument("--seed", type=seed_value, default=0, help="seeds torch (the initial weights) and the batch order")
     p.add_argument("--max-train-batches", type=positive_int, default=None, help="cap batches per epoch (quick runs)")
     p.add_argument("--max-val-batches", type=positive_int, default=None, help="cap validation batches")
     p.add_argument("--threads", type=thread_count, default=None, help="torch threads (default: torch's choice); not compared on --resume")
@@ -292,8 +292,6 @@ def build_parser() -> ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.config not in CONFIGS:
-        raise UsageError(f"unknown config '{args.config}'; valid: {', '.join(CONFIGS)}")
     if not args.imitation_only and args.pretrain_epochs > args.epochs:
         raise UsageError(f"--pretrain-epochs {args.pretrain_epochs} is more than --epochs {args.epochs}")
     if args.export:

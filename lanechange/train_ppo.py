@@ -424,28 +424,28 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train the PPO baseline (stable-baselines3, MlpPolicy) on the discrete-action testbed.",
         epilog=f"Training episodes draw scenario seeds in [0, {TRAIN_SEED_LIMIT}); evaluation seeds are >= {TRAIN_SEED_LIMIT}.",
     )
-    p.add_argument("--scenario", default="mixed", help=f"scenario name ({', '.join(SCENARIOS)}) or gymnasium id; default mixed")
+    p.add_argument("--scenario", default="mixed", help=f"scenario name ({', '.join(SCENARIOS)}) or gymnasium id")
     p.add_argument(
         "--timesteps", type=positive_int, required=True, help="total env steps to train (with --resume: the total, steps done included)"
     )
     p.add_argument("--out", required=True, help="run folder: checkpoints/, tb/, monitor/, episodes.csv, learning_curve.csv/.png, run.json")
-    p.add_argument("--envs", type=positive_int, default=2, help="parallel sub-envs (SubprocVecEnv processes; 1 runs in-process); default 2")
+    p.add_argument("--envs", type=positive_int, default=2, help="parallel sub-envs (SubprocVecEnv processes; 1 runs in-process)")
     p.add_argument(
-        "--seed", type=seed_value, default=0, help="sub-env RANK draws its episode seeds from SEED + RANK; also seeds torch; default 0"
+        "--seed", type=seed_value, default=0, help="sub-env RANK draws its episode seeds from SEED + RANK; also seeds torch"
     )
     p.add_argument("--export", default=None, help="at the end, write the final model here (SB3 zip) with a provenance .json beside it")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in OUT/checkpoints (same settings)")
     p.add_argument("--scenario-config", default=None, help="JSON object overriding scenario config keys, e.g. '{\"duration\": 10}'")
     p.add_argument(
-        "--checkpoint-freq", type=positive_int, default=50_000, help="save a checkpoint at least this many steps apart; default 50000"
+        "--checkpoint-freq", type=positive_int, default=50_000, help="save a checkpoint at least this many steps apart"
     )
-    p.add_argument("--n-steps", type=int_at_least_2, default=512, help="PPO rollout length per sub-env; default 512")
-    p.add_argument("--batch-size", type=int_at_least_2, default=64, help="PPO minibatch size; default 64")
-    p.add_argument("--n-epochs", type=positive_int, default=10, help="PPO epochs per rollout; default 10")
-    p.add_argument("--learning-rate", type=positive_float, default=5e-4, help="Adam learning rate; default 5e-4")
-    p.add_argument("--gamma", type=discount, default=0.98, help="discount per 0.1 s policy step (0.98: a ~5 s horizon); default 0.98")
+    p.add_argument("--n-steps", type=int_at_least_2, default=512, help="PPO rollout length per sub-env")
+    p.add_argument("--batch-size", type=int_at_least_2, default=64, help="PPO minibatch size")
+    p.add_argument("--n-epochs", type=positive_int, default=10, help="PPO epochs per rollout")
+    p.add_argument("--learning-rate", type=positive_float, default=5e-4, help="Adam learning rate")
+    p.add_argument("--gamma", type=discount, default=0.98, help="discount per 0.1 s policy step (0.98: a ~5 s horizon)")
     p.add_argument(
-        "--net-arch", type=layer_sizes, default="256,256", help="hidden layer sizes of the policy and value MLPs; default 256,256"
+        "--net-arch", type=layer_sizes, default="256,256", help="hidden layer sizes of the policy and value MLPs"
     )
     return p
 

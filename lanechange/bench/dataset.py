@@ -31,8 +31,8 @@ VAL_EVERY = 10  # every tenth shard goes to val, as datagen's default --val-frac
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--size-mb", type=positive_float, default=64.0, help="size of the synthetic dataset's shard files, MB; default 64")
-    p.add_argument("--repeats", type=positive_int, default=3, help="timed repetitions of each measurement (median reported); default 3")
+    p.add_argument("--size-mb", type=positive_float, default=64.0, help="size of the synthetic dataset's shard files, MB")
+    p.add_argument("--repeats", type=positive_int, default=3, help="timed repetitions of each measurement (median reported)")
 
 
 def _states(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:

@@ -15,9 +15,9 @@ from lanechange.cli import positive_int, seed_value
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--steps", type=positive_int, default=300, help="policy steps per run; default 300")
-    p.add_argument("--repeats", type=positive_int, default=3, help="runs per scenario (median reported); default 3")
-    p.add_argument("--seed", type=seed_value, default=0, help="first seed; default 0")
+    p.add_argument("--steps", type=positive_int, default=300, help="policy steps per run")
+    p.add_argument("--repeats", type=positive_int, default=3, help="runs per scenario (median reported)")
+    p.add_argument("--seed", type=seed_value, default=0, help="first seed")
 
 
 def _steps_per_second(env, act, steps: int, seed: int) -> float:

@@ -7,7 +7,7 @@ import importlib
 import io
 import runpy
 import sys
-from contextlib import redirect_stderr
+from contextlib import redirect_stderr, redirect_stdout
 from unittest import mock
 
 import pytest
@@ -69,7 +69,7 @@ def test_every_typed_argument_has_its_bad_values_here(which):
     _module(which).add_arguments(parser)
     typed = {a.option_strings[0]: a.type for a in parser._actions if a.type is not None}
     assert all(t not in (int, float) for t in typed.values()), typed  # plain int/float would take 0 and -1
-    numeric = {opt for opt, t in typed.items() if t.__name__ not in ("model_file", "scenario_name")}
+    numeric = {opt for opt, t in typed.items() if t.__name__ not in ("difflane_model", "scenario_name")}
     assert numeric == set(BAD_NUMBERS[which])
 
 
@@ -92,6 +92,21 @@ def test_a_missing_or_directory_checkpoint_is_refused_before_any_work(tmp_path):
             assert line.startswith("error: argument --checkpoint:") and f"'{path}'" in line and why in line, line
         line = refusal(bench_main, ["agent", "--scenario", "nowhere"])
         assert line.startswith("error: argument --scenario: unknown scenario 'nowhere'"), line
+
+
+def test_checkpoint_takes_a_bare_path_or_difflane_equals_path_and_refuses_another_agent(tmp_path):
+    model = tmp_path / "model.pt"
+    model.write_bytes(b"x")  # what is in it is checked when the agent loads it
+    for spec in (str(model), f"difflane={model}"):
+        with mock.patch.object(_module("agent"), "run", return_value={}) as run, redirect_stdout(io.StringIO()):
+            assert bench_main(["agent", "--checkpoint", spec]) == 0
+        assert run.call_args.args[0].checkpoint == str(model)
+    with _no_run("agent"):
+        line = refusal(bench_main, ["agent", "--checkpoint", f"ppo={model}"])
+        assert line.startswith("error: argument --checkpoint:") and "difflane only" in line and f"ppo={model}" in line, line
+        line = refusal(bench_main, ["agent", "--checkpoint", f"difflane={tmp_path / 'nope.pt'}"])
+        assert "no model file" in line and "nope.pt" in line, line
+        assert "needs a PATH" in refusal(bench_main, ["agent", "--checkpoint", "difflane="])
 
 
 def test_unknown_subcommands_and_options_are_one_line():

@@ -29,6 +29,19 @@ def model_file(text: str) -> str:
     return text
 
 
+def difflane_model(text: str) -> str:
+    """argparse type for ``--checkpoint``: PATH or ``difflane=PATH`` (the one agent this benchmark times,
+    in evaluate's AGENT=PATH form), the path checked by :func:`model_file`."""
+    name, sep, path = text.partition("=")
+    if sep and not Path(text).is_file():
+        if name.strip() != "difflane":
+            raise argparse.ArgumentTypeError(f"this benchmark times difflane only; AGENT=PATH must name difflane, got {text!r}")
+        if not path.strip():
+            raise argparse.ArgumentTypeError(f"difflane=PATH needs a PATH, got {text!r}")
+        text = path.strip()
+    return model_file(text)
+
+
 def scenario_name(text: str) -> str:
     """argparse type: a scenario name or gymnasium id."""
     from envs import scenario_id
@@ -41,11 +54,16 @@ def scenario_name(text: str) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", type=model_file, default=None, help="difflane model (default: the shipped one in models/)")
-    p.add_argument("--steps", type=positive_int, default=100, help="closed-loop steps timed; default 100")
-    p.add_argument("--scenario", type=scenario_name, default="mixed", help="scenario; default mixed")
-    p.add_argument("--seed", type=seed_value, default=0, help="default 0")
-    p.add_argument("--threads", type=thread_count, default=1, help="torch threads; default 1")
+    p.add_argument(
+        "--checkpoint",
+        type=difflane_model,
+        default=None,
+        help="difflane's model file, PATH or difflane=PATH (default: the shipped one in models/)",
+    )
+    p.add_argument("--steps", type=positive_int, default=100, help="closed-loop steps timed")
+    p.add_argument("--scenario", type=scenario_name, default="mixed", help="scenario name or gymnasium id")
+    p.add_argument("--seed", type=seed_value, default=0, help="first episode seed")
+    p.add_argument("--threads", type=thread_count, default=1, help="torch threads")
 
 
 def run(args: argparse.Namespace) -> dict:

@@ -1,8 +1,14 @@
 """The comparison report: every row (agent) on the same seeds, tables that mirror the paper, plots.
 
     python -m lanechange.compare --preset paper --episodes N --seed S --out results/compare [--workers 2]
-        [--scenario mixed] [--scenario-config JSON] [--agents A,B] [--data data/synth/val]
+        [--scenario mixed] [--scenario-config JSON] [--extra-agents A,B] [--data data/synth/val]
         [--checkpoint AGENT=PATH,...] [--video] [--video-agents difflane,dipp]
+    python -m lanechange.compare --agents A,B[,...] --episodes N --out results/mine [...]
+
+The rows: ``--preset``'s (paper by default), then ``--extra-agents`` not already among them. ``--agents``
+names every row itself, as in lanechange.evaluate and lanechange.play: it replaces the preset, and
+giving both ``--agents`` and ``--preset`` is refused (``--extra-agents`` adds rows to a preset);
+``--extra-agents`` may follow ``--agents`` too.
 
 Writes into OUT:
     results.json      the closed-loop harness's document (lanechange.evaluate's schema, every row),
@@ -102,27 +108,44 @@ DATAGEN_COMMAND = "python -m lanechange.datagen --scenario mixed --episodes 300 
 
 
 # ---------------------------------------------------------------------------------------- rows
-def resolve_rows(preset: str | None, extra: str | None) -> list[str]:
-    """The preset's rows, then the extra agents not already in it; unknown names list the valid ones,
-    and a name given twice in ``extra`` is refused."""
-    from agents import check_agent_name
-    from lanechange.errors import UserError
+DEFAULT_PRESET = "paper"
 
+
+def resolve_rows(preset: str | None, extra: str | None, agents: str | None = None) -> list[str]:
+    """The rows: ``agents`` (every row, in order) or else the preset's, then the ``extra`` agents not
+    already among them; unknown names list the valid ones, and a name given twice in ``agents`` or
+    ``extra`` is refused."""
     rows: list[str] = []
-    if preset:
+    if agents is not None:
+        if preset:
+            raise UsageError(
+                f"--agents names every row and replaces --preset {preset}; give one of them (--extra-agents adds rows to a preset)"
+            )
+        rows = _checked_agents(agents, "--agents")
+    elif preset:
         if preset not in PRESETS:
             raise UsageError(f"unknown preset '{preset}'; valid: {', '.join(PRESETS)}")
         rows = list(PRESETS[preset])
-    for name in agent_list(extra or "", "--agents"):
-        try:
-            check_agent_name(name)  # a built-in name, or a third-party MODULE:CLASS spec
-        except UserError as exc:
-            raise UsageError(str(exc)) from None
+    for name in _checked_agents(extra or "", "--extra-agents"):
         if name not in rows:
             rows.append(name)
     if not rows:
-        raise UsageError(f"no rows: give --preset ({', '.join(PRESETS)}) and/or --agents")
+        raise UsageError(f"no rows: give --preset ({', '.join(PRESETS)}), --agents and/or --extra-agents")
     return rows
+
+
+def _checked_agents(text: str, what: str) -> list[str]:
+    """``agent_list(text)``, each name built in or a third-party MODULE:CLASS spec that resolves."""
+    from agents import check_agent_name
+    from lanechange.errors import UserError
+
+    names = agent_list(text, what)
+    for name in names:
+        try:
+            check_agent_name(name)
+        except UserError as exc:
+            raise UsageError(str(exc)) from None
+    return names
 
 
 # ---------------------------------------------------------------------------------------- tables
@@ -338,28 +361,32 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run every row on the same seeds; write results.json, report.md (Tables II-V), plots and optionally a video.",
     )
     p.add_argument(
-        "--preset", default="paper", help="row set (" + "; ".join(f"{k}: {', '.join(v)}" for k, v in PRESETS.items()) + "); default paper"
+        "--preset",
+        default=None,
+        help="row set ("
+        + "; ".join(f"{k}: {', '.join(v)}" for k, v in PRESETS.items())
+        + f"), '' for none (default: {DEFAULT_PRESET}, unless --agents is given)",
     )
-    p.add_argument("--agents", default=None, help=f"extra rows after the preset's ({', '.join(AGENTS)}, or MODULE:CLASS[{{JSON kwargs}}])")
-    p.add_argument(
-        "--episodes", type=positive_int, default=20, help="closed-loop episodes per row (seeds SEED .. SEED+EPISODES-1); default 20"
-    )
-    p.add_argument("--seed", type=seed_value, default=100000, help="first episode seed; default 100000 (never used for training)")
-    p.add_argument("--out", default="results/compare", help="output directory; default results/compare")
-    p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes for the closed loop; default 1")
-    p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
+    agents = f"{', '.join(AGENTS)}, or MODULE:CLASS[{{JSON kwargs}}]"
+    p.add_argument("--agents", default=None, help=f"comma-separated: every row, in place of the preset's ({agents})")
+    p.add_argument("--extra-agents", default=None, help=f"comma-separated rows after the preset's (or --agents') ({agents})")
+    p.add_argument("--episodes", type=positive_int, default=20, help="closed-loop episodes per row (seeds SEED .. SEED+EPISODES-1)")
+    p.add_argument("--seed", type=seed_value, default=100000, help="first episode seed (never used for training)")
+    p.add_argument("--out", default="results/compare", help="output directory")
+    p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes for the closed loop")
+    p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)})")
     p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides, e.g. '{\"duration\": 10.0}'")
     p.add_argument("--checkpoint", default=None, help="model files: PATH for every learned row, or AGENT=PATH[,AGENT=PATH]")
     p.add_argument("--no-verify", action="store_true", help="skip the --data content-hash check (every other check stays)")
-    p.add_argument("--data", default="data/synth/val", help="held-out split for Table II (skipped when missing); default data/synth/val")
-    p.add_argument("--batch-size", type=positive_int, default=32, help="open-loop batch size; default 32")
+    p.add_argument("--data", default="data/synth/val", help="held-out split for Table II (skipped when missing)")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="open-loop batch size")
     p.add_argument("--max-open-loop-batches", type=positive_int, default=None, help="cap on open-loop batches per row (default: all)")
-    p.add_argument("--fig3-seed", type=seed_value, default=None, help="seed of the Fig. 3 scene; default --seed")
-    p.add_argument("--fig3-step", type=nonnegative_int, default=30, help="policy step (idm driving) of the Fig. 3 scene; default 30 (3 s)")
+    p.add_argument("--fig3-seed", type=seed_value, default=None, help="seed of the Fig. 3 scene (default: --seed)")
+    p.add_argument("--fig3-step", type=nonnegative_int, default=30, help="policy step (0.1 s each, idm driving) of the Fig. 3 scene")
     p.add_argument("--video", action="store_true", help="also write a side-by-side mp4 of one seed for --video-agents")
-    p.add_argument("--video-agents", default="difflane,dipp", help="agents of the video; default difflane,dipp")
-    p.add_argument("--video-seed", type=seed_value, default=None, help="seed of the video; default --seed")
-    p.add_argument("--threads", type=thread_count, default=1, help="torch threads of the main process (open loop, Fig. 3); default 1")
+    p.add_argument("--video-agents", default="difflane,dipp", help="agents of the video")
+    p.add_argument("--video-seed", type=seed_value, default=None, help="seed of the video (default: --seed)")
+    p.add_argument("--threads", type=thread_count, default=1, help="torch threads of the main process (open loop, Fig. 3)")
     return p
 
 
@@ -370,7 +397,8 @@ def main(argv: list[str] | None = None) -> int:
     from envs import make_env, scenario_id
     from lanechange.errors import UserError
 
-    rows = resolve_rows(args.preset, args.agents)
+    preset = args.preset if args.preset is not None else (DEFAULT_PRESET if args.agents is None else None)
+    rows = resolve_rows(preset, args.extra_agents, args.agents)
     video_agents = agent_list(args.video_agents, "--video-agents") if args.video else []
     if args.video and not video_agents:
         raise UsageError("--video needs at least one agent in --video-agents")
@@ -410,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     timing["closed_loop_s"] = time.perf_counter() - t
     timing["resumed_episodes"] = doc.pop("resumed_episodes", 0)
-    doc["preset"] = args.preset
+    doc["preset"] = preset or ""  # "" where --agents named the rows
 
     # Table II: open loop on held-out data, for the rows that plan on a Scene batch
     t = time.perf_counter()

@@ -156,9 +156,10 @@ def test_evaluate_refuses_an_agent_given_twice(tmp_path):
 
 
 def test_compare_refuses_an_agent_given_twice(tmp_path):
-    assert "--agents names il more than once" in refusal(
-        compare.main, ["--preset", "quick", "--agents", "il,il", "--out", str(tmp_path / "o")]
+    assert "--extra-agents names il more than once" in refusal(
+        compare.main, ["--preset", "quick", "--extra-agents", "il,il", "--out", str(tmp_path / "o")]
     )
+    assert "--agents names il more than once" in refusal(compare.main, ["--agents", "il,idm,il", "--out", str(tmp_path / "o")])
     line = refusal(compare.main, ["--preset", "quick", "--video", "--video-agents", "dipp,dipp", "--out", str(tmp_path / "o")])
     assert "--video-agents names dipp more than once" in line
     assert not (tmp_path / "o").exists()

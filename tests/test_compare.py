@@ -1,4 +1,4 @@
-"""lanechange.compare: one run of the quick preset plus il / il-opt on tiny models trained here, with
+"""lanechange.compare: one run of the quick preset plus il / il-opt (--extra-agents) on tiny models trained here, with
 short episodes and one crashing episode; and the bad-input messages."""
 
 import json
@@ -48,7 +48,7 @@ def report(models, tmp_path_factory):
             [
                 "--preset",
                 "quick",
-                "--agents",
+                "--extra-agents",
                 "il,il-opt",
                 "--episodes",
                 "2",
@@ -171,19 +171,50 @@ def test_unknown_preset_or_agent_lists_the_valid_ones():
     with pytest.raises(UsageError, match="unknown preset 'nope'; valid: paper, quick"):
         compare.main(["--preset", "nope"])
     with pytest.raises(UsageError, match="unknown agent 'robot'; valid: idm, difflane"):
-        compare.main(["--preset", "quick", "--agents", "robot"])
+        compare.main(["--preset", "quick", "--extra-agents", "robot"])
+    with pytest.raises(UsageError, match="unknown agent 'robot'; valid: idm, difflane"):
+        compare.main(["--agents", "idm,robot"])
 
 
 def test_every_missing_model_is_named_with_its_command_before_anything_runs(tmp_path):
     nowhere = tmp_path / "none"
     spec = ",".join(f"{a}={nowhere}/{a}.pt" for a in ("ppo", "il", "dipp", "difflane"))
     with pytest.raises(UsageError) as err:
-        compare.main(["--preset", "quick", "--agents", "ppo,il", "--checkpoint", spec, "--out", str(tmp_path / "o")])
+        compare.main(["--preset", "quick", "--extra-agents", "ppo,il", "--checkpoint", spec, "--out", str(tmp_path / "o")])
     msg = str(err.value)
     assert "4 row(s) cannot be built; nothing was run" in msg
     for cmd in ("lanechange.train_ppo", "--imitation-only", "lanechange.train --config small"):
         assert cmd in msg
     assert all(f"  {a}: " in msg for a in ("ppo", "il", "dipp", "difflane"))
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, rows",
+    [
+        ([], compare.PRESETS["paper"]),
+        (["--preset", "quick", "--extra-agents", "il,idm"], ["idm", "dipp", "difflane", "il"]),
+        (["--agents", "il,idm"], ["il", "idm"]),  # every row, in this order; no preset
+        (["--preset", "", "--agents", "il"], ["il"]),
+        (["--agents", "il", "--extra-agents", "idm,il"], ["il", "idm"]),
+    ],
+)
+def test_agents_names_every_row_and_extra_agents_adds_rows(monkeypatch, tmp_path, argv, rows):
+    built = []
+
+    def stop(names, checkpoints, what="agent"):
+        built.append(names)
+        raise UsageError("stopped before building")
+
+    monkeypatch.setattr(compare, "build_agents", stop)
+    with pytest.raises(UsageError, match="stopped before building"):
+        compare.main([*argv, "--out", str(tmp_path / "o")])
+    assert built == [rows] and not (tmp_path / "o").exists()
+
+
+def test_agents_with_a_preset_is_refused_pointing_at_extra_agents(tmp_path):
+    with pytest.raises(UsageError, match="--agents names every row and replaces --preset quick.*--extra-agents adds rows"):
+        compare.main(["--preset", "quick", "--agents", "il", "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
 
 

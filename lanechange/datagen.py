@@ -161,9 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=positive_int, default=1, help="parallel processes (at most one per CPU and shard)")
     p.add_argument("--stride", type=positive_int, default=5, help="policy steps (0.1 s each) between samples of an episode")
     p.add_argument("--episodes-per-shard", type=positive_int, default=10, help="episodes per shard file")
-    p.add_argument(
-        "--val-fraction", type=fraction_below_one, default=0.1, help="share of shards (whole episodes) for validation"
-    )
+    p.add_argument("--val-fraction", type=fraction_below_one, default=0.1, help="share of shards (whole episodes) for validation")
     p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides")
     return p
 

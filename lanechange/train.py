@@ -271,9 +271,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--no-verify", action="store_true", help="skip the dataset's content-hash check (every other check stays)")
     p.add_argument("--out", required=True, help="run folder (checkpoint.pt, TensorBoard logs, history.json)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
-    p.add_argument(
-        "--epochs", type=positive_int, default=20, help="total epochs (the paper: 20); may grow on --resume (see the docs)"
-    )
+    p.add_argument("--epochs", type=positive_int, default=20, help="total epochs (the paper: 20); may grow on --resume (see the docs)")
     p.add_argument("--pretrain-epochs", type=nonnegative_int, default=3, help="epochs of pretraining first, at most --epochs")
     p.add_argument("--batch-size", type=positive_int, default=32, help="at most the number of training samples")
     p.add_argument("--lr", type=positive_float, default=2e-4, help="Adam learning rate")

@@ -430,23 +430,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", required=True, help="run folder: checkpoints/, tb/, monitor/, episodes.csv, learning_curve.csv/.png, run.json")
     p.add_argument("--envs", type=positive_int, default=2, help="parallel sub-envs (SubprocVecEnv processes; 1 runs in-process)")
-    p.add_argument(
-        "--seed", type=seed_value, default=0, help="sub-env RANK draws its episode seeds from SEED + RANK; also seeds torch"
-    )
+    p.add_argument("--seed", type=seed_value, default=0, help="sub-env RANK draws its episode seeds from SEED + RANK; also seeds torch")
     p.add_argument("--export", default=None, help="at the end, write the final model here (SB3 zip) with a provenance .json beside it")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in OUT/checkpoints (same settings)")
     p.add_argument("--scenario-config", default=None, help="JSON object overriding scenario config keys, e.g. '{\"duration\": 10}'")
-    p.add_argument(
-        "--checkpoint-freq", type=positive_int, default=50_000, help="save a checkpoint at least this many steps apart"
-    )
+    p.add_argument("--checkpoint-freq", type=positive_int, default=50_000, help="save a checkpoint at least this many steps apart")
     p.add_argument("--n-steps", type=int_at_least_2, default=512, help="PPO rollout length per sub-env")
     p.add_argument("--batch-size", type=int_at_least_2, default=64, help="PPO minibatch size")
     p.add_argument("--n-epochs", type=positive_int, default=10, help="PPO epochs per rollout")
     p.add_argument("--learning-rate", type=positive_float, default=5e-4, help="Adam learning rate")
     p.add_argument("--gamma", type=discount, default=0.98, help="discount per 0.1 s policy step (0.98: a ~5 s horizon)")
-    p.add_argument(
-        "--net-arch", type=layer_sizes, default="256,256", help="hidden layer sizes of the policy and value MLPs"
-    )
+    p.add_argument("--net-arch", type=layer_sizes, default="256,256", help="hidden layer sizes of the policy and value MLPs")
     return p
 
 

@@ -1,7 +1,11 @@
 """Watch and steer the testbed.
 
-    python -m lanechange.play [--agent idm] [--scenario mixed] [--seed 0]
-    python -m lanechange.play --headless --video videos/NAME.mp4 [--episodes N] [--agent A] [--scenario S] [--seed K]
+    python -m lanechange.play [--agents idm,difflane] [--checkpoint AGENT=PATH] [--scenario mixed] [--seed 0]
+    python -m lanechange.play --headless --out videos/NAME.mp4 [--episodes N] [--agents A] [--scenario S] [--seed K]
+
+play drives the first of ``--agents``; in the window A switches to the next one given (with a single
+agent, through every built-in agent). ``--checkpoint`` is evaluate's: one PATH for the learned agents,
+or AGENT=PATH[,AGENT=PATH]. ``--out`` (or ``--video``) is the mp4 that ``--headless`` writes.
 
 Keys in the window:
     SPACE   pause / resume            .      single step while paused
@@ -23,6 +27,7 @@ import numpy as np
 
 from lanechange.cli import (
     ArgumentParser,
+    RawHelpFormatter,
     ensure_writable_file,
     int_in_range,
     parse_json_object,
@@ -43,13 +48,20 @@ class Player:
     """The play loop without the window: state, keys and one step at a time (tests drive it)."""
 
     def __init__(
-        self, agent: str, scenario: str, seed: int, scenario_config: dict | None = None, agent_names: list[str] | None = None
+        self,
+        agent: str,
+        scenario: str,
+        seed: int,
+        scenario_config: dict | None = None,
+        agent_names: list[str] | None = None,
+        checkpoints: dict[str, str | None] | None = None,
     ) -> None:
         from agents import AGENTS
 
-        self.agent_names = agent_names or list(AGENTS)
+        self.agent_names = list(agent_names or AGENTS)
         if agent not in self.agent_names:
             self.agent_names.insert(0, agent)
+        self.checkpoints = checkpoints or {}  # agent -> model file (None: its shipped one)
         self.scenario, self.config, self.seed = scenario, scenario_config or {}, seed
         self.paused = False
         self.manual = False
@@ -63,7 +75,7 @@ class Player:
     def _build(self, agent_name: str) -> None:
         from lanechange.harness import make_agent_env
 
-        agent, env = make_agent_env(agent_name, self.scenario, self.config)
+        agent, env = make_agent_env(agent_name, self.scenario, self.config, checkpoint=self.checkpoints.get(agent_name))
         if getattr(self, "env", None) is not None:
             self.env.close()
         self.agent_name, self.agent, self.env = agent_name, agent, env
@@ -282,48 +294,63 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m lanechange.play",
         description="Watch and steer the testbed in a window, or render a video headless.",
         epilog="Keys in the window:\n" + KEYS_HELP,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=RawHelpFormatter,
     )
     p.add_argument(
-        "--agent",
+        "--agents",
         default=DEFAULT_AGENT,
-        help=f"agent ({', '.join(AGENTS)}) or your own MODULE:CLASS[{{JSON kwargs}}]; default {DEFAULT_AGENT}",
+        help=f"comma-separated agents ({', '.join(AGENTS)}) or your own MODULE:CLASS[{{JSON kwargs}}]; play drives the first, "
+        "A in the window switches to the next (one agent given: through every built-in agent); "
+        f"{DEFAULT_AGENT} alone falls back to idm where its shipped model is missing",
     )
-    p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)}); default mixed")
-    p.add_argument("--seed", type=seed_value, default=0, help="first episode seed; default 0")
-    p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides")
-    p.add_argument("--headless", action="store_true", help="no window: render offscreen into --video")
-    p.add_argument("--video", default=None, help="mp4 path for --headless (e.g. videos/demo.mp4)")
-    p.add_argument("--episodes", type=positive_int, default=1, help="episodes to record with --headless; default 1")
+    p.add_argument("--agent", dest="agents", help=argparse.SUPPRESS)  # the older name of --agents
     p.add_argument(
-        "--fps", type=int_in_range(1, MAX_FPS), default=10, help=f"frames per second, 1 to {MAX_FPS} (the policy runs at 10 Hz); default 10"
+        "--checkpoint",
+        default=None,
+        help="model file for the learned agents, or AGENT=PATH[,AGENT=PATH] per agent (default: each agent's shipped model in models/)",
     )
+    p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)})")
+    p.add_argument("--seed", type=seed_value, default=0, help="first episode seed")
+    p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides")
+    p.add_argument("--headless", action="store_true", help="no window: render offscreen into --out")
+    p.add_argument("--out", "--video", dest="video", metavar="PATH.mp4", default=None, help="mp4 that --headless writes, e.g. videos/a.mp4")
+    p.add_argument("--episodes", type=positive_int, default=1, help="episodes to record with --headless")
+    p.add_argument("--fps", type=int_in_range(1, MAX_FPS), default=10, help=f"frames per second, 1 to {MAX_FPS} (the policy runs at 10 Hz)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    from lanechange.evaluate import agent_list, build_agents, checkpoints_by_agent
+
     args = build_parser().parse_args(argv)
+    agents = agent_list(args.agents, "--agents")
+    if not agents:
+        raise UsageError("--agents needs at least one agent")
+    checkpoints = checkpoints_by_agent(args.checkpoint, agents)
     config = parse_json_object(args.scenario_config, "--scenario-config")
     if args.headless and not args.video:
-        raise UsageError("--headless needs --video PATH.mp4")
+        raise UsageError("--headless needs --out PATH.mp4")
     if args.video and not args.headless:
-        raise UsageError("--video is written only with --headless (the window records nothing)")
+        raise UsageError("--out/--video is written only with --headless (the window records nothing)")
     if args.video:
         if not args.video.endswith(".mp4"):
-            raise UsageError(f"--video must name an .mp4 file, got '{args.video}'")
+            raise UsageError(f"--out/--video must name an .mp4 file, got '{args.video}'")
         ensure_writable_file(args.video)
     check_render_size(render_settings(args.scenario, config), video=args.headless)
     if args.headless:
         os.environ["SDL_VIDEODRIVER"] = "offscreen"
     elif not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise UsageError("no display found; use --headless --video videos/NAME.mp4")
+        raise UsageError("no display found; use --headless --out videos/NAME.mp4")
     import torch
 
     torch.set_num_threads(1)  # batch-1 inference: more threads only add contention
+    if len(agents) > 1:  # the agents A switches to: each name and model checked before the first is built
+        build_agents(agents[1:], checkpoints)
+    first = agents[0]
     try:
-        player = Player(args.agent, args.scenario, args.seed, config)
+        player = Player(first, args.scenario, args.seed, config, agents if len(agents) > 1 else None, checkpoints)
     except FileNotFoundError as exc:
-        if args.agent != DEFAULT_AGENT:
+        if agents != [DEFAULT_AGENT] or checkpoints[first] is not None:
             raise
         print(f"note: {exc}\nfalling back to the idm agent", file=sys.stderr)
         player = Player("idm", args.scenario, args.seed, config)

@@ -1,5 +1,6 @@
 import io
 import json
+import shutil
 import subprocess
 import sys
 from contextlib import redirect_stderr, redirect_stdout
@@ -12,6 +13,7 @@ from cli_checks import ints_below, refusal
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import lanechange.model.checkpoint as checkpoint_module
 from agents.base import PlanInfo
 from envs.rendering import PLAN_COLOUR
 from lanechange import play
@@ -176,3 +178,58 @@ def test_video_frames_counts_nothing_in_a_missing_empty_or_garbage_file(tmp_path
     (tmp_path / "empty.mp4").write_bytes(b"")
     (tmp_path / "garbage.mp4").write_bytes(b"not a video at all" * 100)
     assert [play.video_frames(tmp_path / n) for n in ("missing.mp4", "empty.mp4", "garbage.mp4")] == [0, 0, 0]
+
+
+# ---------------------------------------------------------------- --agents, --checkpoint, --out
+
+
+def _capture_player(monkeypatch) -> list:
+    """Players that play.main builds are kept in the returned list; no video is written."""
+    built = []
+
+    def build(*args, **kwargs):
+        built.append(Player(*args, **kwargs))
+        return built[-1]
+
+    monkeypatch.setattr(play, "Player", build)
+    monkeypatch.setattr(play, "write_video", lambda player, path, episodes, fps: 0)
+    return built
+
+
+def test_agents_drive_the_first_and_a_switches_through_the_given_list_with_their_checkpoints(tmp_path, monkeypatch, torch_threads):
+    model = tmp_path / "mine.pt"
+    shutil.copy("models/difflane-small.pt", model)
+    loaded = []
+    real = checkpoint_module.load_checkpoint
+    monkeypatch.setattr(checkpoint_module, "load_checkpoint", lambda path, *a, **kw: loaded.append(str(path)) or real(path, *a, **kw))
+    built = _capture_player(monkeypatch)
+    argv = ["--headless", "--out", str(tmp_path / "v.mp4"), "--agents", "idm,difflane", "--checkpoint", f"difflane={model}"]
+    with redirect_stdout(io.StringIO()):
+        assert play.main([*argv, "--scenario-config", json.dumps(SHORT)]) == 0
+    (player,) = built
+    assert player.agent_name == "idm" and player.agent_names == ["idm", "difflane"]
+    assert player.checkpoints == {"idm": None, "difflane": str(model)}
+    player.handle_key(pygame.K_a)
+    assert player.agent_name == "difflane" and loaded and set(loaded) == {str(model)}
+    player.handle_key(pygame.K_a)
+    assert player.agent_name == "idm"  # only the agents given
+
+
+def test_one_agent_still_switches_through_every_built_in_agent_and_agent_is_the_old_name(tmp_path, monkeypatch):
+    from agents import AGENTS
+
+    built = _capture_player(monkeypatch)
+    with redirect_stdout(io.StringIO()):
+        assert play.main(["--headless", "--video", str(tmp_path / "v.mp4"), "--agent", "idm", "--scenario-config", json.dumps(SHORT)]) == 0
+    assert built[0].agent_name == "idm" and built[0].agent_names == list(AGENTS)
+
+
+def test_a_bad_model_of_an_agent_to_switch_to_is_refused_before_the_player_is_built(tmp_path, monkeypatch):
+    monkeypatch.setattr(play, "Player", _never_built)
+    nowhere = tmp_path / "none.pt"
+    head = ["--headless", "--out", str(tmp_path / "v.mp4")]
+    line = refusal(play.main, [*head, "--agents", "idm,difflane", "--checkpoint", f"difflane={nowhere}"])
+    assert "difflane" in line and str(nowhere) in line, line
+    line = refusal(play.main, [*head, "--agents", "idm", "--checkpoint", f"difflane={nowhere}"])
+    assert "--checkpoint entry" in line and "AGENT one of idm" in line, line
+    assert not (tmp_path / "v.mp4").exists()

@@ -3,7 +3,11 @@ each is one line naming the argument (or file), exit code 2, before any work sta
 
 from __future__ import annotations
 
+import argparse
+import importlib
+import io
 import json
+from contextlib import redirect_stdout
 
 import pytest
 from cli_checks import bad_positive_floats, ints_below, not_a_number, refusal
@@ -242,3 +246,45 @@ def test_progress_off_a_terminal_is_written_as_whole_lines(monkeypatch):
     lines = text.splitlines()
     assert "\r" not in text and text.endswith("\n")
     assert lines[0].startswith("work:") and "0/3" in lines[0] and "3/3" in lines[-1]
+
+
+# ---------------------------------------------------------------------------------------- --help
+def _help_text(main, argv: list[str]) -> str:
+    """What ``--help`` prints, whitespace collapsed (argparse wraps lines)."""
+    out = io.StringIO()
+    with redirect_stdout(out), pytest.raises(SystemExit) as exit_info:
+        main([*argv, "--help"])
+    assert exit_info.value.code == 0
+    return " ".join(out.getvalue().split())
+
+
+def _bench_actions(which: str) -> list:
+    parser = cli.ArgumentParser(prog="x")
+    importlib.import_module(f"lanechange.bench.{which}").add_arguments(parser)
+    return parser._actions
+
+
+def _cli_helps():
+    """(name, help text, the parser's actions) of every CLI and bench subcommand."""
+    from lanechange import paired, play, train, train_ppo
+    from lanechange.bench.__main__ import SUBCOMMANDS
+    from lanechange.bench.__main__ import main as bench_main
+
+    for module in (evaluate, compare, datagen, train, train_ppo, play, paired):
+        yield module.__name__, _help_text(module.main, []), module.build_parser()._actions
+    for which in SUBCOMMANDS:
+        yield f"bench {which}", _help_text(bench_main, [which]), _bench_actions(which)
+
+
+def test_help_of_every_cli_shows_each_default_once():
+    for name, text, actions in _cli_helps():
+        assert "; default" not in text, name
+        for action in actions:
+            if action.help in (None, argparse.SUPPRESS):
+                continue
+            if action.default in (None, False, argparse.SUPPRESS):  # no value for argparse to show
+                assert action.help.count("default") <= 1, (name, action.option_strings)
+            else:
+                assert "default" not in action.help, (name, action.option_strings, action.help)  # argparse appends it
+                shown = "".join(f"(default: {action.default})".split())
+                assert shown in "".join(text.split()), (name, action.option_strings)  # argparse may break a long value

@@ -44,6 +44,7 @@ from lanechange.cli import (
 from lanechange.evaluate import agent_list, build_agents, checkpoints_by_agent, run_closed_loop
 from lanechange.metrics import AGGREGATE_KEYS, OPTIMIZER_KEYS
 from lanechange.openloop import OPEN_LOOP_KEYS, open_loop, plans_on_scene_batch
+from lanechange.provenance import command_line
 from lanechange.report import HIGHER, LOWER, failed_episode_lines, family_section, format_cell, render_table
 
 PRESETS: dict[str, list[str]] = {
@@ -389,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     built = build_agents(list(dict.fromkeys(rows + video_agents)), checkpoints, what="row")
     held_out = open_held_out(args)  # verified before the closed loop, so a bad --data costs no episodes
     out = ensure_writable_dir(args.out)
-    command = "python -m lanechange.compare " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = command_line("lanechange.compare", argv)
     timing: dict[str, Any] = {}
 
     # closed loop: the evaluate harness, the same seeds for every row, journal and resume

@@ -20,14 +20,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import lanechange
 from lanechange.cli import (
     ArgumentParser,
     UsageError,
     cap_workers,
     ensure_writable_dir,
     fraction_below_one,
-    git_commit,
     parse_json_object,
     positive_int,
     progress_bar,
@@ -46,6 +44,7 @@ from lanechange.data import (
     write_shard,
 )
 from lanechange.dynamics import controls_from_states
+from lanechange.provenance import run_provenance
 from lanechange.scene import FUTURE_STEPS, STATE_DIM
 
 STANDSTILL_SPEED = 0.5  # m/s
@@ -232,9 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     all_shards = shard_files(out / "train") + shard_files(out / "val")
     manifest = {
         "format": MANIFEST_FORMAT,
-        "lanechange_version": lanechange.__version__,
-        "git_commit": git_commit(),
-        "command": "python -m lanechange.datagen " + " ".join(sys.argv[1:] if argv is None else argv),
+        **run_provenance("lanechange.datagen", argv),
         **run_key,
         "expert": "idm",
         "splits": splits,

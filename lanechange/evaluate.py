@@ -13,7 +13,7 @@ results.json schema (version 1):
     {"schema": 1, "scenario", "scenario_config", "seed", "episodes", "agents": [names],
      "agent_sources": {agent: {"source": "built-in"} or a third-party agent's {"source": "module" |
                        "entry point", "spec", "module", "attribute", "file", "sha256", "kwargs", ...}},
-     "lanechange_version", "git_commit", "command",
+     "command", "git_commit", "lanechange_version", "python_version", "torch_version" (lanechange.provenance),
      "results": {agent: {"episodes": [{"seed", "family", <metric>: value, ...}],
                          "aggregate": {<key>: {"mean", "ci95": [lo, hi], "n"}}}},
      "errors": [{"agent", "seed", "error"}]}
@@ -32,14 +32,12 @@ from typing import Any
 
 from tqdm import tqdm
 
-import lanechange
 from lanechange.cli import (
     ArgumentParser,
     UsageError,
     cap_workers,
     ensure_writable_dir,
     ensure_writable_file,
-    git_commit,
     parse_json_object,
     positive_int,
     progress_bar,
@@ -50,6 +48,7 @@ from lanechange.cli import (
 from lanechange.errors import UserError
 from lanechange.metrics import AGGREGATE_KEYS, CORE_KEYS, aggregate
 from lanechange.openloop import OPEN_LOOP_KEYS, open_loop, plans_on_scene_batch
+from lanechange.provenance import command_line, run_provenance
 from lanechange.report import failed_episode_lines, family_section, format_cell
 
 SCHEMA_VERSION = 1
@@ -366,9 +365,7 @@ def run_closed_loop(
         "seed": seed,
         "episodes": episodes,
         "agents": agents,
-        "lanechange_version": lanechange.__version__,
-        "git_commit": git_commit(),
-        "command": command or "python -m lanechange.evaluate " + " ".join(sys.argv[1:]),
+        **run_provenance("lanechange.evaluate", command=command or None),
     }
     meta["checkpoint"] = checkpoint_spec
     meta["agent_sources"] = agent_sources(agents)
@@ -439,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
         out,
         workers=args.workers,
         checkpoints=checkpoints,
-        command="python -m lanechange.evaluate " + " ".join(sys.argv[1:] if argv is None else argv),
+        command=command_line("lanechange.evaluate", argv),
         checkpoint_spec=args.checkpoint,
         validate=False,
     )
@@ -475,9 +472,7 @@ def open_loop_main(args: argparse.Namespace, agents: list[str], argv: list[str] 
         "checkpoint": args.checkpoint,
         "agents": agents,
         "agent_sources": agent_sources(agents),
-        "lanechange_version": lanechange.__version__,
-        "git_commit": git_commit(),
-        "command": "python -m lanechange.evaluate " + " ".join(sys.argv[1:] if argv is None else argv),
+        **run_provenance("lanechange.evaluate", argv),
         "results": results,
     }
     (out / "results.json").write_text(json.dumps(doc, indent=1))

@@ -44,14 +44,12 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-import lanechange
 from lanechange.cli import (
     ArgumentParser,
     CleanFailure,
     UsageError,
     ensure_writable_dir,
     ensure_writable_file,
-    git_commit,
     nonnegative_int,
     positive_float,
     positive_int,
@@ -74,6 +72,7 @@ from lanechange.model.checkpoint import (
 )
 from lanechange.model.losses import ade_fde, decision_loss, prediction_loss, score_loss
 from lanechange.planner import PlannerContext, PlannerWeights, decision_from_b, objective_residuals, solve
+from lanechange.provenance import run_provenance
 
 LAMBDAS = {"prediction": 0.5, "score": 1.0, "decision": 1.0, "imitation": 1.0, "planning": 0.1}
 HORIZONS_S = (1.0, 3.0, 5.0)
@@ -325,17 +324,16 @@ def main(argv: list[str] | None = None) -> int:
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(str(out / "tb"))
-    meta = {
-        "command": "python -m lanechange.train " + " ".join(sys.argv[1:] if argv is None else argv),
-        "git_commit": git_commit(),
-        "lanechange_version": lanechange.__version__,
-        "seed": args.seed,
-        "data": str(data_root),
-        "data_hash": manifest["content_hash"],
-        "data_hash_verified": train_data.hash_verified,
-        "train_samples": len(train_data),
-        "val_samples": len(val_data),
-    }
+    meta = run_provenance(
+        "lanechange.train",
+        argv,
+        seed=args.seed,
+        data=str(data_root),
+        data_hash=manifest["content_hash"],
+        data_hash_verified=train_data.hash_verified,
+        train_samples=len(train_data),
+        val_samples=len(val_data),
+    )
     n_batches = math.ceil(len(train_data) / args.batch_size)
     if args.max_train_batches:
         n_batches = min(n_batches, args.max_train_batches)

@@ -41,7 +41,6 @@ import csv
 import json
 import multiprocessing as mp
 import re
-import shlex
 import shutil
 import sys
 import time
@@ -56,7 +55,6 @@ from lanechange.cli import (
     UsageError,
     ensure_writable_dir,
     ensure_writable_file,
-    git_commit,
     parse_json_object,
     positive_float,
     positive_int,
@@ -65,6 +63,7 @@ from lanechange.cli import (
     seed_value,
 )
 from lanechange.errors import ModelFileError
+from lanechange.provenance import run_provenance
 
 TRAIN_SEED_LIMIT = 100_000  # training episodes use scenario seeds below this; evaluation uses seeds >= it
 CURVE_WINDOW = 100  # episodes averaged per learning-curve row (SB3's ep_rew_mean convention)
@@ -542,7 +541,7 @@ def main(argv: list[str] | None = None) -> int:
         for stale in ("episodes.csv", "learning_curve.csv", "learning_curve.png"):
             (out / stale).unlink(missing_ok=True)
         shutil.rmtree(out / "monitor", ignore_errors=True)
-    command = "python -m lanechange.train_ppo " + shlex.join(sys.argv[1:] if argv is None else argv)
+    stamp = run_provenance("lanechange.train_ppo", argv)  # the commit before the export rewrites models/
 
     import torch
 
@@ -554,7 +553,7 @@ def main(argv: list[str] | None = None) -> int:
     monitor_dir.mkdir(exist_ok=True)
     venv = make_vec_env(args, config, stream=resume_steps, monitor_dir=monitor_dir)
     start = time.perf_counter()
-    segment = {"command": command, "start_timesteps": resume_steps, "git_commit": git_commit()}
+    segment = {"command": stamp["command"], "start_timesteps": resume_steps, "git_commit": stamp["git_commit"]}
     ckpt_cb, interrupted = None, False
     try:
         model = new_model(args, venv, out)
@@ -595,7 +594,7 @@ def main(argv: list[str] | None = None) -> int:
         from importlib.metadata import version
 
         provenance = {
-            "command": command,
+            **stamp,
             "commands": [s["command"] for s in run["segments"]],
             "algorithm": "stable-baselines3 PPO, MlpPolicy",
             "scenario": args.scenario,
@@ -610,7 +609,6 @@ def main(argv: list[str] | None = None) -> int:
             "episodes": episodes,
             "final_mean_reward": final_reward,
             "final_mean_reward_window": CURVE_WINDOW,
-            "git_commit": segment["git_commit"],  # stamped when this invocation started, before the export rewrote models/
             "stable_baselines3": version("stable-baselines3"),
             "run": str(out),
         }

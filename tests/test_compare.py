@@ -3,6 +3,7 @@ short episodes and one crashing episode; and the bad-input messages."""
 
 import json
 import re
+import shlex
 import subprocess
 import sys
 
@@ -87,6 +88,13 @@ def _table(md: str, title: str) -> list[list[str]]:
     section = md.split(f"## {title}")[1].split("\n## ")[0]
     lines = [ln for ln in section.splitlines() if ln.startswith("| ") and not ln.startswith("| row")]
     return [[c.strip() for c in ln.strip("|").split("|")] for ln in lines]
+
+
+def test_the_command_is_recorded_so_that_it_splits_back_into_its_arguments(report):
+    out, text, doc = report
+    argv = shlex.split(doc["command"])
+    assert argv[:3] == ["python", "-m", "lanechange.compare"] and argv[argv.index("--scenario-config") + 1] == SHORT
+    assert argv[argv.index("--out") + 1] == str(out) and f"Command: `{doc['command']}`" in text
 
 
 def test_results_json_has_every_row_on_the_same_seeds_and_the_crash_with_its_seed(report):

@@ -1,4 +1,5 @@
 import json
+import shlex
 import shutil
 from pathlib import Path
 
@@ -24,6 +25,7 @@ def test_manifest_splits_by_episode_seed(dataset):
     assert set(train.arrays["episode_seed"]) == {50, 51} and set(val.arrays["episode_seed"]) == {52, 53}
     assert manifest["samples"] == len(train) + len(val) > 0
     assert len(manifest["content_hash"]) == 64 and manifest["lanechange_version"]
+    assert shlex.split(manifest["command"]) == ["python", "-m", "lanechange.datagen", *ARGS, "--out", str(dataset)]
 
 
 def test_samples_follow_the_scene_contract_and_labels_are_consistent(dataset):

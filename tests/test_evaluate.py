@@ -1,4 +1,5 @@
 import json
+import shlex
 import shutil
 import subprocess
 import sys
@@ -6,7 +7,7 @@ import sys
 import pytest
 from cli_checks import refusal
 
-from lanechange import evaluate
+from lanechange import evaluate, provenance
 from lanechange.metrics import CORE_KEYS, aggregate, bootstrap_ci, episode_metrics
 
 SHORT = '{"duration": 3.0}'
@@ -68,6 +69,7 @@ def test_report_from_rewrites_the_report_of_a_run_with_its_family_tables(tmp_pat
 
 def test_interrupted_run_resumes_from_its_journal(tmp_path, capsys):
     first, out = _run(tmp_path, "r")
+    assert shlex.split(first["command"]) == ["python", "-m", "lanechange.evaluate", *_args(out)]  # the JSON config, quoted
     journal = out / "episodes.jsonl"
     lines = journal.read_text().splitlines()
     journal.write_text("\n".join(lines[:2]) + "\n")  # as if killed after two episodes
@@ -152,10 +154,8 @@ def test_an_unreadable_run_key_starts_afresh(finished, tmp_path, capsys):
 
 
 def test_a_journal_from_other_code_is_not_resumed(tmp_path, capsys, monkeypatch):
-    import lanechange.evaluate as ev
-
     _, out = _run(tmp_path, "r")
-    monkeypatch.setattr(ev, "git_commit", lambda: "another-commit")
+    monkeypatch.setattr(provenance, "git_commit", lambda: "another-commit")
     _run(tmp_path, "r")
     err = capsys.readouterr().err
     assert "resuming" not in err and "starting afresh" in err

@@ -2,13 +2,14 @@
 
 import csv
 import json
+import shlex
 import shutil
 
 import numpy as np
 import pytest
 
 from envs import make_env
-from lanechange import train_ppo
+from lanechange import provenance, train_ppo
 from lanechange.cli import UsageError
 from lanechange.harness import make_agent_env, run_episode
 
@@ -16,9 +17,12 @@ SHORT = '{"duration": 2.0}'  # 20 policy steps per episode
 TINY = ["--n-steps", "64", "--batch-size", "32", "--n-epochs", "2", "--net-arch", "32,32", "--scenario-config", SHORT]
 
 
+def _args(out, *extra, timesteps=256, envs=1) -> list[str]:
+    return ["--scenario", "mixed", "--timesteps", str(timesteps), "--out", str(out), "--envs", str(envs), "--seed", "0", *TINY, *extra]
+
+
 def _train(out, *extra, timesteps=256, envs=1):
-    args = ["--scenario", "mixed", "--timesteps", str(timesteps), "--out", str(out), "--envs", str(envs), "--seed", "0", *TINY, *extra]
-    assert train_ppo.main(args) == 0
+    assert train_ppo.main(_args(out, *extra, timesteps=timesteps, envs=envs)) == 0
 
 
 def _episodes(out):
@@ -26,10 +30,13 @@ def _episodes(out):
         return list(csv.DictReader(f))
 
 
+RUN_EXTRA = ("--checkpoint-freq", "128", "--export")  # the run fixture's, before its export path
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("ppo")
-    _train(root / "run", "--checkpoint-freq", "128", "--export", str(root / "models" / "ppo.zip"))
+    _train(root / "run", *RUN_EXTRA, str(root / "models" / "ppo.zip"))
     return root / "run", root / "models" / "ppo.zip"
 
 
@@ -38,7 +45,9 @@ def test_export_provenance_and_learning_curve(run):
     meta = json.loads(model.with_suffix(".json").read_text())
     assert model.stat().st_size > 10_000
     assert meta["timesteps"] == 256 and meta["seed"] == 0 and meta["envs"] == 1 and meta["scenario"] == "mixed"
-    assert meta["wall_time_s"] > 0 and "--export" in meta["command"] and "git_commit" in meta
+    assert meta["wall_time_s"] > 0 and "git_commit" in meta
+    argv = _args(out, *RUN_EXTRA, str(model))
+    assert shlex.split(meta["command"]) == ["python", "-m", "lanechange.train_ppo", *argv] and meta["commands"] == [meta["command"]]
     with (out / "learning_curve.csv").open() as f:
         rows = list(csv.DictReader(f))
     steps = [int(r["timesteps"]) for r in rows]
@@ -73,7 +82,7 @@ def test_training_seeds_are_deterministic_and_below_the_evaluation_seeds(run):
 
 def test_export_records_the_commit_the_run_started_at(tmp_path, monkeypatch):
     stamps = iter(["abc123", "abc123-dirty"])  # the export itself rewrites a tracked models/ppo.zip
-    monkeypatch.setattr(train_ppo, "git_commit", lambda *a, **k: next(stamps, "abc123-dirty"))
+    monkeypatch.setattr(provenance, "git_commit", lambda *a, **k: next(stamps, "abc123-dirty"))
     _train(tmp_path / "run", "--export", str(tmp_path / "ppo.zip"), timesteps=64)
     assert json.loads((tmp_path / "ppo.json").read_text())["git_commit"] == "abc123"
     assert json.loads((tmp_path / "run" / "run.json").read_text())["segments"][-1]["git_commit"] == "abc123"

@@ -1,5 +1,6 @@
 import json
 import os
+import shlex
 import shutil
 
 import numpy as np
@@ -23,11 +24,14 @@ def data(tiny_dataset):
     return tiny_dataset
 
 
+def _run_args(data, out) -> list[str]:
+    return ["--data", str(data), "--out", str(out), "--epochs", "2", "--pretrain-epochs", "1", "--export", str(out / "export.pt")]
+
+
 @pytest.fixture(scope="module")
 def run(tiny_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    args = ["--data", str(tiny_dataset), "--out", str(out), "--epochs", "2", "--pretrain-epochs", "1", "--export", str(out / "export.pt")]
-    assert train.main([*QUICK, *args]) == 0
+    assert train.main([*QUICK, *_run_args(tiny_dataset, out)]) == 0
     return out
 
 
@@ -60,7 +64,8 @@ def test_checkpoint_holds_what_a_resume_needs_and_loads_weights_only(run, data):
     ):
         assert key in joint and np.isfinite(joint[key])
     provenance = json.loads((run / "export.json").read_text())
-    assert provenance["seed"] == 0 and provenance["data_hash"] == state["data_hash"] and "command" in provenance
+    assert provenance["seed"] == 0 and provenance["data_hash"] == state["data_hash"]
+    assert shlex.split(provenance["command"]) == ["python", "-m", "lanechange.train", *QUICK, *_run_args(data, run)]
 
 
 def test_resume_continues_exactly(run, data, tmp_path):
@@ -157,13 +162,10 @@ def test_compliance_check():
 
 def test_open_loop_evaluation_reports_the_table_ii_metrics(run, data, tmp_path):
     out = tmp_path / "ol"
-    assert (
-        evaluate.main(
-            ["--open-loop", "--agents", "difflane", "--checkpoint", str(run / "export.pt"), "--data", str(data / "val"), "--out", str(out)]
-        )
-        == 0
-    )
+    argv = ["--open-loop", "--agents", "difflane", "--checkpoint", str(run / "export.pt"), "--data", str(data / "val"), "--out", str(out)]
+    assert evaluate.main(argv) == 0
     doc = json.loads((out / "results.json").read_text())
+    assert shlex.split(doc["command"]) == ["python", "-m", "lanechange.evaluate", *argv]
     agg = doc["results"]["difflane"]["aggregate"]
     for key in (
         "plan_err_1s",

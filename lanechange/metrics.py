@@ -8,7 +8,7 @@ lane_index, speeding, crashed, offroad, red_light_violation, headway_s.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -86,6 +86,14 @@ def bootstrap_ci(
     return (float(lo), float(hi))
 
 
+def summary(values: Sequence[float]) -> dict[str, Any]:
+    """``{"mean", "ci95": [lo, hi], "n"}`` of ``values``: their plain mean (every value weighs the
+    same: an episode, or an open-loop sample) and its percentile bootstrap interval."""
+    x = np.asarray(values, dtype=np.float64)
+    lo, hi = bootstrap_ci(x)
+    return {"mean": float(x.mean()), "ci95": [lo, hi], "n": len(x)}
+
+
 def aggregate(episodes: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Mean and 95% bootstrap interval of every metric, under the keys of ``AGGREGATE_KEYS`` plus any
     other numeric per-episode key (e.g. ones an agent adds), sorted by name."""
@@ -100,8 +108,6 @@ def aggregate(episodes: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     names.update({k: k for k in extra})
     for key, ep_key in names.items():
         vals = [float(ep[ep_key]) for ep in episodes if isinstance(ep.get(ep_key), (int, float))]
-        if not vals:
-            continue
-        lo, hi = bootstrap_ci(vals)
-        out[key] = {"mean": float(np.mean(vals)), "ci95": [lo, hi], "n": len(vals)}
+        if vals:
+            out[key] = summary(vals)
     return out

@@ -17,12 +17,11 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 import torch
 
 from lanechange.cli import UsageError, progress_bar
 from lanechange.dynamics import DT, WHEELBASE
-from lanechange.metrics import bootstrap_ci
+from lanechange.metrics import summary
 from lanechange.scene import Scene, only_lane
 
 HORIZONS_S = (1.0, 3.0, 5.0)
@@ -125,10 +124,8 @@ def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: in
                 per_sample.setdefault(k, []).extend(v.tolist())
         agg = {}
         for key in OPEN_LOOP_KEYS:
-            vals = np.asarray(per_sample.get(_OPEN_LOOP_SOURCE.get(key, key), []))
-            if len(vals) == 0:
-                continue
-            lo, hi = bootstrap_ci(vals)
-            agg[key] = {"mean": float(vals.mean()), "ci95": [lo, hi], "n": len(vals)}
+            vals = per_sample.get(_OPEN_LOOP_SOURCE.get(key, key))
+            if vals:
+                agg[key] = summary(vals)
         results[name] = {"aggregate": agg}
     return results

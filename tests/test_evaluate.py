@@ -8,7 +8,7 @@ import pytest
 from cli_checks import refusal
 
 from lanechange import evaluate, provenance
-from lanechange.metrics import CORE_KEYS, aggregate, bootstrap_ci, episode_metrics
+from lanechange.metrics import CORE_KEYS, aggregate, bootstrap_ci, episode_metrics, summary
 
 SHORT = '{"duration": 3.0}'
 
@@ -212,6 +212,32 @@ def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
     assert bootstrap_ci([3.0, 3.0]) == (3.0, 3.0)
     agg = aggregate([{"seed": 1, "collision": 1.0, "custom_rate": 0.5}, {"seed": 2, "collision": 0.0, "custom_rate": 1.0}])
     assert agg["collision_rate"]["mean"] == 0.5 and agg["custom_rate"]["mean"] == 0.75 and "seed" not in agg
+    assert agg["custom_rate"] == summary([0.5, 1.0]) == {"mean": 0.75, "ci95": list(bootstrap_ci([0.5, 1.0])), "n": 2}
+
+
+def test_open_loop_aggregates_are_the_plain_per_sample_summary(monkeypatch):
+    """Batches of 2 and 1 samples: each sample weighs the same (the mean is 3, not the batch means' 3.75)."""
+    from types import SimpleNamespace
+
+    import torch
+
+    import lanechange.openloop as ol
+
+    batches = [SimpleNamespace(scene=None, expert_alpha=torch.tensor(v)) for v in ([1.0, 2.0], [6.0])]
+
+    class Data:
+        def __len__(self) -> int:
+            return 3
+
+        def batches(self, size):
+            return iter(batches)
+
+    plan = SimpleNamespace(trajectory=None, controls=None, alpha_star=None)
+    monkeypatch.setattr(ol, "plan_batch", lambda agent, batch: plan)
+    monkeypatch.setattr(ol, "open_loop_metrics", lambda *a: {"plan_err_1s": a[-1], "collision": (a[-1] > 1.5).float()})
+    agg = ol.open_loop({"a": object()}, Data(), batch_size=2)["a"]["aggregate"]
+    assert agg["plan_err_1s"] == summary([1.0, 2.0, 6.0]) and agg["plan_err_1s"]["mean"] == 3.0
+    assert agg["collision_rate"] == summary([0.0, 1.0, 1.0]) and set(agg) == {"plan_err_1s", "collision_rate"}
 
 
 def test_checkpoint_option_maps_models_to_agents():

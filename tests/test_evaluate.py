@@ -1,4 +1,5 @@
 import json
+import shlex
 import shutil
 import subprocess
 import sys
@@ -6,8 +7,8 @@ import sys
 import pytest
 from cli_checks import refusal
 
-from lanechange import evaluate
-from lanechange.metrics import CORE_KEYS, aggregate, bootstrap_ci, episode_metrics
+from lanechange import evaluate, provenance
+from lanechange.metrics import CORE_KEYS, aggregate, bootstrap_ci, episode_metrics, summary
 
 SHORT = '{"duration": 3.0}'
 
@@ -68,6 +69,7 @@ def test_report_from_rewrites_the_report_of_a_run_with_its_family_tables(tmp_pat
 
 def test_interrupted_run_resumes_from_its_journal(tmp_path, capsys):
     first, out = _run(tmp_path, "r")
+    assert shlex.split(first["command"]) == ["python", "-m", "lanechange.evaluate", *_args(out)]  # the JSON config, quoted
     journal = out / "episodes.jsonl"
     lines = journal.read_text().splitlines()
     journal.write_text("\n".join(lines[:2]) + "\n")  # as if killed after two episodes
@@ -152,10 +154,8 @@ def test_an_unreadable_run_key_starts_afresh(finished, tmp_path, capsys):
 
 
 def test_a_journal_from_other_code_is_not_resumed(tmp_path, capsys, monkeypatch):
-    import lanechange.evaluate as ev
-
     _, out = _run(tmp_path, "r")
-    monkeypatch.setattr(ev, "git_commit", lambda: "another-commit")
+    monkeypatch.setattr(provenance, "git_commit", lambda: "another-commit")
     _run(tmp_path, "r")
     err = capsys.readouterr().err
     assert "resuming" not in err and "starting afresh" in err
@@ -212,6 +212,32 @@ def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
     assert bootstrap_ci([3.0, 3.0]) == (3.0, 3.0)
     agg = aggregate([{"seed": 1, "collision": 1.0, "custom_rate": 0.5}, {"seed": 2, "collision": 0.0, "custom_rate": 1.0}])
     assert agg["collision_rate"]["mean"] == 0.5 and agg["custom_rate"]["mean"] == 0.75 and "seed" not in agg
+    assert agg["custom_rate"] == summary([0.5, 1.0]) == {"mean": 0.75, "ci95": list(bootstrap_ci([0.5, 1.0])), "n": 2}
+
+
+def test_open_loop_aggregates_are_the_plain_per_sample_summary(monkeypatch):
+    """Batches of 2 and 1 samples: each sample weighs the same (the mean is 3, not the batch means' 3.75)."""
+    from types import SimpleNamespace
+
+    import torch
+
+    import lanechange.openloop as ol
+
+    batches = [SimpleNamespace(scene=None, expert_alpha=torch.tensor(v)) for v in ([1.0, 2.0], [6.0])]
+
+    class Data:
+        def __len__(self) -> int:
+            return 3
+
+        def batches(self, size):
+            return iter(batches)
+
+    plan = SimpleNamespace(trajectory=None, controls=None, alpha_star=None)
+    monkeypatch.setattr(ol, "plan_batch", lambda agent, batch: plan)
+    monkeypatch.setattr(ol, "open_loop_metrics", lambda *a: {"plan_err_1s": a[-1], "collision": (a[-1] > 1.5).float()})
+    agg = ol.open_loop({"a": object()}, Data(), batch_size=2)["a"]["aggregate"]
+    assert agg["plan_err_1s"] == summary([1.0, 2.0, 6.0]) and agg["plan_err_1s"]["mean"] == 3.0
+    assert agg["collision_rate"] == summary([0.0, 1.0, 1.0]) and set(agg) == {"plan_err_1s", "collision_rate"}
 
 
 def test_checkpoint_option_maps_models_to_agents():

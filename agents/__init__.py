@@ -45,7 +45,7 @@ AGENTS: dict[str, Callable[..., Agent]] = {
     "difflane-no-action-init": _difflane(action_init=False, name="difflane-no-action-init"),
     "difflane-fixed-weights": _difflane(fixed_weights=True, name="difflane-fixed-weights"),
     "difflane-cv-prediction": _difflane(cv_prediction=True, name="difflane-cv-prediction"),
-    "dipp": _difflane(reference_lane=True, name="dipp"),
+    "dipp": lambda checkpoint=None: __import__("agents.dipp", fromlist=["DIPPAgent"]).DIPPAgent(checkpoint),  # one reference lane
     "difflane-wbi1-weq1000": _difflane(constraint_weights={"binary": 1.0, "equality": 1000.0}, name="difflane-wbi1-weq1000"),
     "difflane-wbi10-weq100": _difflane(constraint_weights={"binary": 10.0, "equality": 100.0}, name="difflane-wbi10-weq100"),
     # not in the paper: pure pursuit of the planned path instead of the first control

@@ -12,6 +12,7 @@ measurements: docs/design-notes.md, section agents/difflane.py):
                          progress. The Levenberg-Marquardt damping and the
                          step's acceptance test already keep each step from raising the cost.
 ``difflane-single-start`` is the paper's own setting (one start, beta 0.5), for comparison.
+The DIPP baseline (one reference lane, no decision variables) is the subclass agents.dipp.DIPPAgent.
 
 Variants (the paper's ablations and baselines share this loop):
     decision_init=False  the optimizer starts from lane keeping instead of the predicted decision
@@ -20,9 +21,6 @@ Variants (the paper's ablations and baselines share this loop):
     cv_prediction=True   neighbours move at constant velocity instead of the predicted futures
     constraint_weights   {"binary": w_bi, "equality": w_eq} instead of the paper's (10, 1000), the
                          learned soft weights kept (the rows of the paper's Table V)
-    reference_lane=True  the DIPP baseline: no decision variables; the plan tracks one reference
-                         lane, the lane the expert (IDM/MOBIL, run on the ego's own state) would
-                         drive to at this step
     execute="track"      not in the paper: instead of the first planned control, pure pursuit of the
                          planned path 1.5 s ahead and the acceleration that reaches the planned speed
                          0.5 s ahead (registered as ``difflane-track``). The first control of a
@@ -40,12 +38,19 @@ counted and never end the episode.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from agents.base import PlanInfo, normalize_continuous
+
+if TYPE_CHECKING:
+    from lanechange.data import Batch
+    from lanechange.planner import PlanResult
+    from lanechange.scene import Scene
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "difflane-small.pt"
 FALLBACK_DECEL = -3.0  # m/s^2
@@ -87,6 +92,31 @@ def compliant(decisions: torch.Tensor) -> torch.Tensor:
     return near.all(-1).all(-1) & sums.all(-1)
 
 
+@dataclass(frozen=True)
+class SolveRecord:
+    """One closed-loop solve: the ego's lane index, the initial and the executed decision (-1, 0, +1),
+    and the solver's outcome (converged, decisions compliant, failed and fallen back to braking)."""
+
+    lane: int
+    alpha_init: int
+    alpha: int
+    converged: bool
+    compliant: bool
+    failed: bool
+
+
+@dataclass
+class StepPlan:
+    """The plan at one closed-loop step: the solver's PlanResult (batch of one), the neighbours'
+    predictions and the initial decision it started from, and the decisions logged for it."""
+
+    result: PlanResult
+    predictions: torch.Tensor  # (1, N, T, 4)
+    decision_init: torch.Tensor  # (1, 3)
+    alpha_init: int
+    alpha: int
+
+
 class DiffLaneAgent:
     name = "difflane"
     action_type = "continuous"
@@ -99,7 +129,6 @@ class DiffLaneAgent:
         fixed_weights: bool = False,
         cv_prediction: bool = False,
         constraint_weights: dict[str, float] | None = None,
-        reference_lane: bool = False,
         iterations: int | None = None,
         beta: float | None = AGENT_BETA,
         execute: str = "first-control",
@@ -126,7 +155,6 @@ class DiffLaneAgent:
         if constraint_weights:
             learned = {k: float(v.detach()) for k, v in self.weights.values().items() if k in self.weights.soft_names}
             self.weights = PlannerWeights(soft=learned, hard=constraint_weights, learnable=False)
-        self.reference_lane = reference_lane
         self.decision_init, self.action_init, self.cv_prediction = decision_init, action_init, cv_prediction
         self.iterations, self.beta, self.execute, self.starts = iterations, beta, execute, starts
         if name:
@@ -136,7 +164,7 @@ class DiffLaneAgent:
 
     def reset(self, env) -> None:
         self.plan_info = None
-        self.log: list[tuple[int, int, int, bool, bool, bool]] = []  # lane, alpha_init, alpha*, converged, compliant, failed
+        self.solves: list[SolveRecord] = []
 
     @torch.inference_mode()
     def predict(self, scene):
@@ -170,24 +198,35 @@ class DiffLaneAgent:
         preds, u0, d0 = self.predict(scene)
         return self.optimize(scene, preds, u0, d0), preds, d0
 
+    def plan_step(self, env, scene: Scene) -> StepPlan:
+        """The closed-loop plan for the env's current step (``scene``: its Scene): the optimized
+        decision is the one executed."""
+        result, preds, d0 = self.plan(scene)
+        return StepPlan(result, preds, d0, alpha_init=int(d0[0].argmax()) - 1, alpha=int(result.alpha_star[0]))
+
+    def plan_batch(self, batch: Batch) -> PlanResult:
+        """The plan (a PlanResult) for a data Batch, open loop."""
+        result, _, _ = self.plan(batch.scene)
+        return result
+
     def act(self, env, obs) -> np.ndarray:
         from envs.scene_extraction import scene_from_env
 
         scene = scene_from_env(env)
         ego = env.unwrapped.vehicle
-        if self.reference_lane:
-            from lanechange.scene import only_lane
-
-            ego.decide()  # the expert's lane choice (MOBIL) for this step, on the ego's own state
-            reference = int(np.sign(ego.target_lane_index[2] - ego.lane_index[2]))
-            scene = only_lane(scene, torch.tensor([reference]))
-        result, preds, d0 = self.plan(scene)
+        step = self.plan_step(env, scene)
+        result, preds, d0, alpha = step.result, step.predictions, step.decision_init, step.alpha
         failed = bool(result.failed[0]) or not bool(torch.isfinite(result.controls).all())
-        alpha_init = int(d0[0].argmax()) - 1
-        alpha = int(result.alpha_star[0])
-        if self.reference_lane:
-            alpha_init = alpha = reference
-        self.log.append((ego.lane_index[2], alpha_init, alpha, bool(result.converged[0]), bool(compliant(result.decisions)[0]), failed))
+        self.solves.append(
+            SolveRecord(
+                lane=ego.lane_index[2],
+                alpha_init=step.alpha_init,
+                alpha=alpha,
+                converged=bool(result.converged[0]),
+                compliant=bool(compliant(result.decisions)[0]),
+                failed=failed,
+            )
+        )
         valid = scene.neighbor_mask[0].numpy()
         self.plan_info = PlanInfo(
             plan=result.trajectory[0, :, :2].numpy(),
@@ -214,22 +253,23 @@ class DiffLaneAgent:
 
     def episode_metrics(self) -> dict[str, float]:
         """Solver statistics of the episode, aggregated by the harness."""
-        if not self.log:
+        solves = self.solves
+        if not solves:
             return {}
-        lanes = [r[0] for r in self.log]
+        lanes = [r.lane for r in solves]
         changes = olc = 0
-        for t in range(1, len(self.log)):
+        for t in range(1, len(solves)):
             if lanes[t] != lanes[t - 1]:
                 direction = int(np.sign(lanes[t] - lanes[t - 1]))
                 s = t - 1  # the first solve of the run that asked for this change
-                while s > 0 and self.log[s - 1][2] == direction and lanes[s - 1] == lanes[t - 1]:
+                while s > 0 and solves[s - 1].alpha == direction and lanes[s - 1] == lanes[t - 1]:
                     s -= 1
                 changes += 1
-                olc += int(self.log[s][1] != self.log[s][2])
+                olc += int(solves[s].alpha_init != solves[s].alpha)
         out = {
-            "convergence_rate": float(np.mean([r[3] for r in self.log])),
-            "compliance_rate": float(np.mean([r[4] for r in self.log])),
-            "solver_failures": float(sum(r[5] for r in self.log)),
+            "convergence_rate": float(np.mean([r.converged for r in solves])),
+            "compliance_rate": float(np.mean([r.compliant for r in solves])),
+            "solver_failures": float(sum(r.failed for r in solves)),
         }
         if changes:
             out["olc_rate"] = olc / changes

@@ -253,15 +253,7 @@ def scene_at(scenario: str, config: dict, seed: int, step: int):
 def plan_on_env(agent, env, scene):
     """(trajectory (T, 4), controls (T, 2)) of ``agent``'s plan on this scene, as it would plan it in
     closed loop (dipp: the expert's lane at this step as its one reference lane)."""
-    import torch
-
-    if getattr(agent, "reference_lane", False):
-        from lanechange.scene import only_lane
-
-        ego = env.unwrapped.vehicle
-        ego.decide()
-        scene = only_lane(scene, torch.tensor([int(np.sign(ego.target_lane_index[2] - ego.lane_index[2]))]))
-    result, _, _ = agent.plan(scene)
+    result = agent.plan_step(env, scene).result
     return result.trajectory[0].numpy(), result.controls[0].numpy()
 
 

@@ -23,7 +23,7 @@ import torch
 from lanechange.cli import UsageError, progress_bar
 from lanechange.dynamics import DT, WHEELBASE
 from lanechange.metrics import bootstrap_ci
-from lanechange.scene import Scene, only_lane
+from lanechange.scene import Scene
 
 HORIZONS_S = (1.0, 3.0, 5.0)
 OPEN_LOOP_KEYS = {
@@ -96,12 +96,12 @@ def plans_on_scene_batch(agent) -> bool:
 
 
 def plan_batch(agent, batch):
-    """The agent's plan for a data Batch. dipp (``reference_lane``) tracks the lane the expert drove,
-    as in closed loop, so its scene keeps that lane only."""
-    scene = batch.scene
-    if getattr(agent, "reference_lane", False):
-        scene = only_lane(scene, batch.expert_alpha)
-    plan, _, _ = agent.plan(scene)
+    """The agent's plan for a data Batch: its own ``plan_batch`` where it has one (difflane and its
+    variants; dipp plans along the lane the expert drove), else its plan of the batch's scene (il)."""
+    own = getattr(agent, "plan_batch", None)
+    if own is not None:
+        return own(batch)
+    plan, _, _ = agent.plan(batch.scene)
     return plan
 
 

@@ -10,7 +10,7 @@ from conftest import QUICK_TRAIN_ARGS as QUICK
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.difflane import DiffLaneAgent, compliant
+from agents.difflane import DiffLaneAgent, SolveRecord, compliant
 from lanechange import evaluate, train
 from lanechange.cli import MAX_SEED, MAX_THREADS, UsageError
 from lanechange.errors import DatasetError, ModelFileError
@@ -140,10 +140,11 @@ def test_missing_checkpoint_names_the_command_that_trains_it(tmp_path):
 
 def test_olc_rate_counts_changes_whose_optimized_decision_differs_from_the_initial_one(run):
     agent = DiffLaneAgent(run / "export.pt")
-    # (lane, alpha_init, alpha*, converged, compliant, failed): a change to the left decided by the
-    # optimizer against a 'keep' initialisation, then a change to the right the predictor proposed
-    agent.log = [(1, 0, 0, 1, 1, 0), (1, 0, -1, 1, 1, 0), (1, -1, -1, 1, 1, 0), (0, 0, 0, 1, 1, 0), (0, 1, 1, 1, 1, 0), (1, 0, 0, 1, 1, 0)]
-    assert agent.episode_metrics()["olc_rate"] == 0.5
+    # (lane, alpha_init, alpha): a change to the left decided by the optimizer against a 'keep'
+    # initialisation, then a change to the right the predictor proposed
+    steps = [(1, 0, 0), (1, 0, -1), (1, -1, -1), (0, 0, 0), (0, 1, 1), (1, 0, 0)]
+    agent.solves = [SolveRecord(lane, a0, a, converged=True, compliant=True, failed=False) for lane, a0, a in steps]
+    assert agent.episode_metrics() == {"convergence_rate": 1.0, "compliance_rate": 1.0, "solver_failures": 0.0, "olc_rate": 0.5}
 
 
 def test_compliance_check():
@@ -207,18 +208,49 @@ def test_imitation_only_baseline_trains_without_the_optimizer_and_drives(data, t
         assert record["steps"] == 5 and agent.plan_info.plan.shape == (50, 2), name
 
 
-def test_dipp_has_no_decision_and_tracks_the_experts_lane(run):
-    agent, env = make_agent_env(
-        "dipp", "slow-leader", {"duration": 3.0, "adjacent": "free", "traffic_density": 0.0}, checkpoint=str(run / "export.pt")
-    )
+def lane_ending_nearest(plan, lanes: torch.Tensor, lane_mask: torch.Tensor) -> int:
+    """The lane (-1, 0, +1) among ``lanes`` (3, P, 3) where ``lane_mask`` (3,) whose centre the
+    planned path (T, 2+) ends nearest to."""
+    from lanechange.planner.context import lateral_offsets
+
+    end = torch.as_tensor(plan[-1:, :2], dtype=lanes.dtype)
+    offsets = lateral_offsets(end[None], lanes[None])[0, :, 0].abs()
+    offsets[~lane_mask] = float("inf")
+    return int(offsets.argmin()) - 1
+
+
+def test_dipp_plans_along_the_lane_the_expert_chooses_at_each_step():
+    from envs.scene_extraction import scene_from_env
+
+    # the shipped model: a briefly trained one's plans do not get far enough to tell the lanes apart
+    agent, env = make_agent_env("dipp", "slow-leader", {"duration": 3.0, "adjacent": "free", "traffic_density": 0.0})
     env.reset(seed=4)
     agent.reset(env)
-    alphas = []
+    ego = env.unwrapped.vehicle
+    references = []
     for _ in range(30):
-        env.step(agent.act(env, None))
-        alphas.append(agent.plan_info.alpha)
+        scene = scene_from_env(env)
+        action = agent.act(env, None)
+        reference = int(np.sign(ego.target_lane_index[2] - ego.lane_index[2]))  # the expert's choice, made in act
+        references.append(reference)
+        assert agent.plan_info.alpha == agent.solves[-1].alpha == agent.solves[-1].alpha_init == reference
         assert agent.plan_info.decision_final[[0, 2]].sum() == 0.0  # a single candidate lane
-    assert set(alphas) <= {-1, 0, 1}
+        assert lane_ending_nearest(agent.plan_info.plan, scene.lanes[0], scene.lane_mask[0]) == reference
+        env.step(action)
+    assert -1 in references or 1 in references  # the expert changed lanes, so a plan along another lane fails
+
+
+def test_dipp_plans_open_loop_along_the_lane_the_expert_drove(data):
+    from agents.dipp import DIPPAgent
+    from lanechange.data import SceneDataset
+
+    agent = DIPPAgent()  # the shipped model
+    batch = next(SceneDataset(data / "val").batches(64))
+    alpha = batch.expert_alpha
+    assert (alpha != 0).any() and (alpha == 0).any()
+    plan = agent.plan_batch(batch).trajectory
+    for i in range(len(alpha)):
+        assert lane_ending_nearest(plan[i], batch.scene.lanes[i], batch.scene.lane_mask[i]) == int(alpha[i]), i
 
 
 def test_only_lane_moves_the_reference_lane_into_the_current_slot():

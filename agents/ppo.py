@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import lzma
-import math
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -27,7 +26,7 @@ import numpy as np
 
 from agents.base import PlanInfo
 from lanechange.errors import ModelFileError
-from lanechange.tensor_file import load_tensor_file
+from lanechange.tensor_file import first_nonfinite, load_tensor_file
 
 if TYPE_CHECKING:
     from gymnasium import spaces
@@ -127,8 +126,8 @@ def _load_tensor_file(archive: zipfile.ZipFile, name: str, path: Path) -> Any:
 
 
 def _check_tensors(obj: Any, where: str) -> None:
-    """Every tensor in a (nested) state dict is a dense, finite floating-point tensor; the policy's
-    numbers are bounded (a stride trick can give a tiny file a huge shape)."""
+    """Every tensor in a (nested) state dict is dense and every number finite; the policy's numbers
+    are bounded (a stride trick can give a tiny file a huge shape)."""
     import torch
 
     total = 0
@@ -141,18 +140,17 @@ def _check_tensors(obj: Any, where: str) -> None:
             total += value.numel()
             if total > MAX_PARAMETERS:
                 raise ModelFileError(f"{where}: more than {MAX_PARAMETERS} numbers; not a model this testbed trains")
-            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
-                raise ModelFileError(f"{where}: tensor '{key}' holds non-finite values (NaN or inf)")
         elif isinstance(value, dict):
             for k, v in value.items():
                 visit(v, f"{key}.{k}" if key else str(k))
         elif isinstance(value, (list, tuple)):
             for i, v in enumerate(value):
                 visit(v, f"{key}[{i}]")
-        elif isinstance(value, float) and not math.isfinite(value):
-            raise ModelFileError(f"{where}: '{key}' is not finite ({value})")
 
     visit(obj, "")
+    found = first_nonfinite(obj, "")
+    if found:
+        raise ModelFileError(f"{where}: holds non-finite values (NaN or inf) at {found}")
 
 
 # ---------------------------------------------------------------------- rebuilding the policy

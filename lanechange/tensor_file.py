@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import math
 import pickle
 import re
 import warnings
@@ -38,3 +39,20 @@ def load_tensor_file(source: str | Path | bytes, what: str) -> Any:
         reason = " ".join(str(exc).split(". ")[0].split())[:120]  # the first sentence, on one line
         detail = f"{type(exc).__name__}: {reason}" if reason else type(exc).__name__
         raise ModelFileError(f"{what} cannot be read ({detail}); it is truncated, corrupt or of another kind") from None
+
+
+def first_nonfinite(tree: Any, where: str) -> str | None:
+    """The place (e.g. ``model['layer.weight']``) of the first NaN or inf in ``tree``: a floating
+    tensor or a float, inside nested dicts, lists and tuples; None where every value is finite."""
+    import torch
+
+    if isinstance(tree, torch.Tensor):
+        return where if tree.is_floating_point() and not bool(torch.isfinite(tree).all()) else None
+    if isinstance(tree, float):
+        return None if math.isfinite(tree) else where
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, (list, tuple)) else ()
+    for k, v in items:
+        found = first_nonfinite(v, f"{where}[{k!r}]")
+        if found:
+            return found
+    return None

@@ -21,7 +21,7 @@ from lanechange.errors import ModelFileError, UsageError
 from lanechange.model.config import PredictorConfig
 from lanechange.model.predictor import Predictor
 from lanechange.planner import PlannerWeights
-from lanechange.tensor_file import load_tensor_file
+from lanechange.tensor_file import first_nonfinite, load_tensor_file
 
 CHECKPOINT_FORMAT = 1
 # keys of every checkpoint, exported ones included, and their types
@@ -80,7 +80,7 @@ def check_checkpoint(state: object, source: str | Path) -> dict:
             if not isinstance(value, torch.Tensor):
                 raise ModelFileError(f"checkpoint {source}: key '{key}' entry {name!r} is a {type(value).__name__}, not a tensor")
     for key in ("model", "weights", "optimizer"):
-        where = _nonfinite(state.get(key), key)
+        where = first_nonfinite(state.get(key), key)
         if where:
             raise ModelFileError(f"checkpoint {source}: key '{key}' holds NaN or infinite values (at {where})")
     if "torch_rng" in state and state["torch_rng"].dtype != torch.uint8:
@@ -95,18 +95,6 @@ def _check_key(state: dict, key: str, kind: type, source: str | Path) -> None:
     value = state[key]
     if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
         raise ModelFileError(f"checkpoint {source}: key '{key}' is of type {type(value).__name__}, expected {kind.__name__}")
-
-
-def _nonfinite(tree: object, where: str) -> str | None:
-    """The place (``model['layer.weight']``) of the first floating tensor in ``tree`` with a NaN or inf."""
-    if isinstance(tree, torch.Tensor):
-        return where if tree.is_floating_point() and not bool(torch.isfinite(tree).all()) else None
-    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, (list, tuple)) else ()
-    for k, v in items:
-        found = _nonfinite(v, f"{where}[{k!r}]")
-        if found:
-            return found
-    return None
 
 
 def config_from_checkpoint(state: dict, source: str | Path) -> PredictorConfig:

@@ -19,7 +19,8 @@ from envs.scenarios import FAMILIES
 from lanechange.errors import ActionError, ConfigError
 
 # sha256 (first 16 hex digits) of the first 15 steps (observations rounded to 1e-5, rewards to 1e-6)
-# at a constant zero action, recorded with the code before validation was tightened.
+# at a constant zero action: what these valid configurations simulate, which no config check may change
+# (where the traces come from: docs/inputs.md, "Scenario configs and actions").
 REFERENCE_TRACES = {
     ("slow-leader", 0, "{}"): "0256f11869607951",
     ("slow-leader", 1, "{}"): "0dbe175b1f34eebc",

@@ -32,7 +32,7 @@ class Touch:
         self.path = str(path)
 
     def __reduce__(self):
-        return (open, (self.path, "w"))
+        return (Path.touch, (Path(self.path),))  # creates the file, leaves no handle open
 
 
 def entries(path: Path) -> dict[str, bytes]:

@@ -171,6 +171,8 @@ class StepPlan:
 class DiffLaneAgent:
     name = "difflane"
     action_type = "continuous"
+    decides_lane = True
+    """Whether the optimizer decides the lane (else ``olc_rate`` is not defined and not recorded)."""
 
     def __init__(
         self,
@@ -335,7 +337,7 @@ class DiffLaneAgent:
             "compliance_rate": float(np.mean([r.compliant for r in solves])),
             "solver_failures": float(sum(r.failed for r in solves)),
         }
-        if starts:
+        if starts and self.decides_lane:
             out["olc_rate"] = sum(int(solves[s].alpha_init != solves[s].alpha) for s, _ in starts) / len(starts)
         if all(r.proposed is not None for r in solves):
             out.update(decision_agreement([r.proposed for r in solves], [r.alpha for r in solves]))

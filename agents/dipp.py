@@ -28,6 +28,7 @@ def expert_lane(env) -> int:
 
 class DIPPAgent(DiffLaneAgent):
     name = "dipp"
+    decides_lane = False  # the lane is given: the paper leaves DIPP's OLC out (n/a)
 
     def plan_on_lane(self, scene: Scene, alpha: torch.Tensor):
         """Predict and optimize with lane ``alpha + 1`` of each scene as its only lane; returns

@@ -461,6 +461,25 @@ class LaneChangeEnv(AbstractEnv):
     def front_vehicle(self) -> Vehicle | None:
         return self.road.neighbour_vehicles(self.vehicle, self.vehicle.lane_index)[0]
 
+    def relevant_gaps(self) -> list[float]:
+        """Bumper-to-bumper gaps (m) to the agents most relevant to the ego's safety: the leader in its
+        lane and, while it indicates into another lane (:meth:`ego_indicating`), that lane's leader and
+        follower (lanechange.metrics.step_safety_index)."""
+        ego = self.vehicle
+        gaps = []
+        front = self.front_vehicle()
+        if front is not None:
+            gaps.append(float(front.position[0] - ego.position[0] - (front.LENGTH + ego.LENGTH) / 2))
+        side = self.ego_indicating()
+        if side:
+            target = (*ego.lane_index[:2], ego.lane_index[2] + side)
+            ahead, behind = self.road.neighbour_vehicles(ego, target)
+            if ahead is not None:
+                gaps.append(float(ahead.position[0] - ego.position[0] - (ahead.LENGTH + ego.LENGTH) / 2))
+            if behind is not None:
+                gaps.append(float(ego.position[0] - behind.position[0] - (behind.LENGTH + ego.LENGTH) / 2))
+        return gaps
+
     def _info(self, obs, action=None) -> dict:
         ego = self.vehicle
         dt = 1.0 / self.config["policy_frequency"]
@@ -488,6 +507,7 @@ class LaneChangeEnv(AbstractEnv):
             "distance_to_stop_line": float(sig.x - ego.position[0] - ego.LENGTH / 2) if sig is not None else None,
             "gap_m": gap,
             "headway_s": (gap / max(ego.speed, 0.1)) if gap is not None else None,
+            "relevant_gaps_m": self.relevant_gaps(),
             "time": float(self.time),
             "family": getattr(self, "family", self.FAMILY),
             "indicating": self.ego_indicating(),

@@ -240,7 +240,8 @@ def render_report(doc: dict[str, Any], reference: str | None = None) -> str:
     lines += render_table(opt_rows, TABLE_IV) if opt_rows else ["No row with an optimizer."]
     lines += [
         "",
-        "OLC: share of executed lane changes whose optimized decision differs from the initial one (n/a: no lane change).",
+        "OLC: share of executed lane changes whose optimized decision differs from the initial one"
+        " (n/a: no lane change, or an agent whose lane is given, as dipp's).",
     ]
 
     v_rows = {n: closed[n] for n in TABLE_V_ROWS if n in closed}

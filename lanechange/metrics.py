@@ -2,7 +2,22 @@
 bootstrap intervals. The one metrics module of the project (no simulator import).
 
 Per-step info keys read (see envs.lanechange_env.LaneChangeEnv._info): x, speed, lon_acc, lat_acc,
-lane_index, speeding, crashed, offroad, red_light_violation, headway_s.
+lane_index, speeding, crashed, offroad, red_light_violation, relevant_gaps_m.
+
+The paper's safety index (Sec. V-A: "the relative distance between the AV and the most relevant
+agent, normalized by the AV's traveling speed") is :func:`step_safety_index` averaged by
+:func:`safety_index`: the most relevant agents are the leader in the ego's lane and, while the ego
+is changing lanes, the leader and the follower of the lane it moves into (the env lists their gaps).
+A step without a relevant agent, or with the ego below ``SAFETY_MIN_SPEED_MPS`` (where the
+normalised distance is undefined), has no value; it is not given a cap's value, so an empty road or
+a standstill is not scored as safe. A collision step scores 0.
+
+The paper's OLC ("the lane changes induced by the optimized decision-making process"; "the OLC
+rate in DIPP is not taken into consideration") is ``olc_rate``: the share of executed lane changes
+whose optimized decision differs from the initial one; agents whose lane is given record none, and
+the reports print n/a. The paper's open-loop off-route ("deviations from the planned trajectory
+relative to the ground truth") is lanechange.openloop.plan_off_route, DIPP's test utilities' rule:
+a plan point more than 5 m from the ground-truth route.
 
 The decision head's quality: :func:`confusion_matrix` and :func:`decision_scores` (per-class recall
 and precision, balanced accuracy) of decisions against labels, used open loop
@@ -19,14 +34,18 @@ from typing import Any
 
 import numpy as np
 
-SAFETY_INDEX_CAP_S = 20.0  # headway used when no vehicle is ahead, and the cap of any headway
+SAFETY_MIN_SPEED_MPS = 1.0  # below this speed a step has no safety index
 BOOTSTRAP_SAMPLES = 2000
 BOOTSTRAP_SEED = 0
 
 # aggregate key -> (episode key, description); results.json's documented schema
 AGGREGATE_KEYS: dict[str, tuple[str, str]] = {
     "collision_rate": ("collision", "share of episodes ending in a collision"),
-    "safety_index": ("safety_index", f"mean time headway to the leading vehicle (s), capped at {SAFETY_INDEX_CAP_S:g} s"),
+    "safety_index": (
+        "safety_index",
+        "mean over the steps with a relevant agent of the gap to the nearest one (the leader, and while changing lanes the"
+        " target lane's leader and follower) over the ego's speed (s); episodes without such a step are left out",
+    ),
     "progress_m": ("progress_m", "distance travelled along the road (m)"),
     "speed_mps": ("speed_mps", "mean speed (m/s)"),
     "acc_mps2": ("acc_mps2", "mean |longitudinal acceleration| (m/s^2)"),
@@ -51,20 +70,38 @@ CORE_KEYS = tuple(k for k in AGGREGATE_KEYS if k not in ("convergence_rate", "co
 OPTIMIZER_KEYS = ("convergence_rate", "compliance_rate", "olc_rate", "solver_failures")
 
 
-def episode_metrics(infos: list[dict[str, Any]], solver_failures: int = 0) -> dict[str, float]:
-    """The per-episode metrics from the infos of ``reset`` (first) and every ``step`` after it."""
+def step_safety_index(gaps_m: Sequence[float], speed_mps: float, crashed: bool = False) -> float | None:
+    """The paper's safety index of one step: the smallest gap (m, bumper to bumper) to a relevant
+    agent over the ego's speed, in s; 0 at a collision; None without a relevant agent or below
+    ``SAFETY_MIN_SPEED_MPS``."""
+    if crashed:
+        return 0.0
+    if not gaps_m or speed_mps < SAFETY_MIN_SPEED_MPS:
+        return None
+    return max(min(gaps_m), 0.0) / speed_mps
+
+
+def safety_index(step_values: Iterable[float | None]) -> float | None:
+    """An episode's safety index: the mean of its steps' defined values (None if no step has one)."""
+    vals = [v for v in step_values if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def episode_metrics(infos: list[dict[str, Any]], solver_failures: int = 0) -> dict[str, float | None]:
+    """The per-episode metrics from the infos of ``reset`` (first) and every ``step`` after it
+    (``safety_index`` None where no step has one)."""
     if len(infos) < 2:
         raise ValueError("episode_metrics needs the reset info and at least one step info")
     steps = infos[1:]
     lanes = [i["lane_index"] for i in infos]
-    headway = [min(i["headway_s"], SAFETY_INDEX_CAP_S) if i.get("headway_s") is not None else SAFETY_INDEX_CAP_S for i in steps]
+    safety = safety_index(step_safety_index(i.get("relevant_gaps_m") or [], i["speed"], i["crashed"]) for i in steps)
     collision = any(i["crashed"] for i in steps)
     offroad = any(i["offroad"] for i in steps)
     return {
         "steps": len(steps),
         "collision": float(collision),
         "offroad": float(offroad),
-        "safety_index": float(np.mean(headway)),
+        "safety_index": safety,
         "progress_m": float(infos[-1]["x"] - infos[0]["x"]),
         "speed_mps": float(np.mean([i["speed"] for i in steps])),
         "acc_mps2": float(np.mean([abs(i["lon_acc"]) for i in steps])),

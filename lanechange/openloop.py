@@ -4,7 +4,10 @@ For each sample the plan (B, T, 4) is compared with the expert's future and the 
 futures of the neighbours:
     plan_err_{1,3,5}s   position error to the expert at 1, 3 and 5 s (m)
     collision           the plan's box overlaps a neighbour's ground-truth box at some step
-    off_route           the plan leaves every available lane (|offset| > half a lane) at some step
+    off_route           the paper's off-route, as DIPP's test utilities define it: some point of the
+                        plan is more than OFF_ROUTE_M (their 5 m) from the ground-truth route, here the
+                        expert's driven path (extended along its final heading)
+    off_lanes           the plan leaves every available lane (|offset| > half a lane) at some step
     acc, lat_acc        mean |a| and |v^2 tan(delta) / L| of the plan (m/s^2)
     decision_acc        alpha* equals the expert's decision
 
@@ -32,12 +35,14 @@ from lanechange.metrics import DECISION_CLASSES, confusion_matrix, decision_scor
 from lanechange.scene import Scene
 
 HORIZONS_S = (1.0, 3.0, 5.0)
+OFF_ROUTE_M = 5.0  # DIPP's check_traffic: a plan point farther than this from the route is off route
 OPEN_LOOP_KEYS = {
     "plan_err_1s": "position error of the plan to the expert at 1 s (m)",
     "plan_err_3s": "at 3 s (m)",
     "plan_err_5s": "at 5 s (m)",
     "collision_rate": "share of plans overlapping a neighbour's ground-truth future",
-    "off_route_rate": "share of plans leaving every available lane",
+    "off_route_rate": f"share of plans with a point more than {OFF_ROUTE_M:g} m from the expert's path (DIPP's off-route)",
+    "off_lanes_rate": "share of plans leaving every available lane",
     "acc_mps2": "mean |acceleration| of the plan (m/s^2)",
     "lat_acc_mps2": "mean |lateral acceleration| of the plan (m/s^2)",
     "decision_accuracy": "share of optimized decisions equal to the expert's",
@@ -45,6 +50,7 @@ OPEN_LOOP_KEYS = {
 _OPEN_LOOP_SOURCE = {
     "collision_rate": "collision",
     "off_route_rate": "off_route",
+    "off_lanes_rate": "off_lanes",
     "acc_mps2": "acc",
     "lat_acc_mps2": "lat_acc",
     "decision_accuracy": "decision_acc",
@@ -64,7 +70,37 @@ def plan_collisions(traj: torch.Tensor, scene: Scene) -> torch.Tensor:
     return ((dx < half_len) & (dy < half_wid) & valid).flatten(1).any(-1)
 
 
+def distance_to_path(points: torch.Tensor, scene: Scene) -> torch.Tensor:
+    """(B, T) distance of each point (B, T, 2) to the expert's path: the polyline from the ego's
+    current position through its valid ground-truth future positions, its last segment continued
+    as a ray along the expert's final heading (a plan may run farther than the expert did)."""
+    now = scene.ego_state
+    path = torch.cat((now[:, None, :2], scene.ego_future[..., :2]), 1)  # (B, T+1, 2)
+    heading = torch.cat((now[:, None, 2], scene.ego_future[..., 2]), 1)
+    valid = torch.cat((torch.ones_like(scene.ego_future_mask[:, :1]), scene.ego_future_mask), 1)
+    steps = torch.arange(path.shape[1], device=path.device)
+    last = (steps * valid).argmax(1)  # the last valid point
+    end = path.gather(1, last[:, None, None].expand(-1, 1, 2))  # (B, 1, 2)
+    end_heading = heading.gather(1, last[:, None])
+    ray = torch.stack((end_heading.cos(), end_heading.sin()), -1)  # (B, 1, 2)
+    a = torch.cat((path[:, :-1], end), 1)  # segment starts; the last "segment" is the ray
+    d = torch.cat((path[:, 1:] - path[:, :-1], ray), 1)
+    ok = torch.cat((valid[:, :-1] & valid[:, 1:], torch.ones_like(valid[:, :1])), 1)  # (B, S)
+    rel = points[:, :, None, :] - a[:, None]  # (B, T, S, 2)
+    length2 = (d * d).sum(-1).clamp_min(1e-12)[:, None]
+    t = ((rel * d[:, None]).sum(-1) / length2).clamp_min(0.0)
+    t = torch.cat((t[..., :-1].clamp_max(1.0), t[..., -1:]), -1)  # segments end; the ray does not
+    dist = torch.linalg.vector_norm(rel - t[..., None] * d[:, None], dim=-1)
+    return dist.masked_fill(~ok[:, None], float("inf")).amin(-1)
+
+
 def plan_off_route(traj: torch.Tensor, scene: Scene) -> torch.Tensor:
+    """(B,) bool: some point of the plan is more than OFF_ROUTE_M from the expert's path
+    (:func:`distance_to_path`), DIPP's open-loop off-route."""
+    return (distance_to_path(traj[..., :2], scene) > OFF_ROUTE_M).any(-1)
+
+
+def plan_off_lanes(traj: torch.Tensor, scene: Scene) -> torch.Tensor:
     """(B,) bool: at some step the plan is more than half a lane from every available lane centre
     (the perpendicular distance to the centreline's nearest segment, as the planner measures it:
     with centreline points 4 m apart, the nearest *point* would be up to 2 m off; see
@@ -89,6 +125,7 @@ def open_loop_metrics(
     out.update(
         collision=plan_collisions(traj, scene).float(),
         off_route=plan_off_route(traj, scene).float(),
+        off_lanes=plan_off_lanes(traj, scene).float(),
         acc=controls[..., 0].abs().mean(-1),
         lat_acc=(v**2 * torch.tan(controls[..., 1]) / WHEELBASE).abs().mean(-1),
         decision_acc=(alpha == expert_alpha).float(),

@@ -22,7 +22,7 @@ Metrics per episode (keys of lanechange.metrics where they mean the same):
     red_light_violation  the ego crosses a signal's stop point in a stop state (STOP_STATES)
     speed_mps, acc_mps2, lat_acc_mps2, jerk_mps3   means of |v|, |a|, |v^2 tan(delta) / L|, |da/dt|
     speeding_rate        share of steps more than 1 m/s over the current lane's limit
-    safety_index         mean time headway to the leader in the current lane, capped at 20 s
+    safety_index         lanechange.metrics.safety_index with the leader in the current lane as the relevant agent
     lane_changes         changes of the current lane to a former side lane
     log_err_{1,3,5}s     distance to the logged SDC 1, 3 and 5 s after the start
     completed            no collision and no off-route; solver_failures: plans that failed
@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from lanechange.dynamics import WHEELBASE, step
-from lanechange.metrics import SAFETY_INDEX_CAP_S
+from lanechange.metrics import safety_index, step_safety_index
 from lanechange.scene import DT, HISTORY_STEPS, Scene
 from lanechange.waymo.convert import STOP_STATES, EgoPast, Prepared, as_float32, prepare, scene_at
 
@@ -201,7 +201,7 @@ class Step:
     delta: float
     v: float
     limit: float
-    headway: float
+    headway: float | None
     lane: int
     side: tuple[int | None, int | None]
 
@@ -276,8 +276,8 @@ def replay_episode(scenario, policy: Policy, off_route_m: float = OFF_ROUTE_M, m
         a, delta = float(np.clip(a, *ACC_RANGE)), float(np.clip(delta, -MAX_STEER, MAX_STEER))
         ahead, _ = _lane_agents(scene, 1)
         v = float(state[3])
-        headway = min(ahead[0] / v, SAFETY_INDEX_CAP_S) if ahead and v > 0.1 else SAFETY_INDEX_CAP_S
-        log.append(Step(a, delta, v, float(at.arrays["lane_speed_limit"][1]), max(headway, 0.0), at.lane, at.side))
+        headway = step_safety_index([ahead[0]] if ahead else [], v)
+        log.append(Step(a, delta, v, float(at.arrays["lane_speed_limit"][1]), headway, at.lane, at.side))
         nxt = step(torch.from_numpy(state)[None], torch.tensor([[a, delta]], dtype=torch.float64))[0].numpy()
         nxt[3] = max(nxt[3], 0.0)
         if _red_crossing(prep, t, state[:2], nxt[:2]):
@@ -314,7 +314,7 @@ def _episode_record(record: dict, log: list[Step], prep: Prepared, xy: np.ndarra
         lat_acc_mps2=float(np.abs(v**2 * np.tan(delta) / WHEELBASE).mean()),
         jerk_mps3=float(np.abs(np.diff(a) / DT).mean()) if len(a) > 1 else 0.0,
         speeding_rate=float(np.mean([s.v > s.limit + SPEEDING_MARGIN for s in log])) if log else 0.0,
-        safety_index=float(np.mean([s.headway for s in log])) if log else SAFETY_INDEX_CAP_S,
+        safety_index=safety_index(s.headway for s in log),
         lane_changes=changes,
         completed=float(not record["collision"] and not record["offroad"] and not record["solver_failures"]),
     )

@@ -326,3 +326,23 @@ def test_the_new_keys_are_checked_and_the_old_families_do_not_have_them(name, co
     with pytest.raises(ConfigError) as err:
         make_env(name, config)
     assert message in str(err.value)
+
+
+def test_the_safety_index_agents_are_the_leader_and_while_indicating_the_target_lane_leader_and_follower():
+    env = _empty_road()
+    ego = env.vehicle
+    lead = env.add_traffic(1, 30.0, 0.8, lane_change=False)  # same lane, 30 m ahead (centres)
+    left_ahead = env.add_traffic(0, 15.0, 0.8, lane_change=False)
+    left_behind = env.add_traffic(0, -12.0, 0.8, lane_change=False)
+    env.add_traffic(2, 8.0, 0.8, lane_change=False)  # the right lane: never relevant while indicating left
+    env.record_history()
+
+    def bumper(a, b):
+        return abs(a.position[0] - b.position[0]) - (a.LENGTH + b.LENGTH) / 2
+
+    _, _, _, _, info = env.step(normalize_continuous(env, 0.0, 0.0))
+    assert info["indicating"] == 0 and info["relevant_gaps_m"] == pytest.approx([bumper(lead, ego)])
+    for _ in range(5):
+        _, _, _, _, info = env.step(normalize_continuous(env, 0.0, -0.01))  # drift left
+    assert info["indicating"] == -1 and info["lane_index"] == 1
+    assert sorted(info["relevant_gaps_m"]) == pytest.approx(sorted([bumper(lead, ego), bumper(left_ahead, ego), bumper(left_behind, ego)]))

@@ -197,14 +197,31 @@ def test_episode_metrics_from_infos():
         "crashed": False,
         "offroad": False,
         "red_light_violation": False,
-        "headway_s": 2.0,
+        "relevant_gaps_m": [20.0, 35.0],
     }
-    infos = [base, {**base, "x": 1.0}, {**base, "x": 2.0, "lane_index": 0, "speeding": True, "headway_s": None}]
+    infos = [base, {**base, "x": 1.0}, {**base, "x": 2.0, "lane_index": 0, "speeding": True, "relevant_gaps_m": []}]
     m = episode_metrics(infos)
     assert m["progress_m"] == 2.0 and m["lane_changes"] == 1 and m["speeding_rate"] == 0.5
-    assert m["safety_index"] == pytest.approx((2.0 + 20.0) / 2)
+    assert m["safety_index"] == pytest.approx(2.0)  # the step without a relevant agent has no value, not a cap's
     assert m["acc_mps2"] == 1.0 and m["lat_acc_mps2"] == 0.5 and m["completed"] == 1.0
     assert episode_metrics(infos, solver_failures=1)["completed"] == 0.0
+
+
+def test_safety_index_scores_the_nearest_relevant_agent_without_rewarding_an_empty_road_or_a_standstill():
+    from lanechange.metrics import safety_index, step_safety_index
+
+    assert step_safety_index([30.0, 12.0], speed_mps=6.0) == pytest.approx(2.0)  # the nearest agent decides
+    assert step_safety_index([], speed_mps=20.0) is None  # empty road: no value
+    assert step_safety_index([5.0], speed_mps=0.2) is None  # standstill: undefined, not 25 s
+    assert step_safety_index([5.0], speed_mps=10.0, crashed=True) == 0.0
+    assert step_safety_index([-1.0], speed_mps=10.0) == 0.0  # overlapping bumpers
+    assert safety_index([None, 1.0, 3.0, None]) == pytest.approx(2.0)
+    assert safety_index([None, None]) is None
+    crash = [{"x": 0.0, "speed": 10.0, "lon_acc": 0.0, "lat_acc": 0.0, "lane_index": 1, "speeding": False, "crashed": False,
+              "offroad": False, "red_light_violation": False, "relevant_gaps_m": [40.0]}]
+    crash.append({**crash[0], "x": 1.0})
+    crash.append({**crash[0], "x": 2.0, "crashed": True, "relevant_gaps_m": [0.0]})
+    assert episode_metrics(crash)["safety_index"] == pytest.approx(2.0)  # (4 + 0) / 2: the collision counts
 
 
 def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():

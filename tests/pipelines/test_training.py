@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import os
 import shlex
@@ -160,6 +161,11 @@ def test_olc_rate_counts_changes_whose_optimized_decision_differs_from_the_initi
     steps = [(1, 0, 0), (1, 0, -1), (1, -1, -1), (0, 0, 0), (0, 1, 1), (1, 0, 0)]
     agent.solves = [SolveRecord(lane, a0, a, converged=True, compliant=True, failed=False) for lane, a0, a in steps]
     assert agent.episode_metrics() == {"convergence_rate": 1.0, "compliance_rate": 1.0, "solver_failures": 0.0, "olc_rate": 0.5}
+    from agents.dipp import DIPPAgent
+
+    dipp = DIPPAgent(run / "export.pt")  # its lane is given: no OLC (the report's n/a)
+    dipp.solves = agent.solves
+    assert "olc_rate" not in dipp.episode_metrics() and dipp.episode_metrics()["convergence_rate"] == 1.0
 
 
 def test_compliance_check():
@@ -310,8 +316,8 @@ def test_difflane_rejects_an_unknown_execution_mode():
         DiffLaneAgent(execute="teleport")
 
 
-def test_plan_off_route_measures_the_distance_to_the_centreline_not_to_its_points():
-    from lanechange.openloop import plan_off_route
+def test_plan_off_lanes_measures_the_distance_to_the_centreline_not_to_its_points():
+    from lanechange.openloop import plan_off_lanes as plan_off_route
     from lanechange.scene import make_straight_scene
 
     scene = make_straight_scene(20.0, neighbors=[], lanes_available=(True, True, False))  # lanes at y = 0 and 4
@@ -324,6 +330,34 @@ def test_plan_off_route_measures_the_distance_to_the_centreline_not_to_its_point
     outside = along.clone()
     outside[0, 30:, 1] = -2.5  # beyond the right edge of the current lane, with no lane on the right
     assert bool(plan_off_route(outside, scene)[0])
+
+
+def test_plan_off_route_is_dipps_distance_to_the_expert_path():
+    from lanechange.openloop import OFF_ROUTE_M, plan_off_route
+    from lanechange.scene import make_straight_scene
+
+    scene = make_straight_scene(20.0, neighbors=[], lanes_available=(True, True, False))
+    T, N = 50, scene.neighbor_history.shape[1]
+    x = 2.0 * torch.arange(1, T + 1, dtype=torch.float32)
+    expert = torch.stack((x, torch.linspace(0.0, 4.0, T), torch.zeros(T), torch.full((T,), 20.0), torch.zeros(T)), -1)[None]
+    scene = dataclasses.replace(
+        scene,
+        ego_future=expert,
+        ego_future_mask=torch.ones(1, T, dtype=torch.bool),
+        neighbor_future=torch.zeros(1, N, T, 5),
+        neighbor_future_mask=torch.zeros(1, N, T, dtype=torch.bool),
+    )
+
+    def plan(y, speed=2.0):
+        xs = speed * torch.arange(1, T + 1, dtype=torch.float32)
+        return torch.stack((xs, y, torch.zeros(T), torch.full((T,), 10 * speed)), -1)[None]
+
+    assert not bool(plan_off_route(plan(torch.zeros(T)), scene)[0])  # keeping the lane the expert left: within 4 m
+    assert bool(plan_off_route(plan(torch.full((T,), -1.5)), scene)[0])  # 5.5 m from the expert's lane at the end
+    assert not bool(plan_off_route(plan(torch.linspace(0.0, 4.0, T), speed=3.0), scene)[0])  # faster, past its end: the ray
+    scene.ego_future_mask[0, T // 2 :] = False  # the expert's future unknown after half the horizon
+    assert not bool(plan_off_route(plan(torch.linspace(0.0, 2.0, T)), scene)[0])
+    assert OFF_ROUTE_M == 5.0
 
 
 RUN_ARGS = ["--epochs", "2", "--pretrain-epochs", "1"]  # the ``run`` fixture's, besides QUICK

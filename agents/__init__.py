@@ -46,16 +46,26 @@ def _dipp(checkpoint: str | Path | None = None, device: Device = "cpu") -> Agent
     return DIPPAgent(checkpoint, device=device)
 
 
+# the paper's ablations: variant suffix -> the DiffLaneAgent arguments it changes
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "no-decision-init": {"decision_init": False},
+    "no-action-init": {"action_init": False},
+    "fixed-weights": {"fixed_weights": True},
+    "cv-prediction": {"cv_prediction": True},
+}
+
 AGENTS: dict[str, Callable[..., Agent]] = {
     "idm": lambda checkpoint=None: IDMAgent(),
     "difflane": _difflane(),
     # the paper's settings: one solve from the predicted decision (Algorithm 1), beta 0.5; difflane
     # solves from every lane's start with beta 1 (agents/difflane.py says why)
     "difflane-single-start": _difflane(starts="predicted", beta=None, name="difflane-single-start"),
-    "difflane-no-decision-init": _difflane(decision_init=False, name="difflane-no-decision-init"),
-    "difflane-no-action-init": _difflane(action_init=False, name="difflane-no-action-init"),
-    "difflane-fixed-weights": _difflane(fixed_weights=True, name="difflane-fixed-weights"),
-    "difflane-cv-prediction": _difflane(cv_prediction=True, name="difflane-cv-prediction"),
+    **{f"difflane-{ablation}": _difflane(**change, name=f"difflane-{ablation}") for ablation, change in ABLATIONS.items()},
+    # the ablations in the paper's own setting: each from difflane-single-start
+    **{
+        f"difflane-single-start-{ablation}": _difflane(starts="predicted", beta=None, **change, name=f"difflane-single-start-{ablation}")
+        for ablation, change in ABLATIONS.items()
+    },
     "dipp": _dipp,  # one reference lane
     "difflane-wbi1-weq1000": _difflane(constraint_weights={"binary": 1.0, "equality": 1000.0}, name="difflane-wbi1-weq1000"),
     "difflane-wbi10-weq100": _difflane(constraint_weights={"binary": 10.0, "equality": 100.0}, name="difflane-wbi10-weq100"),

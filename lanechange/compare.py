@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from agents import ABLATIONS
 from lanechange.agent_options import agent_list, build_agents, checkpoints_by_agent
 from lanechange.backends import add_backend_arguments, backend_from_args
 from lanechange.cli import (
@@ -89,13 +90,23 @@ PRESETS: dict[str, list[str]] = {
         "difflane-no-action-init",
         "difflane-fixed-weights",
         "difflane-cv-prediction",
+        *(f"difflane-single-start-{ablation}" for ablation in ABLATIONS),
         "difflane-wbi1-weq1000",
-        "difflane-wbi10-weq100",
     ],
     "quick": ["idm", "dipp", "difflane"],
 }
 # the rows of the paper's Table V, (w_bi, w_eq); difflane itself is (10, 1000)
 TABLE_V_ROWS = {"difflane-wbi1-weq1000": "(1, 1000)", "difflane-wbi10-weq100": "(10, 100)", "difflane": "(10, 1000)"}
+# rows that equal another by construction: row -> (the row it equals, why); not run by the presets,
+# shown as that row's values with the reason (tests/planner/test_planner_solver.py holds the claim)
+EQUAL_BY_CONSTRUCTION = {
+    "difflane-wbi10-weq100": (
+        "difflane",
+        "the solver keeps every b(t) an exact convex combination (sum 1), so the equality residual is 0 and w_eq enters no step",
+    ),
+}
+# the paper's setting, the reference of its ablations' paired section
+PAPER_SETTING = "difflane-single-start"
 FIG3_AGENTS = ("difflane", "dipp")
 
 # (key, header, better): the columns of each table
@@ -234,6 +245,10 @@ def render_report(doc: dict[str, Any], reference: str | None = None) -> str:
     if len(results) > 1:
         ref = doc_reference(doc, reference)
         lines += [""] + paired_section(doc, ref, TABLE_III) + ["", f"![paired differences from {ref}]({PAIRED_PLOT})"]
+    paper_ablations = [f"{PAPER_SETTING}-{a}" for a in ABLATIONS if f"{PAPER_SETTING}-{a}" in results]
+    if PAPER_SETTING in results and paper_ablations:
+        title = f"The ablations in the paper's setting: paired differences from {PAPER_SETTING}"
+        lines += [""] + paired_section(doc, PAPER_SETTING, TABLE_III, only=paper_ablations, title=title)
 
     opt_rows = {n: a for n, a in closed.items() if any(k in a for k in OPTIMIZER_KEYS)}
     lines += ["", "## Table IV: optimizer (rows with an optimizer)", ""]
@@ -245,9 +260,13 @@ def render_report(doc: dict[str, Any], reference: str | None = None) -> str:
     ]
 
     v_rows = {n: closed[n] for n in TABLE_V_ROWS if n in closed}
+    derived = {n: eq for n, (eq, _) in EQUAL_BY_CONSTRUCTION.items() if n in TABLE_V_ROWS and n not in closed and eq in closed}
+    v_rows.update({n: closed[eq] for n, eq in derived.items()})
     lines += ["", "## Table V: constraint weights (w_bi, w_eq)", ""]
     if v_rows:
-        lines += render_table(v_rows, TABLE_V, labels={n: f"{n} {TABLE_V_ROWS[n]}" for n in v_rows})
+        labels = {n: f"{n} {TABLE_V_ROWS[n]}" + (f" = {derived[n]} ‡" if n in derived else "") for n in v_rows}
+        lines += render_table({n: v_rows[n] for n in TABLE_V_ROWS if n in v_rows}, TABLE_V, labels=labels)
+        lines += [f"\n‡ not run: equal to {derived[n]} by construction ({EQUAL_BY_CONSTRUCTION[n][1]})." for n in derived]
     else:
         lines.append("No constraint-weight row in this run.")
 

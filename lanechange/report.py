@@ -106,16 +106,18 @@ def doc_reference(doc: dict[str, Any], reference: str | None = None) -> str:
     return choose_reference(list(doc["results"]), doc.get("reference"), "the results.json's reference")
 
 
-def paired_rows(doc: dict[str, Any], reference: str, columns: list[tuple[str, str, int]] = TABLE_III) -> dict[str, dict[str, Any]]:
-    """Every row but ``reference`` -> {"seeds": paired seeds, "identical": every paired episode record
-    equals the reference's, "metrics": aggregate key -> lanechange.paired.paired_difference's result}."""
+def paired_rows(
+    doc: dict[str, Any], reference: str, columns: list[tuple[str, str, int]] = TABLE_III, rows: list[str] | None = None
+) -> dict[str, dict[str, Any]]:
+    """Every row but ``reference`` (or those of ``rows``) -> {"seeds": paired seeds, "identical": every
+    paired episode record equals the reference's, "metrics": aggregate key -> lanechange.paired.paired_difference's result}."""
     results = doc["results"]
     ref = results[reference]["episodes"]
     ref_seeds = {int(ep["seed"]): ep for ep in ref}
     keys = {key: AGGREGATE_KEYS[key][0] if key in AGGREGATE_KEYS else key for key, _, _ in columns}
     out = {}
     for name, r in results.items():
-        if name == reference:
+        if name == reference or (rows is not None and name not in rows):
             continue
         diffs = paired_differences(ref, r["episodes"], tuple(keys.values()))
         shared = [ep for ep in r["episodes"] if int(ep["seed"]) in ref_seeds]
@@ -124,13 +126,20 @@ def paired_rows(doc: dict[str, Any], reference: str, columns: list[tuple[str, st
     return out
 
 
-def paired_section(doc: dict[str, Any], reference: str, columns: list[tuple[str, str, int]] = TABLE_III) -> list[str]:
-    """Markdown lines: "Paired differences from REFERENCE (same seeds)", a table of each other row's
-    ``diff [lo, hi]`` per column, **bold** with † where the 95% interval excludes 0, and its legend."""
-    rows = paired_rows(doc, reference, columns)
+def paired_section(
+    doc: dict[str, Any],
+    reference: str,
+    columns: list[tuple[str, str, int]] = TABLE_III,
+    only: list[str] | None = None,
+    title: str | None = None,
+) -> list[str]:
+    """Markdown lines: "Paired differences from REFERENCE (same seeds)" (or ``title``), a table of each
+    other row's (or each of ``only``'s) ``diff [lo, hi]`` per column, **bold** with † where the 95%
+    interval excludes 0, and its legend."""
+    rows = paired_rows(doc, reference, columns, only)
     arrows = {LOWER: "↓", HIGHER: "↑"}
     lines = [
-        f"## Paired differences from {reference} (same seeds)",
+        f"## {title or f'Paired differences from {reference}'} (same seeds)",
         "",
         "| row | seeds | " + " | ".join(f"{h} {arrows[b]}" for _, h, b in columns) + " |",
         "|---" * (len(columns) + 2) + "|",

@@ -131,7 +131,9 @@ def test_tables_contain_every_row_and_bold_marks_the_best_cell(report):
     assert set(doc["open_loop"]["results"]["difflane"]["aggregate"]) >= {"plan_err_1s", "plan_err_5s", "collision_rate"}
     table4 = _table(md, "Table IV")
     assert {r[0] for r in table4} == {"dipp", "difflane", "il-opt"}
-    assert [r[0] for r in _table(md, "Table V")] == ["difflane (10, 1000)"]
+    table5 = _table(md, "Table V")  # the w_eq row, equal to difflane by construction, is not run but shown with the reason
+    assert [r[0] for r in table5] == ["difflane-wbi10-weq100 (10, 100) = difflane ‡", "difflane (10, 1000)"]
+    assert table5[0][1:] == table5[1][1:] and "‡ not run: equal to difflane by construction (the solver keeps" in md
     assert "## Per scenario family" in md and "slow_leader" in md
     assert "difflane highest progress among idm, il, il-opt, dipp" in md
 

@@ -222,3 +222,20 @@ def test_an_evaluation_run_records_its_reference_and_reports_one_pair_without_an
     cells = _cells(_section(md, "idm"))
     assert list(cells) == ["difflane"] and cells["difflane"][0] == "1"
     assert all(c.endswith("[no interval: 1 pair]") for c in cells["difflane"][1:])
+
+
+def test_the_paper_setting_ablations_are_paired_with_the_single_start_agent(tmp_path):
+    doc = json.loads((COMPARISON / "results.json").read_text())
+    single = doc["results"]["difflane-single-start"]["episodes"]
+    minus = [{**e, "progress_m": e["progress_m"] - 2.0} for e in single]
+    doc["results"]["difflane-single-start-cv-prediction"] = {"episodes": minus, "aggregate": aggregate(minus)}
+    out = tmp_path / "cmp"
+    out.mkdir()
+    (out / "results.json").write_text(json.dumps(doc))
+    assert compare.main(["--report-from", str(out)]) == 0
+    md = (out / "report.md").read_text()
+    head = "## The ablations in the paper's setting: paired differences from difflane-single-start (same seeds)"
+    cells = _cells(md.split(head)[1].split("\n## ")[0])
+    progress = [k for k, _, _ in TABLE_III].index("progress_m") + 1
+    assert list(cells) == ["difflane-single-start-cv-prediction"]  # only the paper-setting ablations, against their own setting
+    assert cells["difflane-single-start-cv-prediction"][progress] == "**-2.00 [-2.00, -2.00]** †"

@@ -310,3 +310,16 @@ def test_training_after_inference_in_one_process():
     res = solve(scene, pred, u_req, b0, mode="train")
     res.final_cost.sum().backward()
     assert u_req.grad is not None and torch.isfinite(u_req.grad).all() and u_req.grad.abs().sum() > 0
+
+
+def test_the_equality_weight_enters_no_step_so_table_v_w_eq_row_equals_difflane_by_construction():
+    scenes = random_batch(32, seed=3)
+    pred, u0, b0 = constant_velocity_prediction(scenes), torch.zeros(32, 50, 2), random_b_init(scenes, 3)
+    paper, other = (PlannerWeights(hard={"equality": w}, learnable=False) for w in (1000.0, 100.0))
+    for mode in ("infer", "train"):
+        a, b = solve(scenes, pred, u0, b0, paper, mode=mode), solve(scenes, pred, u0, b0, other, mode=mode)
+        assert torch.equal(a.controls, b.controls) and torch.equal(a.decisions, b.decisions) and torch.equal(a.final_cost, b.final_cost)
+    a, b = solve_lane_starts(scenes, pred, u0, b0, paper), solve_lane_starts(scenes, pred, u0, b0, other)
+    assert torch.equal(a.controls, b.controls) and torch.equal(a.decisions, b.decisions)
+    binary = PlannerWeights(hard={"binary": 1.0}, learnable=False)  # w_bi does enter the decision step
+    assert not torch.equal(solve(scenes, pred, u0, b0, paper).decisions, solve(scenes, pred, u0, b0, binary).decisions)

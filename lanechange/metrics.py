@@ -29,6 +29,7 @@ and precision, balanced accuracy) of decisions against labels, used open loop
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -239,22 +240,39 @@ def decision_section(results: dict[str, Any]) -> list[str]:
 def bootstrap_ci(
     values: Iterable[float], samples: int = BOOTSTRAP_SAMPLES, seed: int = BOOTSTRAP_SEED, level: float = 0.95
 ) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean; deterministic for a seed."""
+    """Bootstrap interval of the mean of the finite ``values`` by scipy.stats.bootstrap (BCa; the
+    percentile interval where BCa is undefined for these data), deterministic for a seed; the value
+    itself where all values are equal; (nan, nan) for none."""
     x = np.asarray(list(values), dtype=np.float64)
     x = x[np.isfinite(x)]
     if len(x) == 0:
         return (math.nan, math.nan)
-    if len(x) == 1 or np.all(x == x[0]):
-        return (float(x[0]), float(x[0])) if np.all(x == x[0]) else (float(x.mean()), float(x.mean()))
-    rng = np.random.default_rng(seed)
-    means = x[rng.integers(0, len(x), size=(samples, len(x)))].mean(axis=1)
-    lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
-    return (float(lo), float(hi))
+    if np.all(x == x[0]):  # no spread: every resample has this mean
+        return (float(x[0]), float(x[0]))
+    for method in ("BCa", "percentile"):
+        lo, hi = _scipy_interval(x, method, samples, seed, level)
+        if math.isfinite(lo) and math.isfinite(hi):
+            break
+    return (lo, hi)
+
+
+def _scipy_interval(x: np.ndarray, method: str, samples: int, seed: int, level: float) -> tuple[float, float]:
+    """scipy.stats.bootstrap's interval of the mean; (nan, nan) where ``method`` is undefined for these
+    data (scipy's degenerate-data warning is taken as that answer, not shown)."""
+    from scipy.stats import bootstrap
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            res = bootstrap((x,), np.mean, n_resamples=samples, method=method, confidence_level=level, random_state=seed)
+        except (Warning, ValueError):
+            return math.nan, math.nan
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
 def summary(values: Sequence[float]) -> dict[str, Any]:
     """``{"mean", "ci95": [lo, hi], "n"}`` of ``values``: their plain mean (every value weighs the
-    same: an episode, or an open-loop sample) and its percentile bootstrap interval."""
+    same: an episode, or an open-loop sample) and its bootstrap interval (:func:`bootstrap_ci`)."""
     x = np.asarray(values, dtype=np.float64)
     lo, hi = bootstrap_ci(x)
     return {"mean": float(x.mean()), "ci95": [lo, hi], "n": len(x)}

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +24,7 @@ import numpy as np
 
 from lanechange.cli import ArgumentParser, run_cli
 from lanechange.errors import UsageError
-from lanechange.metrics import AGGREGATE_KEYS, BOOTSTRAP_SAMPLES, BOOTSTRAP_SEED
+from lanechange.metrics import AGGREGATE_KEYS, BOOTSTRAP_SEED, bootstrap_ci
 
 DEFAULT_METRICS = tuple(ep_key for ep_key, _ in AGGREGATE_KEYS.values())
 
@@ -61,32 +60,13 @@ def paired_difference(a: list[float], b: list[float], seed: int = BOOTSTRAP_SEED
     out: dict[str, Any] = {"a": _mean(a), "b": _mean(b), "diff": _mean(d), "ci95": None, "n": len(d), "real": False}
     if len(d) < 2:
         return out
-    if np.all(d == d[0]):  # no spread: every resample has this mean
-        lo = hi = float(d[0])
-    else:
-        lo, hi = _bootstrap_interval(d, "BCa", seed)
-        if not (math.isfinite(lo) and math.isfinite(hi)):
-            lo, hi = _bootstrap_interval(d, "percentile", seed)
+    lo, hi = bootstrap_ci(d, seed=seed)
     out.update(ci95=[lo, hi], real=bool(lo > 0 or hi < 0))
     return out
 
 
 def _mean(values) -> float:
     return float(np.mean(values)) if len(values) else math.nan
-
-
-def _bootstrap_interval(d: np.ndarray, method: str, seed: int) -> tuple[float, float]:
-    """95% interval of the mean of ``d`` by scipy.stats.bootstrap; (nan, nan) where ``method`` is
-    undefined for these data (scipy's degenerate-data warning is taken as that answer, not shown)."""
-    from scipy.stats import bootstrap
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        try:
-            res = bootstrap((d,), np.mean, n_resamples=BOOTSTRAP_SAMPLES, method=method, random_state=seed)
-        except (Warning, ValueError):
-            return math.nan, math.nan
-    return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
 def by_seed(episodes: list[dict[str, Any]]) -> dict[int, dict[str, Any]]:

@@ -193,7 +193,7 @@ def render_evaluation_report(doc: dict[str, Any], reference: str | None = None) 
         f"Command: `{doc['command']}`  ",
         f"Commit: `{doc['git_commit']}`, lanechange {doc['lanechange_version']}",
         "",
-        "Each cell: mean [95% bootstrap interval].",
+        "Each cell: mean [95% bootstrap interval, scipy.stats.bootstrap BCa].",
         "",
     ]
     keys = [k for k in REPORT_KEYS if any(k in r["aggregate"] for r in doc["results"].values())]

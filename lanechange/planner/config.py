@@ -36,6 +36,9 @@ class PlannerGeometry:
     """G: the efficiency's speeding hinge weighs G^2 times the efficiency weight."""
 
 
+CONSTRAINT_MODES = ("penalty", "augmented-lagrangian")
+
+
 @dataclass(frozen=True)
 class SolverSettings:
     """How :func:`lanechange.planner.solve` iterates. Defaults: inference, the paper's beta 0.5 and 10 iterations."""
@@ -60,6 +63,20 @@ class SolverSettings:
     """Stop once every element of the batch has converged (else run every iteration)."""
     snap_decisions: bool = True
     """Snap the final decisions to the exact minimiser at the final controls (the cheapest lane of every step)."""
+    constraints: str = "penalty"
+    """How collision, red light and road edge enter: "penalty" (the paper's soft hinges, weight 200) or
+    "augmented-lagrangian" (hard constraints c <= 0 per step, :mod:`lanechange.planner.augmented_lagrangian`;
+    ``iterations`` is then unused: the solve runs ``al_outer_iterations`` x ``al_inner_iterations``)."""
+    al_penalty: float = 100.0
+    """Augmented Lagrangian: the initial penalty rho (a cost (rho / 2) max(0, c + lambda / rho)^2, c in m)."""
+    al_growth: float = 10.0
+    """Augmented Lagrangian: rho is multiplied by this after a round whose largest violation did not shrink enough."""
+    al_outer_iterations: int = 4
+    """Augmented Lagrangian: rounds of multiplier (and penalty) updates at most."""
+    al_inner_iterations: int = 5
+    """Augmented Lagrangian: Gauss-Newton iterations per round (at fixed multipliers and penalty)."""
+    al_tol: float = 0.05
+    """Augmented Lagrangian, m: every constraint within this of c <= 0 is feasible (inference stops early there)."""
 
     @classmethod
     def inference(cls, **changes) -> SolverSettings:
@@ -83,6 +100,16 @@ class SolverSettings:
             raise PlannerInputError(f"iterations must be >= 0, got {self.iterations}")
         if self.backtracks < 0:
             raise PlannerInputError(f"backtracks must be >= 0, got {self.backtracks}")
+        if self.constraints not in CONSTRAINT_MODES:
+            raise PlannerInputError(f"constraints must be one of {', '.join(CONSTRAINT_MODES)}, got {self.constraints!r}")
+        if not self.al_penalty > 0 or not self.al_growth >= 1 or not self.al_tol >= 0:
+            raise PlannerInputError(
+                f"al_penalty must be > 0, al_growth >= 1 and al_tol >= 0, got {self.al_penalty}, {self.al_growth}, {self.al_tol}"
+            )
+        if self.al_outer_iterations < 1 or self.al_inner_iterations < 0:
+            raise PlannerInputError(
+                f"al_outer_iterations must be >= 1 and al_inner_iterations >= 0, got {self.al_outer_iterations}, {self.al_inner_iterations}"
+            )
         return self
 
     def record(self) -> dict:

@@ -14,7 +14,9 @@ neighbour trajectories (B, N, T, 3) into the tensors the objective reads:
   difference starts from the neighbour's current position in the scene);
 * every neighbour's predicted position and size, for the collision hinge, and, for a neighbour in
   the ego's path now, which side of the ego it is on (a plan may not pass *through* it);
-* the stop line, active only where the signal is red and the line lies ahead.
+* the stop line, active where the signal is red and the ego's rear bumper has not passed it (the line
+  ahead of the ego, under it, or passed by the front bumper by less than the ego's length; see
+  :func:`stop_line_active`).
 
 A neighbour belongs to lane k when its lateral distance to the lane's centreline is at most half
 the lane width (nearest lane wins). Selection is done once, at the current time, and is not
@@ -120,6 +122,15 @@ def lateral_offsets(points: torch.Tensor, lanes: torch.Tensor | tuple[torch.Tens
     return (rel_s * n).sum(-1)
 
 
+def stop_line_active(scene: Scene) -> torch.Tensor:
+    """(B,) bool: the signal is red and the stop line is not behind the ego's rear bumper (x > -l/2 in
+    the ego frame: ahead of the ego, at its centre, or under it). A line the front bumper has already
+    passed by less than the ego's length still holds the ego (the red-light term then asks it to stop
+    braking from where it is, :mod:`lanechange.planner.terms.red_light`); ``x > 0`` here let a plan
+    with the line at 0 m speed up through it."""
+    return scene.stop_line_mask & scene.signal_red & (scene.stop_line[:, 0] > -scene.ego_size[:, 0] / 2)
+
+
 @dataclass
 class PlannerContext:
     """Everything the objective reads, batched. Shapes: B batch, T horizon, N neighbours, P points.
@@ -143,7 +154,7 @@ class PlannerContext:
     obs_side        (B, N)       +1 / -1: the neighbour is in the ego's path now (laterally within
                                  the two half-widths) and ahead / behind it; 0 otherwise
     stop_x          (B,)         x of the stop line
-    stop_active     (B,)         bool: red signal and the line ahead of the ego
+    stop_active     (B,)         bool: red signal and the line not behind the ego's rear bumper
     """
 
     x0: torch.Tensor
@@ -249,7 +260,7 @@ class PlannerContext:
         with torch.no_grad():
             inline = now[..., 1].abs() < (scene.ego_size[:, None, 1] + scene.neighbor_size[..., 1]) / 2
             obs_side = torch.where(inline, torch.where(now[..., 0] >= 0, 1.0, -1.0), 0.0).to(dtype)
-        stop_active = scene.stop_line_mask & scene.signal_red & (scene.stop_line[:, 0] > 0)
+        stop_active = stop_line_active(scene)
         ctx = PlannerContext(
             x0=ego,
             ego_length=scene.ego_size[:, 0],

@@ -53,7 +53,10 @@ through that choice); inference (``SolverSettings.inference()``, ``mode="infer"`
 ``ftol`` and every b(t) within ``b_tol`` of its vertex).
 
 The loop of :func:`_solve` is: :func:`control_step`, :func:`decision_update`, :func:`converged_now`
-per iteration, then :func:`snap_decisions` and :func:`finalise`.
+per iteration, then :func:`snap_decisions` and :func:`finalise`. With
+``SolverSettings(constraints="augmented-lagrangian")`` those iterations run in rounds, the
+multipliers and penalty of the hard constraints updated after each round
+(:mod:`lanechange.planner.augmented_lagrangian`).
 """
 
 from __future__ import annotations
@@ -67,6 +70,7 @@ import torch
 from lanechange.dynamics import DT, WHEELBASE, rollout
 from lanechange.scene import Scene
 
+from .augmented_lagrangian import AugmentedLagrangian
 from .config import SolverSettings
 from .context import PlannerContext, PlannerInputError, check_tensor
 from .objective import (
@@ -644,21 +648,47 @@ def _solve(ctx: PlannerContext, u: torch.Tensor, b_init: torch.Tensor, weights, 
     sw = sqrt_weights(weights, ctx.dtype, objective, ctx.x0.device)
     sc = step_constants(ctx, sw, geometry_of(weights), objective)
     w_bi = sw["binary"] ** 2  # the decision step is exact for the binary term's form
+    al = AugmentedLagrangian.start(sc, settings) if settings.constraints == "augmented-lagrangian" else None
+    if al is not None:  # hard constraints: rounds of Gauss-Newton iterations, the multipliers updated after each
+        sc = al.constants(sc)
     x = start(ctx, u, b_init, sc, settings)
     b0 = x.b
-    for it in range(settings.iterations):
+    rounds, inner = (settings.al_outer_iterations, settings.al_inner_iterations) if al is not None else (1, settings.iterations)
+    for k in range(rounds):
+        if al is not None and not x.st.has_jacobian:
+            _refresh(ctx, sc, x)
+        _iterate(ctx, sc, x, settings, w_bi, inner, last=k == rounds - 1)
+        if al is not None:
+            feasible = al.feasible(al.update(x.states, sc))
+            x.done = x.done & feasible
+            if k == rounds - 1 or (settings.early_stop and bool(x.done.all())):
+                break
+            sc = al.constants(sc)
+            _refresh(ctx, sc, x)
+    if settings.snap_decisions and inner * rounds > 0:
+        snap_decisions(ctx, sc, x, w_bi)
+    return finalise(sc, x, b0)
+
+
+def _iterate(ctx: PlannerContext, sc: StepConstants, x: Iterate, settings: SolverSettings, w_bi, n: int, last: bool) -> None:
+    """``n`` iterations (:func:`control_step`, :func:`decision_update`, :func:`converged_now`) on the
+    elements not done; ``last``: no Jacobian is needed after the final one."""
+    for it in range(n):
         active = ~x.done
         cost_start = x.cost
-        accept, stationary = control_step(ctx, sc, x, settings, active, last=it == settings.iterations - 1)
+        accept, stationary = control_step(ctx, sc, x, settings, active, last=last and it == n - 1)
         gap = decision_update(ctx, sc, x, w_bi, settings.beta, active)
         conv_now = converged_now(settings, gap, accept, stationary, cost_start, x.cost)
         x.iters = x.iters + active.long()
         x.done = x.done | conv_now
         if settings.early_stop and bool(x.done.all()):
             break
-    if settings.snap_decisions and settings.iterations > 0:
-        snap_decisions(ctx, sc, x, w_bi)
-    return finalise(sc, x, b0)
+
+
+def _refresh(ctx: PlannerContext, sc: StepConstants, x: Iterate) -> None:
+    """Re-evaluate the iterate's step terms and costs for new step constants (the next round's multipliers)."""
+    now = trial_point(ctx, sc, x, x.u, jac=True)
+    x.st, x.ctrl_cost, x.cost = now.st, now.ctrl, now.cost
 
 
 # ---------------------------------------------------------------------- dense reference

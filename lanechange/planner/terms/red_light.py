@@ -1,7 +1,19 @@
-"""Red light (paper Eq. 17): ``sqrt(w_red) s softplus((x + l/2 + v^2 / (2 d) - (x_stop - margin)) / s)``
-while the signal is red and the line ahead: the hinge on the point where the ego would stop braking
-at d = ``red_decel``, its corner smoothed over s = ``red_smooth`` (a sharp hinge is blind until
-entered, and full Gauss-Newton steps then ran the plan far over the line)."""
+"""Red light (paper Eq. 17): ``sqrt(w_red) s softplus((x + l/2 + v^2 / (2 d) - x_target) / s)`` while
+the signal is red: the hinge on the point where the ego would stop braking at d = ``red_decel``, its
+corner smoothed over s = ``red_smooth`` (a sharp hinge is blind until entered, and full Gauss-Newton
+steps then ran the plan far over the line).
+
+The target x_target is the stop line less ``stop_margin`` while the line lies ahead of the ego's
+front bumper. A line the front bumper has reached or passed (by less than the ego's length:
+:func:`lanechange.planner.context.stop_line_active`) cannot be kept behind the bumper any more, and
+the hinge on the line itself would push the plan backwards (to reverse behind it); there the target
+is where the ego stops braking at d from now, ``x_0 + l/2 + v_0^2 / (2 d)``, plus ``stop_margin`` and
+twice the smoothing width s (so that a plan braking at d lies on the smoothed hinge's flat part; on
+its slope a stopped ego was pushed backwards): the plan brakes to a stop and never accelerates
+through the line (the efficiency term's reference is 0 there, :func:`red_light_speed_cap`).
+
+As a constraint (:mod:`lanechange.planner.augmented_lagrangian`): ``c = x + l/2 + v^2 / (2 d) - x_target``
+(m) where the light is red."""
 
 from __future__ import annotations
 
@@ -10,14 +22,20 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from ..augmented_lagrangian import ConstraintShift, al_jacobian, al_residual
 from .base import Row, StateTerm, Weight
+from .efficiency import red_light_speed_cap  # noqa: F401 (named in the docstring)
+
+INACTIVE = -1e6  # m: the constraint value where no red light is active
 
 
 class RedLightConstants(NamedTuple):
-    red_offset: torch.Tensor  # (B, 1) l / 2 - (x_stop - margin)
-    w_red: torch.Tensor  # (B, 1) sqrt(w_red) where the light is red and ahead
+    red_offset: torch.Tensor  # (B, 1) l / 2 - x_target
+    w_red: torch.Tensor  # (B, 1) sqrt(w_red) where the light is red and the line not behind the ego
     smooth: float  # s
     decel: float  # d
+    active: torch.Tensor  # (B, 1) bool: the light is red and the line not behind the ego
+    al: ConstraintShift | None = None  # the augmented-Lagrangian row, None: the penalty hinge
 
 
 class RedLight(StateTerm):
@@ -25,19 +43,41 @@ class RedLight(StateTerm):
     weights = (Weight("red_light", 200.0, False, "w_stop"),)
 
     def constants(self, ctx, shared, geometry) -> RedLightConstants:
+        half = ctx.ego_length / 2
+        ahead = ctx.ego_length / 2 - ctx.stop_x + geometry.stop_margin  # l / 2 - (x_stop - margin)
+        v0 = ctx.x0[:, 3].clamp_min(0.0)
+        slack = geometry.stop_margin + 2 * geometry.red_smooth
+        stop_now = -(ctx.x0[:, 0] + v0 * v0 / (2 * geometry.red_decel) + slack)  # l / 2 - (front + v0^2 / 2d + slack)
+        passed = ctx.stop_x <= ctx.x0[:, 0] + half  # the front bumper has reached the line
         return RedLightConstants(
-            red_offset=(ctx.ego_length / 2 - ctx.stop_x + geometry.stop_margin)[:, None],
+            red_offset=torch.where(passed, stop_now, ahead)[:, None],
             w_red=(shared.sw["red_light"] * ctx.stop_active.to(shared.dtype))[:, None],
             smooth=geometry.red_smooth,
             decel=geometry.red_decel,
+            active=ctx.stop_active[:, None],
         )
 
     def residual(self, g, c):
+        if c.al is not None:
+            return al_residual(self, g, c)
         vpos = g.v.clamp_min(0.0)
         over = (g.p[..., 0] + vpos * vpos / (2 * c.decel) + c.red_offset) / c.smooth
         return [c.smooth * F.softplus(over) * c.w_red], (vpos, over)
 
     def jacobian(self, g, c, saved):
+        if c.al is not None:
+            return al_jacobian(self, g, c, saved)
         vpos, over = saved
         sig_red = torch.sigmoid(over) * c.w_red  # (B,T)
         return [torch.stack((sig_red, torch.zeros_like(sig_red), torch.zeros_like(sig_red), sig_red * vpos / c.decel), -1)]
+
+    def constraint(self, g, c) -> tuple[torch.Tensor, torch.Tensor]:
+        """c (B, T) in m: the braking stop point beyond the target where the light is red, else -1e6."""
+        vpos = g.v.clamp_min(0.0)
+        value = g.p[..., 0] + vpos * vpos / (2 * c.decel) + c.red_offset
+        return torch.where(c.active, value, INACTIVE), vpos
+
+    def constraint_jacobian(self, g, c, vpos) -> torch.Tensor:
+        on = c.active.to(vpos.dtype).expand_as(vpos)
+        zero = torch.zeros_like(on)
+        return torch.stack((on, zero, zero, on * vpos / c.decel), -1)

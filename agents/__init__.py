@@ -61,6 +61,8 @@ AGENTS: dict[str, Callable[..., Agent]] = {
     "difflane-wbi10-weq100": _difflane(constraint_weights={"binary": 10.0, "equality": 100.0}, name="difflane-wbi10-weq100"),
     # not in the paper: pure pursuit of the planned path instead of the first control
     "difflane-track": _difflane(execute="track", name="difflane-track"),
+    # not in the paper (its future work): collision, red light and road edge as hard constraints (augmented Lagrangian)
+    "difflane-al": _difflane(constraints="augmented-lagrangian", name="difflane-al"),
     "il": _il,
     "il-opt": _il_opt,
     "ppo": lambda checkpoint=None: __import__("agents.ppo", fromlist=["PPOAgent"]).PPOAgent(checkpoint),  # lazy: SB3 loads on use

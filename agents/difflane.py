@@ -20,6 +20,9 @@ Variants (the paper's ablations and baselines share this loop):
     cv_prediction=True   neighbours move at constant velocity instead of the predicted futures
     constraint_weights   {"binary": w_bi, "equality": w_eq} instead of the paper's (10, 1000), the
                          learned soft weights kept (the rows of the paper's Table V)
+    constraints="augmented-lagrangian"  not in the paper (its future work): collision, red light and
+                         road edge as hard constraints by augmented Lagrangian instead of soft
+                         hinges (lanechange.planner.augmented_lagrangian; registered as ``difflane-al``)
     execute="track"      not in the paper: instead of the first planned control, pure pursuit of the
                          planned path 1.5 s ahead and the acceleration that reaches the planned speed
                          0.5 s ahead (registered as ``difflane-track``): it follows the plan's
@@ -102,13 +105,15 @@ class DiffLaneSettings:
     """"lanes": one solve per available lane, the cheapest kept; "predicted": from the predicted decision only."""
     execute: str = "first-control"
     """"first-control": the plan's first control; "track": pure pursuit of the planned path."""
+    constraints: str = "penalty"
+    """The solver's ``SolverSettings.constraints``: "penalty" (the paper's hinges) or "augmented-lagrangian"."""
 
     def solver(self) -> SolverSettings:
         """The solver's settings: inference, with this agent's beta and iterations where given."""
         from lanechange.planner import SolverSettings
 
         changes = {k: v for k, v in (("beta", self.beta), ("iterations", self.iterations)) if v is not None}
-        return SolverSettings.inference(**changes)
+        return SolverSettings.inference(**changes, constraints=self.constraints)
 
     def record(self) -> dict:
         """These settings and the solver's they give, as a JSON-ready dict."""
@@ -142,8 +147,10 @@ def compliant(decisions: torch.Tensor) -> torch.Tensor:
 @dataclass(frozen=True)
 class SolveRecord:
     """One closed-loop solve: the ego's lane index, the initial and the executed decision (-1, 0, +1),
-    the solver's outcome (converged, decisions compliant, failed and fallen back to braking), and the
-    decision head's proposal (None for an agent whose lane is given, not decided: dipp)."""
+    the solver's outcome (converged, decisions compliant, failed and fallen back to braking), the
+    decision head's proposal (None for an agent whose lane is given, not decided: dipp), and the
+    plan's own violations (lanechange.plan_checks: a predicted collision, a red-light crossing, a
+    road-edge exit)."""
 
     lane: int
     alpha_init: int
@@ -152,6 +159,9 @@ class SolveRecord:
     compliant: bool
     failed: bool
     proposed: int | None = None
+    plan_collision: bool = False
+    plan_red_light: bool = False
+    plan_road_edge: bool = False
 
 
 @dataclass
@@ -184,6 +194,7 @@ class DiffLaneAgent:
         beta: float | None = DEFAULT_SETTINGS.beta,
         execute: str = DEFAULT_SETTINGS.execute,
         starts: str = DEFAULT_SETTINGS.starts,
+        constraints: str = DEFAULT_SETTINGS.constraints,
         name: str | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
@@ -208,7 +219,8 @@ class DiffLaneAgent:
         self.model.to(self.device)
         self.weights.to(self.device)
         self.decision_init, self.action_init, self.cv_prediction = decision_init, action_init, cv_prediction
-        self.settings = DiffLaneSettings(beta=beta, iterations=iterations, starts=starts, execute=execute)
+        self.settings = DiffLaneSettings(beta=beta, iterations=iterations, starts=starts, execute=execute, constraints=constraints)
+        self.settings.solver()  # an unknown constraints mode is refused here
         self.iterations, self.beta, self.execute, self.starts = iterations, beta, execute, starts
         if name:
             self.name = name
@@ -280,12 +292,14 @@ class DiffLaneAgent:
 
     def act(self, env, obs) -> np.ndarray:
         from envs.scene_extraction import scene_from_env
+        from lanechange.plan_checks import plan_violations
 
         scene = scene_from_env(env)
         ego = env.unwrapped.vehicle
         step = self.plan_step(env, scene)
         result, preds, d0, alpha = step.result, step.predictions, step.decision_init, step.alpha
         failed = bool(result.failed[0]) or not bool(torch.isfinite(result.controls).all())
+        violations = plan_violations(scene, result.trajectory, preds)
         self.solves.append(
             SolveRecord(
                 lane=ego.lane_index[2],
@@ -295,6 +309,9 @@ class DiffLaneAgent:
                 compliant=bool(compliant(result.decisions)[0]),
                 failed=failed,
                 proposed=step.alpha_head,
+                plan_collision=bool(violations["collision"][0]),
+                plan_red_light=bool(violations["red_light"][0]),
+                plan_road_edge=bool(violations["road_edge"][0]),
             )
         )
         valid = scene.neighbor_mask[0].numpy()
@@ -334,6 +351,9 @@ class DiffLaneAgent:
             "convergence_rate": float(np.mean([r.converged for r in solves])),
             "compliance_rate": float(np.mean([r.compliant for r in solves])),
             "solver_failures": float(sum(r.failed for r in solves)),
+            "plan_collision_rate": float(np.mean([r.plan_collision for r in solves])),
+            "plan_red_light_rate": float(np.mean([r.plan_red_light for r in solves])),
+            "plan_road_edge_rate": float(np.mean([r.plan_road_edge for r in solves])),
         }
         if starts:
             out["olc_rate"] = sum(int(solves[s].alpha_init != solves[s].alpha) for s, _ in starts) / len(starts)

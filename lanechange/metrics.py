@@ -43,12 +43,24 @@ AGGREGATE_KEYS: dict[str, tuple[str, str]] = {
         "share of executed lane changes whose optimized decision differs from the initial one (episodes with lane changes)",
     ),
     "solver_failures": ("solver_failures", "solves per episode that failed and fell back to braking"),
+    # violations of the plans themselves (lanechange.plan_checks)
+    "plan_collision_rate": ("plan_collision_rate", "share of solves whose plan overlaps a predicted neighbour's footprint"),
+    "plan_red_light_rate": ("plan_red_light_rate", "share of solves whose plan crosses a red stop line ahead"),
+    "plan_road_edge_rate": ("plan_road_edge_rate", "share of solves whose plan puts an ego corner beyond the road's outer edge"),
 }
 
 
 # what every agent's aggregate carries; agents with an optimizer add OPTIMIZER_KEYS
-CORE_KEYS = tuple(k for k in AGGREGATE_KEYS if k not in ("convergence_rate", "compliance_rate", "olc_rate", "solver_failures"))
-OPTIMIZER_KEYS = ("convergence_rate", "compliance_rate", "olc_rate", "solver_failures")
+OPTIMIZER_KEYS = (
+    "convergence_rate",
+    "compliance_rate",
+    "olc_rate",
+    "solver_failures",
+    "plan_collision_rate",
+    "plan_red_light_rate",
+    "plan_road_edge_rate",
+)
+CORE_KEYS = tuple(k for k in AGGREGATE_KEYS if k not in OPTIMIZER_KEYS)
 
 
 def episode_metrics(infos: list[dict[str, Any]], solver_failures: int = 0) -> dict[str, float]:

@@ -1,0 +1,86 @@
+"""Violations of a planned trajectory, checked on the plan itself (not on what the simulator did).
+
+:func:`plan_violations` takes a Scene, the planned ego states (B, T, 4) and the neighbours'
+predicted futures (B, N, T, >= 3) in the ego frame and flags, per plan (B,):
+
+* ``collision``: at some step the ego's footprint (an oriented box of the scene's ego length and
+  width at the planned pose) overlaps a valid neighbour's footprint (its size, at its predicted pose
+  of the same step); separating-axis test on the two boxes;
+* ``red_light``: the signal is red, the stop line lies ahead of the ego's front bumper now, and at
+  some step the planned front bumper (the midpoint of the box's front edge) is past it;
+* ``road_edge``: at some step an ego corner lies beyond the outer edge of the outermost candidate
+  lane (the leftmost lane's left edge, the rightmost lane's right edge; offsets along the nearest
+  centreline segment's normal, as the planner measures them).
+
+The closed-loop share of solves whose plan has each violation is the per-episode key
+``plan_<violation>_rate`` (lanechange.metrics.AGGREGATE_KEYS, from
+agents.difflane.DiffLaneAgent.episode_metrics).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from lanechange.planner.context import lateral_offsets
+from lanechange.scene import Scene
+
+VIOLATIONS = ("collision", "red_light", "road_edge")
+OVERLAP_TOL = 1e-6  # m: boxes that only touch do not overlap
+
+
+def box_corners(pose: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
+    """The four corners (..., 4, 2) of boxes at ``pose`` (..., >= 3: x, y, heading) of ``size`` (..., 2: length, width),
+    in the order front-left, front-right, rear-right, rear-left."""
+    c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
+    hl, hw = size[..., 0] / 2, size[..., 1] / 2
+    signs = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]], dtype=pose.dtype, device=pose.device)
+    lon = signs[:, 0] * hl[..., None]  # (..., 4)
+    lat = signs[:, 1] * hw[..., None]
+    x = pose[..., 0, None] + lon * c[..., None] - lat * s[..., None]
+    y = pose[..., 1, None] + lon * s[..., None] + lat * c[..., None]
+    return torch.stack((x, y), -1)
+
+
+def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(...) bool: the convex quadrilaterals ``a`` and ``b`` (..., 4, 2) overlap (no separating axis among
+    the edge normals of either; rectangles need only two per box)."""
+    a, b = torch.broadcast_tensors(a, b)
+    axes = []
+    for box in (a, b):
+        edge = box[..., 1:3, :] - box[..., 0:2, :]  # two adjacent edges (..., 2, 2)
+        axes.append(torch.stack((-edge[..., 1], edge[..., 0]), -1))
+    axes = torch.cat(axes, -2)  # (..., 4, 2)
+    pa = (a[..., None, :, :] * axes[..., :, None, :]).sum(-1)  # (..., 4 axes, 4 corners)
+    pb = (b[..., None, :, :] * axes[..., :, None, :]).sum(-1)
+    norm = torch.linalg.vector_norm(axes, dim=-1).clamp_min(1e-12)
+    gap = torch.maximum(pb.amin(-1) - pa.amax(-1), pa.amin(-1) - pb.amax(-1)) / norm  # > 0: separated along that axis
+    return (gap < -OVERLAP_TOL).all(-1)
+
+
+def plan_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per plan (B,) bool, for each of ``VIOLATIONS`` (the module's docstring says what each is)."""
+    B, T = trajectory.shape[:2]
+    ego_size = scene.ego_size[:, None].expand(B, T, 2)
+    ego_box = box_corners(trajectory, ego_size)  # (B,T,4,2)
+    out = {}
+    if predictions.shape[1]:
+        obs_box = box_corners(predictions[..., :T, :3], scene.neighbor_size[:, :, None].expand(-1, -1, T, -1))  # (B,N,T,4,2)
+        hit = boxes_overlap(ego_box[:, None], obs_box) & scene.neighbor_mask[:, :, None]
+        out["collision"] = hit.flatten(1).any(-1)
+    else:
+        out["collision"] = torch.zeros(B, dtype=torch.bool, device=trajectory.device)
+    half = scene.ego_size[:, 0] / 2
+    front = trajectory[..., 0] + half[:, None] * torch.cos(trajectory[..., 2])  # (B,T)
+    stop_x = scene.stop_line[:, 0]
+    red_ahead = scene.stop_line_mask & scene.signal_red & (stop_x > scene.ego_state[:, 0] + half)
+    out["red_light"] = red_ahead & (front > stop_x[:, None]).any(-1)
+    lanes = scene.lanes
+    offsets = lateral_offsets(ego_box.reshape(B, T * 4, 2), lanes)  # (B,3,T*4)
+    mask = scene.lane_mask
+    left = torch.where(mask[:, 0], 0, 1)
+    right = torch.where(mask[:, 2], 2, 1)
+    idx = torch.arange(B, device=trajectory.device)
+    beyond_left = offsets[idx, left] > scene.lane_width[idx, left][:, None] / 2
+    beyond_right = offsets[idx, right] < -scene.lane_width[idx, right][:, None] / 2
+    out["road_edge"] = (beyond_left | beyond_right).any(-1)
+    return out

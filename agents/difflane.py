@@ -220,7 +220,7 @@ class DiffLaneAgent:
         self.weights.to(self.device)
         self.decision_init, self.action_init, self.cv_prediction = decision_init, action_init, cv_prediction
         self.settings = DiffLaneSettings(beta=beta, iterations=iterations, starts=starts, execute=execute, constraints=constraints)
-        self.settings.solver()  # an unknown constraints mode is refused here
+        self.settings.solver().validated()  # an unknown constraints mode is refused here
         self.iterations, self.beta, self.execute, self.starts = iterations, beta, execute, starts
         if name:
             self.name = name

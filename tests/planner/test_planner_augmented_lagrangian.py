@@ -73,7 +73,9 @@ def test_al_red_light_stops_before_the_line_at_15_mps():
 
 
 def test_al_training_mode_is_differentiable():
-    scene = Scene.stack([make_straight_scene(20.0, neighbors=[(12, 0, 8), (-10, 4, 20)]), make_straight_scene(15.0, stop_line_x=30.0, signal_red=True)])
+    scene = Scene.stack(
+        [make_straight_scene(20.0, neighbors=[(12, 0, 8), (-10, 4, 20)]), make_straight_scene(15.0, stop_line_x=30.0, signal_red=True)]
+    )
     pred = constant_velocity_prediction(scene).requires_grad_()
     u0 = torch.zeros(2, T, 2, requires_grad=True)
     weights = PlannerWeights()
@@ -105,14 +107,23 @@ def test_penalty_is_the_default_and_never_touches_the_al_rows(monkeypatch):
 
 
 def test_al_residual_is_the_shifted_hinge_and_its_jacobian_matches_autograd():
-    scene = make_straight_scene(18.0, neighbors=[(9, 0.5, 12), (6, 3.5, 18)], stop_line_x=25, signal_red=True, lanes_available=(True, True, False))
+    scene = make_straight_scene(
+        18.0, neighbors=[(9, 0.5, 12), (6, 3.5, 18)], stop_line_x=25, signal_red=True, lanes_available=(True, True, False)
+    )
     scene = scene.to(dtype=torch.float64)
     pred = constant_velocity_prediction(scene)
     ctx = PlannerContext.from_scene(scene, pred)
     sc = step_constants(ctx, sqrt_weights(None, ctx.dtype), geometry_of(None))
     g = torch.Generator().manual_seed(1)
-    states = torch.cat((torch.linspace(1, 40, T)[:, None], 2.2 * torch.rand(T, 1, generator=g), 0.1 * torch.randn(T, 1, generator=g),
-                        15 + torch.randn(T, 1, generator=g)), -1)[None].to(torch.float64)
+    states = torch.cat(
+        (
+            torch.linspace(1, 40, T)[:, None],
+            2.2 * torch.rand(T, 1, generator=g),
+            0.1 * torch.randn(T, 1, generator=g),
+            15 + torch.randn(T, 1, generator=g),
+        ),
+        -1,
+    )[None].to(torch.float64)
     state = al.AugmentedLagrangian.start(sc, AL)
     state.lam = {k: torch.rand(1, T, generator=g, dtype=torch.float64) * 50 for k in state.lam}
     sca = state.constants(sc)

@@ -10,7 +10,8 @@ the hinge on the line itself would push the plan backwards (to reverse behind it
 is where the ego stops braking at d from now, ``x_0 + l/2 + v_0^2 / (2 d)``, plus ``stop_margin`` and
 twice the smoothing width s (so that a plan braking at d lies on the smoothed hinge's flat part; on
 its slope a stopped ego was pushed backwards): the plan brakes to a stop and never accelerates
-through the line (the efficiency term's reference is 0 there, :func:`red_light_speed_cap`).
+through the line (the efficiency term's reference is 0 there,
+:func:`lanechange.planner.terms.efficiency.red_light_speed_cap`).
 
 As a constraint (:mod:`lanechange.planner.augmented_lagrangian`): ``c = x + l/2 + v^2 / (2 d) - x_target``
 (m) where the light is red."""
@@ -24,7 +25,6 @@ import torch.nn.functional as F
 
 from ..augmented_lagrangian import ConstraintShift, al_jacobian, al_residual
 from .base import Row, StateTerm, Weight
-from .efficiency import red_light_speed_cap  # noqa: F401 (named in the docstring)
 
 INACTIVE = -1e6  # m: the constraint value where no red light is active
 

@@ -1,0 +1,81 @@
+"""Plan-level violation checks (lanechange.plan_checks)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from lanechange.plan_checks import box_corners, boxes_overlap, plan_violations
+from lanechange.scene import constant_velocity_prediction, make_straight_scene
+
+T = 50
+
+
+def straight_plan(x_end: float, y: float = 0.0, heading: float = 0.0) -> torch.Tensor:
+    """(1, T, 4): from x = 0.2 to x_end at constant y and heading."""
+    x = torch.linspace(0.2, x_end, T)
+    return torch.stack((x, torch.full((T,), y), torch.full((T,), heading), torch.zeros(T)), -1)[None]
+
+
+def flags(scene, plan, pred=None) -> dict[str, bool]:
+    pred = constant_velocity_prediction(scene) if pred is None else pred
+    return {k: bool(v[0]) for k, v in plan_violations(scene, plan, pred).items()}
+
+
+def test_box_corners_and_overlap():
+    a = box_corners(torch.tensor([0.0, 0.0, 0.0]), torch.tensor([4.0, 2.0]))
+    assert torch.allclose(a, torch.tensor([[2.0, 1.0], [2.0, -1.0], [-2.0, -1.0], [-2.0, 1.0]]))
+    size = torch.tensor([4.0, 2.0])
+    assert boxes_overlap(a, box_corners(torch.tensor([3.9, 0.0, 0.0]), size))
+    assert not boxes_overlap(a, box_corners(torch.tensor([4.1, 0.0, 0.0]), size))
+    assert not boxes_overlap(a, box_corners(torch.tensor([4.0, 0.0, 0.0]), size))  # touching is not overlapping
+    # a 2 x 2 box turned by 45 degrees at 3.2 m: its corner reaches 3.2 - sqrt(2) = 1.79 < 2 (overlap); 1.6 m to
+    # the side its nearest edge passes the corner (2, 1) at y 1.39 (no overlap, though the axis-aligned boxes would)
+    square = torch.tensor([2.0, 2.0])
+    assert boxes_overlap(a, box_corners(torch.tensor([3.2, 0.0, math.pi / 4]), square))
+    assert not boxes_overlap(a, box_corners(torch.tensor([3.2, 1.6, math.pi / 4]), square))
+    assert not boxes_overlap(a, box_corners(torch.tensor([3.5, 0.0, math.pi / 4]), square))
+
+
+def test_a_plan_into_a_stopped_vehicle_is_flagged_and_one_behind_it_is_not():
+    scene = make_straight_scene(10.0, neighbors=[(20.0, 0.0, 0.0)])  # 5 m long: its rear at 17.5 m
+    assert flags(scene, straight_plan(15.1))["collision"]  # the ego's front at 17.6 m
+    assert not flags(scene, straight_plan(14.9))["collision"]
+    assert not flags(scene, straight_plan(30.0, y=4.0))["collision"]  # passing it in the next lane
+
+
+def test_only_valid_neighbours_count():
+    scene = make_straight_scene(10.0, neighbors=[(20.0, 0.0, 0.0)])
+    scene.neighbor_mask[0, 0] = False
+    assert not flags(scene, straight_plan(30.0))["collision"]
+
+
+def test_a_red_line_crossing_is_flagged():
+    red = make_straight_scene(10.0, stop_line_x=30.0, signal_red=True)
+    assert flags(red, straight_plan(27.6))["red_light"]  # the front bumper at 30.1 m
+    assert not flags(red, straight_plan(27.4))["red_light"]
+    assert not flags(make_straight_scene(10.0, stop_line_x=30.0, signal_red=False), straight_plan(40.0))["red_light"]
+    # a line already under the front bumper is not a planned crossing
+    assert not flags(make_straight_scene(10.0, stop_line_x=1.0, signal_red=True), straight_plan(20.0))["red_light"]
+
+
+def test_a_road_edge_exit_is_flagged_at_the_corners():
+    # lanes: current (centre y 0) and right (y -4), 4 m wide: the edges at y 2 and y -6
+    scene = make_straight_scene(20.0, lanes_available=(False, True, True))
+    assert not flags(scene, straight_plan(30.0, y=0.9))["road_edge"]
+    assert flags(scene, straight_plan(30.0, y=1.1))["road_edge"]  # the left side at 2.1 m
+    assert not flags(scene, straight_plan(30.0, y=-4.9))["road_edge"]
+    assert flags(scene, straight_plan(30.0, y=-5.1))["road_edge"]
+    # at y = 0.5 the sides are inside, but heading 0.3 rad puts a front corner at 0.5 + 2.5 sin 0.3 + cos 0.3 > 2
+    assert flags(scene, straight_plan(30.0, y=0.5, heading=0.3))["road_edge"]
+    assert not flags(scene, straight_plan(30.0, y=0.5))["road_edge"]
+
+
+def test_a_batch_is_checked_per_plan():
+    from lanechange.scene import Scene
+
+    scenes = Scene.stack([make_straight_scene(10.0, neighbors=[(20.0, 0.0, 0.0)])] * 2)
+    plans = torch.cat((straight_plan(20.0), straight_plan(10.0)))
+    out = plan_violations(scenes, plans, constant_velocity_prediction(scenes))
+    assert out["collision"].tolist() == [True, False]

@@ -27,7 +27,15 @@ not shrink below ``VIOLATION_SHRINK`` of the previous round's, ``rho <- growth *
 loop converged; training (``mode="train"``) runs every round, and the multiplier updates are part of
 the unrolled, differentiable computation (the growth of rho is a discrete choice, not
 differentiated). In this mode the three terms' penalty weights are not used; the reported costs of
-those terms are their augmented-Lagrangian costs at the final multipliers.
+those terms are their augmented-Lagrangian costs at the final multipliers (what
+:func:`lanechange.planner.solve_lane_starts` compares across its starts, each with its own
+multipliers and penalty).
+
+What the constraints do not cover, by the terms' design: a vehicle behind the ego in its path now
+is not in the collision constraint (it follows the ego and brakes for it), and the road-edge
+constraint is on the ego's sides at its centre, not on its corners, so a plan that satisfies them
+can still overlap a follower's predicted footprint or put a corner over the edge when it is turned
+(:mod:`lanechange.plan_checks` counts both).
 """
 
 from __future__ import annotations

@@ -108,6 +108,9 @@ class PlanResult:
     converged   (B,)       bool: every b(t) is within 0.01 of a vertex and either an iteration lowered
                            the cost by at most ftol (relative) or its control step was rejected where
                            the Gauss-Newton model promised no more than that
+                           (with constraints="augmented-lagrangian": in the last round run, and every
+                           constraint within al_tol; cost_terms and final_cost are then those of the
+                           augmented-Lagrangian rows at the final multipliers)
     failed      (B,)       bool: some step was non-finite (the last good iterate was kept)
     b_init      (B, T, 3)  the initial decision as used (masked, renormalised, floored)
     """

@@ -131,6 +131,17 @@ def stop_line_active(scene: Scene) -> torch.Tensor:
     return scene.stop_line_mask & scene.signal_red & (scene.stop_line[:, 0] > -scene.ego_size[:, 0] / 2)
 
 
+LEADER_HEADWAY_S = 2.0
+"""s: a leader is in reach if the ego could come within this time headway of it over the horizon."""
+
+
+def leader_within_reach(gap: torch.Tensor, v_leader: torch.Tensor, v_ego: torch.Tensor, horizon_s: float) -> torch.Tensor:
+    """Whether a leader ``gap`` m ahead (bumper to bumper) at ``v_leader`` m/s can matter to a plan:
+    an ego at ``v_ego`` m/s (the faster of its speed and the lane's limit) for ``horizon_s`` would come
+    within ``LEADER_HEADWAY_S`` of it. Elementwise, bool."""
+    return gap - (v_ego - v_leader).clamp_min(0.0) * horizon_s < v_ego * LEADER_HEADWAY_S
+
+
 @dataclass
 class PlannerContext:
     """Everything the objective reads, batched. Shapes: B batch, T horizon, N neighbours, P points.
@@ -144,7 +155,7 @@ class PlannerContext:
     speed_limit     (B, 3)       m/s
     lv_pos          (B, 3, T, 2) predicted position of each lane's leading vehicle
     lv_vel          (B, 3, T)    its longitudinal velocity (finite differences)
-    lv_mask         (B, 3)       bool, the lane has a leading vehicle
+    lv_mask         (B, 3)       bool, the lane has a leading vehicle within reach (:func:`leader_within_reach`)
     lv_length       (B, 3)       m
     nv_pos, nv_vel, nv_mask, nv_length: the same for the vehicle approaching from behind
                                  (slot 1 is always masked: only adjacent lanes have one)
@@ -257,6 +268,11 @@ class PlannerContext:
         lv_pos, lv_vel, lv_len = gather(lv_idx)
         nv_pos, nv_vel, nv_len = gather(nv_idx)
         ego = scene.ego_state
+        with torch.no_grad():
+            lv_now = torch.gather(now, 1, lv_idx[:, :, None].expand(-1, -1, now.shape[-1]))  # (B,3,5)
+            gap = lv_now[..., 0] - ego[:, None, 0] - (lv_len + scene.ego_size[:, None, 0]) / 2
+            reach = torch.maximum(ego[:, None, 3], scene.lane_speed_limit)
+            lv_mask = lv_mask & leader_within_reach(gap, lv_now[..., 3], reach, T * dt)
         with torch.no_grad():
             inline = now[..., 1].abs() < (scene.ego_size[:, None, 1] + scene.neighbor_size[..., 1]) / 2
             obs_side = torch.where(inline, torch.where(now[..., 0] >= 0, 1.0, -1.0), 0.0).to(dtype)

@@ -323,3 +323,17 @@ def test_the_equality_weight_enters_no_step_so_table_v_w_eq_row_equals_difflane_
     assert torch.equal(a.controls, b.controls) and torch.equal(a.decisions, b.decisions)
     binary = PlannerWeights(hard={"binary": 1.0}, learnable=False)  # w_bi does enter the decision step
     assert not torch.equal(solve(scenes, pred, u0, b0, paper).decisions, solve(scenes, pred, u0, b0, binary).decisions)
+
+
+def test_a_leader_out_of_reach_over_the_horizon_does_not_hold_the_plan_below_the_limit():
+    # a leader 209 m ahead at 23 m/s: at the lane's 30 m/s the ego closes 35 m in the 5 s horizon and
+    # stays 170 m (> 2 s) behind, so its speed does not bind the plan (make play's episode held 25 m/s)
+    far = make_straight_scene(25.0, neighbors=[(209.0, 0.0, 23.0)], lanes_available=(False, True, False), speed_limits=(30.0, 30.0, 30.0))
+    ctx = PlannerContext.from_scene(far, constant_velocity_prediction(far))
+    assert not bool(ctx.lv_mask[0, 1])
+    plan = solve(far, constant_velocity_prediction(far), torch.zeros(1, 50, 2), torch.tensor([[0.0, 1.0, 0.0]]))
+    assert float(plan.trajectory[0, -1, 3]) > 29.0
+    # a stopped vehicle 200 m ahead is in reach (the ego would close 150 m), and so is one 50 m ahead at 23 m/s
+    for x, vx in ((200.0, 0.0), (50.0, 23.0)):
+        near = make_straight_scene(25.0, neighbors=[(x, 0.0, vx)], lanes_available=(False, True, False), speed_limits=(30.0, 30.0, 30.0))
+        assert bool(PlannerContext.from_scene(near, constant_velocity_prediction(near)).lv_mask[0, 1])

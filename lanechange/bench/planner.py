@@ -1,8 +1,10 @@
 """`python -m lanechange.bench planner`: wall time of the optimiser.
 
-(a) inference, batch 1, 10 iterations, no grad; (b) training, batch 32, 2 iterations, forward and
+(a) inference, 10 iterations, no grad, at batch 1 and each batch size of ``--batches`` (keys
+``infer_b1_ms``, ``infer_b32_ms``, ...: batch 1 on ``--infer-threads``, larger batches on
+``--threads``); (b) training, batch 32, 2 iterations, forward and
 backward (gradients to u_init, b_init, the predictions and the learnable weights); (c)
-``scipy.optimize.least_squares`` (trf, the project's analytic Jacobian) on the problem of (a), from
+``scipy.optimize.least_squares`` (trf, the project's analytic Jacobian) on the batch-1 problem of (a), from
 the same initial point, in the same run. Medians over ``--repeats``. ``--device`` (default cpu)
 is where (a) and (b) run: their scenes, predictions, initial points and weights are made there, and
 each timed call ends when the device has finished its work (``torch.cuda.synchronize`` on CUDA);
@@ -17,7 +19,8 @@ of another commit): the benchmark runs ``--rounds`` times in each, alternately (
 this, ...), in subprocesses
 whose working directory is the checkout (so each imports its own code), and reports each side's
 median of the per-round medians of (a) and (b), their ratio (this / other), and the median of the
-rounds' own ratios (each round's two runs are next to each other in time).
+rounds' own ratios (each round's two runs are next to each other in time). ``--batches`` other than
+the default is passed on, so the other checkout must know it too.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
+import functools
 import json
 import os
 import statistics
@@ -57,7 +61,30 @@ def add_arguments(parser) -> None:
         help="another checkout of the project: run the benchmark alternately there and here",
     )
     parser.add_argument("--rounds", type=positive_int, default=3, help="--against: runs of the benchmark in each checkout, alternating")
+    parser.add_argument(
+        "--batches",
+        type=batch_sizes,
+        default=(1,),
+        metavar="N[,N...]",
+        help="inference batch sizes, comma-separated (default 1; e.g. 1,32,1024; batch 1 is always measured)",
+    )
     add_device_argument(parser, "the solves of (a) and (b)", default="cpu")
+
+
+def batch_sizes(text: str) -> tuple[int, ...]:
+    """argparse type: comma-separated batch sizes, each an integer >= 1, without repeats."""
+    sizes = []
+    for part in text.split(","):
+        try:
+            n = int(part.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"batch sizes must be integers >= 1, got {part.strip()!r} in {text!r}") from None
+        if n < 1:
+            raise argparse.ArgumentTypeError(f"batch sizes must be integers >= 1, got {n} in {text!r}")
+        if n in sizes:
+            raise argparse.ArgumentTypeError(f"batch size {n} is given twice in {text!r}")
+        sizes.append(n)
+    return tuple(sizes)
 
 
 def bench_scene(i: int) -> Scene:
@@ -180,7 +207,7 @@ def profile_inference(solve_once, repeats: int) -> dict:
     }
 
 
-COMPARED = ("infer_b1_ms", "train_b32_ms")  # what --against compares
+COMPARED = ("infer_b1_ms", "train_b32_ms")  # what --against compares (with the other --batches' keys)
 
 
 def checkout_root(path: str) -> Path:
@@ -197,6 +224,8 @@ def _bench_in(root: Path, args) -> dict:
     cmd += ["--threads", str(args.threads), "--infer-threads", str(args.infer_threads)]
     if getattr(args, "device", "cpu") != "cpu":  # a checkout from before --device runs on the CPU only
         cmd += ["--device", args.device]
+    if tuple(getattr(args, "batches", (1,))) != (1,):  # likewise one from before --batches
+        cmd += ["--batches", ",".join(map(str, args.batches))]
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # each side imports the code under its cwd
     out = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, check=False)
     if out.returncode != 0:
@@ -215,7 +244,8 @@ def run_against(args) -> dict:
         for side, root in order:
             runs[side].append(_bench_in(root, args))
     out: dict = {"this": str(here), "other": str(other), "rounds": args.rounds, "repeats": args.repeats}
-    for key in COMPARED:
+    keys = dict.fromkeys(list(COMPARED) + [f"infer_b{n}_ms" for n in getattr(args, "batches", (1,))])
+    for key in keys:
         mine = statistics.median(r[key] for r in runs["this"])
         theirs = statistics.median(r[key] for r in runs["other"])
         pairs = statistics.median(a[key] / b[key] for a, b in zip(runs["this"], runs["other"], strict=True))
@@ -253,7 +283,16 @@ def run_here(args, device: torch.device | None = None) -> dict:
         weights = PlannerWeights().to(device)
         with torch.no_grad():
             res1 = solve(scene1, pred1, u1, b1, weights, settings=infer)
-        infer_ms = _median_ms(lambda: solve(scene1, pred1, u1, b1, weights, settings=infer), args.repeats, sync)
+        infer_ms = {}
+        for n in dict.fromkeys((1, *getattr(args, "batches", (1,)))):  # batch 1 always
+            if n == 1:
+                infer_ms[n] = _median_ms(lambda: solve(scene1, pred1, u1, b1, weights, settings=infer), args.repeats, sync)
+                continue
+            scene_n = Scene.stack([bench_scene(i) for i in range(n)]).to(device)
+            pred_n, u_n, b_n = constant_velocity_prediction(scene_n), torch.zeros(n, T, 2, device=device), b1.expand(n, 3).contiguous()
+            torch.set_num_threads(args.threads)
+            infer_ms[n] = _median_ms(functools.partial(solve, scene_n, pred_n, u_n, b_n, weights, settings=infer), args.repeats, sync)
+            torch.set_num_threads(args.infer_threads)
 
         scene32 = Scene.stack([bench_scene(i) for i in range(32)]).to(device)
         pred32 = constant_velocity_prediction(scene32)
@@ -290,7 +329,7 @@ def run_here(args, device: torch.device | None = None) -> dict:
 
             profile = {"profile": profile_inference(infer_once, args.repeats)}
         return {
-            "infer_b1_ms": round(infer_ms, 3),
+            **{f"infer_b{n}_ms": round(ms, 3) for n, ms in infer_ms.items()},
             "train_b32_ms": round(train_ms, 3),
             "scipy_b1_ms": round(scipy_ms, 3),
             "infer_iterations": infer.iterations,
@@ -306,7 +345,7 @@ def run_here(args, device: torch.device | None = None) -> dict:
             "threads_train": args.threads,
             "threads_infer": args.infer_threads,
             "device": str(device),
-            "targets_ms": {"infer_b1_ms": 10.0, "train_b32_ms": 150.0},
+            "targets_ms": {"infer_b1_ms": 5.0, "train_b32_ms": 50.0},
             **profile,
         }
     finally:

@@ -55,6 +55,7 @@ BAD_NUMBERS = {  # every numeric argument of each subcommand, with values invali
         "--threads": BAD_THREADS,
         "--infer-threads": BAD_THREADS,
         "--rounds": ints_below(1),
+        "--batches": ints_below(1),
     },
     "agent": {"--steps": ints_below(1), "--seed": ints_below(0), "--threads": BAD_THREADS},
 }
@@ -145,6 +146,17 @@ def test_against_alternates_the_checkouts_and_reports_medians_and_ratios(tmp_pat
     # rounds: 10 / 20, 12 / 21, 11 / 25
     assert out["infer_b1_ms"] == {"this": 11.0, "other": 21.0, "ratio": round(11 / 21, 3), "round_ratio": 0.5}
     assert out["train_b32_ms"]["ratio"] == round(22 / 42, 3) and out["rounds"] == 3
+
+
+def test_batches_take_a_comma_separated_list_and_refuse_a_bad_entry_naming_it():
+    parser = ArgumentParser(prog="x")
+    _module("planner").add_arguments(parser)
+    assert parser.parse_args(["--batches", "1, 32,1024"]).batches == (1, 32, 1024)
+    assert parser.parse_args([]).batches == (1,)
+    with _no_run("planner"):
+        for value, named in (("1,x", "'x'"), ("32,0", "got 0"), ("4,4", "batch size 4 is given twice"), ("", "''")):
+            line = refusal(bench_main, ["planner", "--batches", value])
+            assert line.startswith("error: argument --batches:") and named in line, line
 
 
 def test_unknown_subcommands_and_options_are_one_line():

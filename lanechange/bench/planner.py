@@ -3,7 +3,9 @@
 (a) inference, 10 iterations, no grad, at batch 1 and each batch size of ``--batches`` (keys
 ``infer_b1_ms``, ``infer_b32_ms``, ...: batch 1 on ``--infer-threads``, larger batches on
 ``--threads``); (b) training, batch 32, 2 iterations, forward and
-backward (gradients to u_init, b_init, the predictions and the learnable weights); (c)
+backward (gradients to u_init, b_init, the predictions and the learnable weights); ``infer_b1_first_ms``
+is the process's first solve (with ``LANECHANGE_PLANNER_COMPILE=1``, see
+:mod:`lanechange.planner.compiled`, it includes the compile; ``compiled_stages`` says whether it was on); (c)
 ``scipy.optimize.least_squares`` (trf, the project's analytic Jacobian) on the batch-1 problem of (a), from
 the same initial point, in the same run. Medians over ``--repeats``. ``--device`` (default cpu)
 is where (a) and (b) run: their scenes, predictions, initial points and weights are made there, and
@@ -44,6 +46,7 @@ from lanechange.cli import positive_int, thread_count
 from lanechange.distributed import add_device_argument, resolve_device
 from lanechange.errors import CleanFailure, UsageError
 from lanechange.planner import SolverSettings
+from lanechange.planner.compiled import compile_requested
 from lanechange.scene import Scene, constant_velocity_prediction, make_straight_scene
 
 
@@ -281,8 +284,10 @@ def run_here(args, device: torch.device | None = None) -> dict:
         scene1 = scene1_cpu if device.type == "cpu" else scene1_cpu.to(device)
         pred1, u1, b1 = pred1_cpu.to(device), u1_cpu.to(device), b1_cpu.to(device)
         weights = PlannerWeights().to(device)
+        t0 = time.perf_counter()
         with torch.no_grad():
             res1 = solve(scene1, pred1, u1, b1, weights, settings=infer)
+        first_ms = (time.perf_counter() - t0) * 1e3  # with LANECHANGE_PLANNER_COMPILE=1: the compile
         infer_ms = {}
         for n in dict.fromkeys((1, *getattr(args, "batches", (1,)))):  # batch 1 always
             if n == 1:
@@ -330,6 +335,8 @@ def run_here(args, device: torch.device | None = None) -> dict:
             profile = {"profile": profile_inference(infer_once, args.repeats)}
         return {
             **{f"infer_b{n}_ms": round(ms, 3) for n, ms in infer_ms.items()},
+            "infer_b1_first_ms": round(first_ms, 3),
+            "compiled_stages": compile_requested(),
             "train_b32_ms": round(train_ms, 3),
             "scipy_b1_ms": round(scipy_ms, 3),
             "infer_iterations": infer.iterations,

@@ -124,6 +124,7 @@ from torch import nn
 
 from lanechange.dynamics import rollout
 
+from .compiled import compile_enabled, compiled
 from .config import PlannerGeometry
 from .context import PlannerContext, PlannerInputError, check_tensor
 from .terms import ALL_LANES, DEFAULT_TERMS, Shared, StepGeometry, Term, Weight
@@ -267,7 +268,15 @@ class Objective:
     def step_terms(self, states: torch.Tensor, sc: StepConstants, jac: bool = True) -> StepTerms:
         """All decision-independent residual rows of every step (see :class:`StepTerms`), from the
         states (B, T, 4). With ``jac`` the state derivatives come as a function, evaluated on first
-        use of ``J``."""
+        use of ``J`` (computed with the residuals, in one compiled stage, where
+        :func:`lanechange.planner.compiled.compile_enabled`)."""
+        if compile_enabled():
+            r, J = compiled(_step_rows)(self, states, sc, jac)
+            return StepTerms(r, J, self.lane_rows)
+        return self._step_terms(states, sc, jac)
+
+    def _step_terms(self, states: torch.Tensor, sc: StepConstants, jac: bool) -> StepTerms:
+        """:meth:`step_terms`, eager."""
         g = StepGeometry(states, sc)
         pos: list[torch.Tensor] = []
         spd: list[torch.Tensor] = []
@@ -397,6 +406,12 @@ class Objective:
         r = r.reshape(r.shape[0], -1, self.residuals_per_step)
         sq = r * r
         return {name: sq[..., idx].sum((1, 2)) for name, idx in self.term_slices.items()}
+
+
+def _step_rows(objective: Objective, states: torch.Tensor, sc: StepConstants, jac: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The residuals r and (``jac``) their state Jacobian J of :meth:`Objective.step_terms`, as tensors."""
+    st = objective._step_terms(states, sc, jac)
+    return st.r, st.J if jac else None
 
 
 class StepConstants(NamedTuple):

@@ -67,6 +67,7 @@ import torch
 from lanechange.dynamics import DT, WHEELBASE, rollout
 from lanechange.scene import Scene
 
+from .compiled import compile_enabled, compiled
 from .config import SolverSettings
 from .context import PlannerContext, PlannerInputError, check_tensor
 from .objective import (
@@ -137,6 +138,12 @@ def rollout_jacobian_factors(x0: torch.Tensor, u: torch.Tensor, states: torch.Te
     ``U = [[1, 0, r_x, A_x], [0, 1, r_y, A_y], [0, 0, -1, dt K], [0, 0, 0, dt]]`` and
     ``V = [[-A_x - dt K r_x, g r_x], [-A_y - dt K r_y, g r_y], [dt K, -g], [1, 0]]``.
     """
+    if compile_enabled():
+        return compiled(_rollout_jacobian_factors)(x0, u, states, dt, wheelbase)
+    return _rollout_jacobian_factors(x0, u, states, dt, wheelbase)
+
+
+def _rollout_jacobian_factors(x0: torch.Tensor, u: torch.Tensor, states: torch.Tensor, dt: float, wheelbase: float):
     B, T = u.shape[:2]
     tan = torch.tan(u[..., 1])
     before = torch.cat((x0[:, None], states[:, :-1]), 1)  # the state before each step
@@ -209,20 +216,27 @@ def normal_equations(factors: tuple[torch.Tensor, torch.Tensor], st: StepTerms, 
     Returns A (B, 2T, 2T), g (B, 2T).
     """
     U, V = factors
+    T = U.shape[1]
+    masks = _upper_ones(T, U.dtype, U.device), *_block_masks(T, U.dtype, U.device)
+    args = (U, V, st.J, st.r, b, u, sc.state_ones, sc.control_diag, sc.w_control2, masks, st.lane_rows)
+    return (compiled(_normal_equations) if compile_enabled() else _normal_equations)(*args)
+
+
+def _normal_equations(U, V, J, r, b, u, state_ones, control_diag, w_control2, masks, lane_rows: int):
+    """:func:`normal_equations` from tensors (J (B,T,27,4) the step terms' state Jacobian, r their residuals)."""
     B, T = U.shape[:2]
-    J = st.J  # (B,T,27,4)
-    w = torch.cat((b[..., None].expand(B, T, 3, st.lane_rows).reshape(B, T, -1), sc.state_ones), -1)  # row weights
+    upper_ones, upper, strict = masks
+    w = torch.cat((b[..., None].expand(B, T, 3, lane_rows).reshape(B, T, -1), state_ones), -1)  # row weights
     Jw = (J * w[..., None]).mT
-    Hg = Jw @ torch.cat((J, st.r[..., None]), -1)  # (B,T,4,5): J_x^T J_x | J_x^T r
+    Hg = Jw @ torch.cat((J, r[..., None]), -1)  # (B,T,4,5): J_x^T J_x | J_x^T r
     UH = U.mT @ Hg  # (B,T,4,5)
     Mt = torch.cat((UH[..., :4] @ U, UH[..., 4:]), -1)  # U^T H U | U^T (J^T r)
-    Cc = (_upper_ones(T, U.dtype, U.device) @ Mt.reshape(B, T, 20)).view(B, T, 4, 5)  # sums over t >= j
+    Cc = (upper_ones @ Mt.reshape(B, T, 20)).view(B, T, 4, 5)  # sums over t >= j
     P = Cc[..., :4] @ V  # C(k) V(k), (B,T,4,2)
     Vf = V.transpose(1, 2).reshape(B, 4, 2 * T)
     X = Vf.mT @ P.transpose(1, 2).reshape(B, 4, 2 * T)  # block (j, k): V(j)^T C(k) V(k), right for j <= k
-    upper, strict = _block_masks(T, U.dtype, U.device)
-    A = X * upper + (X * strict).mT + sc.control_diag  # A is symmetric
-    g = (V.mT @ Cc[..., 4:]).reshape(B, 2 * T) + (u * sc.w_control2).reshape(B, 2 * T)
+    A = X * upper + (X * strict).mT + control_diag  # A is symmetric
+    g = (V.mT @ Cc[..., 4:]).reshape(B, 2 * T) + (u * w_control2).reshape(B, 2 * T)
     return A, g
 
 

@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import contextlib
 
+import pytest
 import torch
 from planner_scenes import random_b_init, random_batch
 
-from lanechange.planner import PlannerWeights, solve, solve_lane_starts
+from lanechange.planner import PlannerWeights, compiled, solve, solve_lane_starts
 from lanechange.scene import constant_velocity_prediction
 
 T = 50
@@ -60,3 +61,16 @@ def test_training_forward_and_backward_make_nothing_off_the_inputs_device():
         grads.append((p.grad, u0.grad, weights.log_soft.grad))
     assert all(g.device.type == "cpu" for g in grads[1])
     assert all(torch.equal(a, b) for a, b in zip(*grads, strict=True))
+
+
+@pytest.mark.slow
+def test_the_opt_in_compiled_stages_give_the_eager_solve(monkeypatch):
+    # slow: the first compiled solve compiles the stages (tens of seconds on the 2-core machine)
+    scene, pred, u, b = _problem(2, seed=5)
+    weights = PlannerWeights()
+    eager = solve(scene, pred, u, b, weights)
+    monkeypatch.setenv(compiled.ENV, "1")
+    res = solve(scene, pred, u, b, weights)
+    assert torch.equal(res.iterations, eager.iterations) and torch.equal(res.alpha_star, eager.alpha_star)
+    torch.testing.assert_close(res.controls, eager.controls, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(res.final_cost, eager.final_cost, rtol=1e-5, atol=0.0)

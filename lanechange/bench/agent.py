@@ -114,5 +114,5 @@ def run(args: argparse.Namespace) -> dict:
         "steps": args.steps,
         "threads": args.threads,
         "device": str(device),
-        "target_ms": 30.0,
+        "target_ms": 10.0,
     }

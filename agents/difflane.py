@@ -33,8 +33,11 @@ Devices: ``device`` (default the CPU) is where the predictor, the cost weights a
 each Scene is moved there before the predictor, and :meth:`DiffLaneAgent.plan` returns its tensors
 on the device its Scene came on (the closed loop's action is always a numpy array for the env).
 
-A solve that fails (non-finite step) falls back to braking along the current lane; fallbacks are
-counted and never end the episode.
+The solver's control bounds are the env's action ranges (set at ``reset(env)``,
+:class:`lanechange.planner.ControlBounds`), so the executed first control is the planned one, never
+clipped by the action's mapping; each solve records whether its plan lies within the bounds
+(``plan_bound_violation_rate``). A solve that fails (non-finite step) falls back to braking along the
+current lane; fallbacks are counted and never end the episode.
 
 Each solve records the decision head's own proposal (its argmax, before this variant's changes),
 so the episode's metrics also count the steps by the decision proposed and by the one executed
@@ -55,7 +58,7 @@ from agents.base import PlanInfo, normalize_continuous
 
 if TYPE_CHECKING:
     from lanechange.data import Batch
-    from lanechange.planner import PlanResult, SolverSettings
+    from lanechange.planner import ControlBounds, PlanResult, SolverSettings
     from lanechange.scene import Scene
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "difflane-small.pt"
@@ -103,11 +106,14 @@ class DiffLaneSettings:
     execute: str = "first-control"
     """"first-control": the plan's first control; "track": pure pursuit of the planned path."""
 
-    def solver(self) -> SolverSettings:
-        """The solver's settings: inference, with this agent's beta and iterations where given."""
+    def solver(self, bounds: ControlBounds | None = None) -> SolverSettings:
+        """The solver's settings: inference, with this agent's beta and iterations where given, and the
+        control ``bounds`` (None: the planner's defaults, the env's default ranges)."""
         from lanechange.planner import SolverSettings
 
         changes = {k: v for k, v in (("beta", self.beta), ("iterations", self.iterations)) if v is not None}
+        if bounds is not None:
+            changes["bounds"] = bounds
         return SolverSettings.inference(**changes)
 
     def record(self) -> dict:
@@ -143,7 +149,8 @@ def compliant(decisions: torch.Tensor) -> torch.Tensor:
 class SolveRecord:
     """One closed-loop solve: the ego's lane index, the initial and the executed decision (-1, 0, +1),
     the solver's outcome (converged, decisions compliant, failed and fallen back to braking), and the
-    decision head's proposal (None for an agent whose lane is given, not decided: dipp)."""
+    decision head's proposal (None for an agent whose lane is given, not decided: dipp), and whether
+    the planned controls lie within the solver's control bounds (lanechange.planner.within_bounds)."""
 
     lane: int
     alpha_init: int
@@ -152,6 +159,7 @@ class SolveRecord:
     compliant: bool
     failed: bool
     proposed: int | None = None
+    within_bounds: bool = True
 
 
 @dataclass
@@ -217,8 +225,15 @@ class DiffLaneAgent:
         self.reset(None)
 
     def reset(self, env) -> None:
+        """A new episode: the solver's control bounds become the env's action ranges (the planner's
+        defaults where ``env`` has none, e.g. None)."""
+        from lanechange.planner import ControlBounds
+
         self.plan_info = None
         self.solves: list[SolveRecord] = []
+        config = getattr(getattr(env, "unwrapped", None), "config", None)
+        ranged = isinstance(config, dict) and "acceleration_range" in config and "steering_range" in config
+        self.bounds = ControlBounds.from_env_config(config) if ranged else ControlBounds()
 
     @torch.inference_mode()
     def predict(self, scene):
@@ -251,7 +266,7 @@ class DiffLaneAgent:
 
         scene = scene_on(scene, self.device)
         preds, u0, d0 = preds.to(self.device), u0.to(self.device), d0.to(self.device)
-        settings = self.settings.solver()
+        settings = self.settings.solver(self.bounds)
         if self.starts == "lanes":
             return solve_lane_starts(scene, preds, u0, d0, self.weights, settings=settings)
         return solve(scene, preds, u0, d0, self.weights, settings=settings)
@@ -280,6 +295,7 @@ class DiffLaneAgent:
 
     def act(self, env, obs) -> np.ndarray:
         from envs.scene_extraction import scene_from_env
+        from lanechange.planner import within_bounds
 
         scene = scene_from_env(env)
         ego = env.unwrapped.vehicle
@@ -295,6 +311,7 @@ class DiffLaneAgent:
                 compliant=bool(compliant(result.decisions)[0]),
                 failed=failed,
                 proposed=step.alpha_head,
+                within_bounds=bool(within_bounds(result.controls, self.bounds)[0]),
             )
         )
         valid = scene.neighbor_mask[0].numpy()
@@ -317,7 +334,7 @@ class DiffLaneAgent:
         if self.execute == "track":
             a, delta = tracking_control(result.trajectory[0], float(scene.ego_state[0, 3]))
         else:
-            a, delta = result.controls[0, 0].tolist()
+            a, delta = result.controls[0, 0].tolist()  # within the env's ranges by construction: not clipped
         # the planner steers in the ego frame (y left); highway-env's positive steering turns right
         return normalize_continuous(env, a, -delta)
 
@@ -334,6 +351,7 @@ class DiffLaneAgent:
             "convergence_rate": float(np.mean([r.converged for r in solves])),
             "compliance_rate": float(np.mean([r.compliant for r in solves])),
             "solver_failures": float(sum(r.failed for r in solves)),
+            "plan_bound_violation_rate": float(np.mean([not r.within_bounds for r in solves])),
         }
         if starts:
             out["olc_rate"] = sum(int(solves[s].alpha_init != solves[s].alpha) for s, _ in starts) / len(starts)

@@ -43,12 +43,16 @@ AGGREGATE_KEYS: dict[str, tuple[str, str]] = {
         "share of executed lane changes whose optimized decision differs from the initial one (episodes with lane changes)",
     ),
     "solver_failures": ("solver_failures", "solves per episode that failed and fell back to braking"),
+    "plan_bound_violation_rate": (
+        "plan_bound_violation_rate",
+        "share of solves whose planned controls leave the planner's control bounds (tolerance 1e-6)",
+    ),
 }
 
 
 # what every agent's aggregate carries; agents with an optimizer add OPTIMIZER_KEYS
-CORE_KEYS = tuple(k for k in AGGREGATE_KEYS if k not in ("convergence_rate", "compliance_rate", "olc_rate", "solver_failures"))
-OPTIMIZER_KEYS = ("convergence_rate", "compliance_rate", "olc_rate", "solver_failures")
+OPTIMIZER_KEYS = ("convergence_rate", "compliance_rate", "olc_rate", "solver_failures", "plan_bound_violation_rate")
+CORE_KEYS = tuple(k for k in AGGREGATE_KEYS if k not in OPTIMIZER_KEYS)
 
 
 def episode_metrics(infos: list[dict[str, Any]], solver_failures: int = 0) -> dict[str, float]:

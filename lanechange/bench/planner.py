@@ -235,6 +235,7 @@ def run(args) -> dict:
 
 def run_here(args, device: torch.device | None = None) -> dict:
     from lanechange.planner import RESIDUALS_PER_STEP, PlannerContext, PlannerWeights, solve
+    from lanechange.planner.bounds import control_extremes
     from lanechange.planner.reference import scipy_least_squares
     from lanechange.planner.solver import initial_decisions
 
@@ -258,12 +259,15 @@ def run_here(args, device: torch.device | None = None) -> dict:
         scene32 = Scene.stack([bench_scene(i) for i in range(32)]).to(device)
         pred32 = constant_velocity_prediction(scene32)
 
+        planned = [res1.controls]  # every solve's controls, for the largest planned |a|, |delta| and rate
+
         def train_step():
             pred = pred32.clone().requires_grad_(True)
             u0 = torch.zeros(32, T, 2, device=device, requires_grad=True)
             b0 = torch.full((32, 3), 1 / 3, device=device, requires_grad=True)
             weights.zero_grad(set_to_none=True)
             res = solve(scene32, pred, u0, b0, weights, settings=train)
+            planned.append(res.controls)
             loss = res.final_cost.mean() + res.trajectory[..., :2].square().mean()
             loss.backward()
 
@@ -278,7 +282,7 @@ def run_here(args, device: torch.device | None = None) -> dict:
         sols = []
 
         def scipy_solve():
-            sols.append(scipy_least_squares(ctx, u1_cpu.double(), s0, cpu_weights))
+            sols.append(scipy_least_squares(ctx, u1_cpu.double(), s0, cpu_weights, bounds=infer.bounds))
 
         scipy_ms = _median_ms(scipy_solve, args.scipy_repeats)
         sol = sols[-1]
@@ -303,6 +307,7 @@ def run_here(args, device: torch.device | None = None) -> dict:
             "infer_final_cost": round(float(res1.final_cost[0]), 4),
             "scipy_final_cost": round(float(2 * sol.cost), 4),
             "scipy_nfev": int(sol.nfev),
+            **control_extremes(*planned),
             "threads_train": args.threads,
             "threads_infer": args.infer_threads,
             "device": str(device),

@@ -7,11 +7,14 @@ Public API::
     terms = objective_terms(u, b, ctx, weights)                  # name -> (B,) cost
     plan = solve(scene, predictions, u_init, b_init, weights, mode="infer")   # PlanResult
     plan = solve(..., settings=SolverSettings.inference(beta=1.0))       # the solver's settings
+    plan = solve(..., settings=SolverSettings.inference(bounds=ControlBounds(acceleration=(-3, 2))))  # control bounds
+    ok = within_bounds(plan.controls, ControlBounds())           # (B,) every control inside the bounds
     plan = solve_lane_starts(scene, predictions, u_init, b_init, weights)   # one start per lane, best kept
     alpha = decision_from_b(plan.decisions)                      # (B,) in {-1, 0, 1}
 """
 
-from .config import PlannerGeometry, SolverSettings
+from .bounds import bound_violation, within_bounds
+from .config import ControlBounds, PlannerGeometry, SolverSettings
 from .context import PlannerContext, PlannerInputError
 from .objective import (
     OBJECTIVE,
@@ -36,10 +39,12 @@ from .solver import (
 )
 
 __all__ = [
+    "ControlBounds",
     "OBJECTIVE",
     "RESIDUALS_PER_STEP",
     "TERM_NAMES",
     "TERM_SLICES",
+    "bound_violation",
     "Objective",
     "PlanResult",
     "PlannerContext",
@@ -57,4 +62,5 @@ __all__ = [
     "rollout_jacobian_factors",
     "solve",
     "solve_lane_starts",
+    "within_bounds",
 ]

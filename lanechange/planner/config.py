@@ -2,6 +2,8 @@
 
 * :class:`PlannerGeometry`: the objective's fixed (not learned) constants, carried by
   :class:`lanechange.planner.PlannerWeights`;
+* :class:`ControlBounds`: the ranges every planned control lies in (acceleration, steering, steering
+  rate), a field of :class:`SolverSettings`;
 * :class:`SolverSettings`: the solver's step size, iterations, stopping rule and the behaviour that
   differs between training and inference (:meth:`SolverSettings.train`,
   :meth:`SolverSettings.inference`).
@@ -36,6 +38,44 @@ class PlannerGeometry:
     """G: the efficiency's speeding hinge weighs G^2 times the efficiency weight."""
 
 
+STEERING_RATE = 0.1
+"""rad per 0.1 s step: the default bound on |delta(t) - delta(t-1)| (the reason: docs/design-notes.md)."""
+
+
+@dataclass(frozen=True)
+class ControlBounds:
+    """The box every planned control lies in, in the planner's ego frame (y left, steering positive to
+    the left). Defaults: the env's ranges (``envs.config`` ``acceleration_range``, ``steering_range``)."""
+
+    acceleration: tuple[float, float] = (-6.0, 4.0)
+    """m/s^2: (lowest, highest) acceleration."""
+    steering: tuple[float, float] = (-0.5, 0.5)
+    """rad: (lowest, highest) steering angle (positive: to the left)."""
+    steering_rate: float = STEERING_RATE
+    """rad per step: the largest |delta(t) - delta(t-1)| between consecutive planned steps."""
+
+    @classmethod
+    def from_env_config(cls, config: dict, steering_rate: float = STEERING_RATE) -> ControlBounds:
+        """The bounds of an env's ``acceleration_range`` and ``steering_range`` (highway-env's positive
+        steering turns right, the planner's left: the steering range is mirrored)."""
+        a_lo, a_hi = (float(v) for v in config["acceleration_range"])
+        s_lo, s_hi = (float(v) for v in config["steering_range"])
+        return cls(acceleration=(a_lo, a_hi), steering=(-s_hi, -s_lo), steering_rate=float(steering_rate)).validated()
+
+    def validated(self) -> ControlBounds:
+        """Self, or :class:`lanechange.errors.PlannerInputError` naming the bound out of range."""
+        import math
+
+        from lanechange.errors import PlannerInputError
+
+        for name, (lo, hi) in (("acceleration", self.acceleration), ("steering", self.steering)):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise PlannerInputError(f"bounds.{name} must be finite (low, high) with low < high, got {(lo, hi)}")
+        if not (math.isfinite(self.steering_rate) and self.steering_rate > 0):
+            raise PlannerInputError(f"bounds.steering_rate must be finite and > 0, got {self.steering_rate}")
+        return self
+
+
 @dataclass(frozen=True)
 class SolverSettings:
     """How :func:`lanechange.planner.solve` iterates. Defaults: inference, the paper's beta 0.5 and 10 iterations."""
@@ -60,6 +100,8 @@ class SolverSettings:
     """Stop once every element of the batch has converged (else run every iteration)."""
     snap_decisions: bool = True
     """Snap the final decisions to the exact minimiser at the final controls (the cheapest lane of every step)."""
+    bounds: ControlBounds | None = ControlBounds()
+    """The ranges every planned control lies in (:mod:`lanechange.planner.bounds`); None: unbounded."""
 
     @classmethod
     def inference(cls, **changes) -> SolverSettings:
@@ -83,6 +125,10 @@ class SolverSettings:
             raise PlannerInputError(f"iterations must be >= 0, got {self.iterations}")
         if self.backtracks < 0:
             raise PlannerInputError(f"backtracks must be >= 0, got {self.backtracks}")
+        if self.bounds is not None:
+            if not isinstance(self.bounds, ControlBounds):
+                raise PlannerInputError(f"bounds must be a ControlBounds or None, got {type(self.bounds).__name__}")
+            self.bounds.validated()
         return self
 
     def record(self) -> dict:

@@ -67,7 +67,8 @@ import torch
 from lanechange.dynamics import DT, WHEELBASE, rollout
 from lanechange.scene import Scene
 
-from .config import SolverSettings
+from .bounds import feasible_controls, hold_at_bounds
+from .config import ControlBounds, SolverSettings
 from .context import PlannerContext, PlannerInputError, check_tensor
 from .objective import (
     PlannerWeights,
@@ -514,9 +515,12 @@ class Iterate:
     iters: torch.Tensor
 
 
-def trial_point(ctx: PlannerContext, sc: StepConstants, x: Iterate, u: torch.Tensor, jac: bool) -> Trial:
-    """Evaluate the controls ``u`` at the iterate's decisions: rollout, step terms (with a lazy
-    Jacobian if ``jac``) and costs."""
+def trial_point(
+    ctx: PlannerContext, sc: StepConstants, x: Iterate, u: torch.Tensor, jac: bool, bounds: ControlBounds | None = None
+) -> Trial:
+    """Evaluate the controls ``u``, mapped into ``bounds`` (:func:`lanechange.planner.bounds.feasible_controls`),
+    at the iterate's decisions: rollout, step terms (with a lazy Jacobian if ``jac``) and costs."""
+    u = feasible_controls(u, bounds)
     states = rollout(ctx.x0, u)
     st = step_terms(states, sc, jac=jac)
     ctrl = _control_cost(st, u, sc)
@@ -524,10 +528,10 @@ def trial_point(ctx: PlannerContext, sc: StepConstants, x: Iterate, u: torch.Ten
 
 
 def start(ctx: PlannerContext, u: torch.Tensor, b_init: torch.Tensor, sc: StepConstants, settings: SolverSettings) -> Iterate:
-    """The iterate at the initial controls and decisions (:func:`initial_decisions`)."""
+    """The iterate at the initial controls, mapped into the settings' bounds, and decisions (:func:`initial_decisions`)."""
     B = ctx.batch_size
     b = initial_decisions(b_init, ctx.lane_mask, ctx.horizon, settings.b_floor)
-    u = u + 0  # a fresh tensor (with autograd still connected to u_init)
+    u = feasible_controls(u + 0, settings.bounds)  # a fresh tensor (with autograd still connected to u_init)
     states = rollout(ctx.x0, u)
     st = step_terms(states, sc, jac=settings.iterations > 0)
     penalty = _decision_penalty(b, sc)
@@ -554,14 +558,17 @@ def control_step(ctx: PlannerContext, sc: StepConstants, x: Iterate, settings: S
     cost (halved and retried up to ``settings.backtracks`` times where it does not); updates ``x``
     (controls, states, step terms, control cost, damping, failed). ``last``: no Jacobian is needed
     after this step. Returns (accept, stationary) (B,): the step was taken; it was rejected where
-    the Gauss-Newton model itself promises at most ftol (a stationary point of the controls' problem)."""
+    the Gauss-Newton model itself promises at most ftol (a stationary point of the controls' problem).
+    Within ``settings.bounds``: the variables at a bound that the gradient pushes outward are held and
+    every trial point is mapped into the bounds (:mod:`lanechange.planner.bounds`)."""
     B, T = ctx.batch_size, ctx.horizon
-    beta = settings.beta
+    beta, bounds = settings.beta, settings.bounds
     A, g = normal_equations(rollout_jacobian_factors(ctx.x0, x.u, x.states), x.st, x.b, x.u, sc)
+    A, g = hold_at_bounds(A, g, x.u, bounds)
     du, ok = damped_step(A, g, x.lam)
     du = _where(ok, du, torch.zeros_like(du))
     step = beta * du.reshape(B, T, 2)
-    new = trial_point(ctx, sc, x, x.u + step, jac=not last)
+    new = trial_point(ctx, sc, x, x.u + step, jac=not last, bounds=bounds)
     accept = ok & torch.isfinite(new.cost) & (new.cost <= x.cost) & active
     backtracked = torch.zeros_like(accept)
     for _ in range(settings.backtracks):
@@ -571,7 +578,7 @@ def control_step(ctx: PlannerContext, sc: StepConstants, x: Iterate, settings: S
         if not bool(retry.any()):
             break
         step = 0.5 * step
-        trial = trial_point(ctx, sc, x, x.u + step, jac=not last)
+        trial = trial_point(ctx, sc, x, x.u + step, jac=not last, bounds=bounds)
         good = retry & torch.isfinite(trial.cost) & (trial.cost <= x.cost)
         new = trial.select(good, new)
         accept, backtracked = accept | good, backtracked | good

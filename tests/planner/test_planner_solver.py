@@ -6,7 +6,7 @@ import pytest
 import torch
 from planner_scenes import random_b_init, random_batch
 
-from lanechange.planner import PlannerContext, PlannerWeights, SolverSettings, solve, solve_lane_starts
+from lanechange.planner import ControlBounds, PlannerContext, PlannerWeights, SolverSettings, solve, solve_lane_starts, within_bounds
 from lanechange.planner.reference import scipy_least_squares
 from lanechange.planner.solver import initial_decisions
 from lanechange.scene import constant_velocity_prediction, make_straight_scene
@@ -49,8 +49,10 @@ def test_gradcheck_through_the_solver_float64(fast):
 
 
 def _scipy_cost(ctx, x0_u, x0_s, weights, **tol):
-    """What scipy's least_squares (trf, the analytic Jacobian) reaches on the same residuals from (u, s)."""
-    return 2 * scipy_least_squares(ctx, x0_u, x0_s, weights, **tol).cost
+    """What scipy's least_squares (trf, the analytic Jacobian) reaches on the same residuals from (u, s),
+    within the solver's default control bounds (the acceleration's binds in these scenes; the steering
+    rate, which scipy cannot impose, stays inside: see ``_scipy_problem``)."""
+    return 2 * scipy_least_squares(ctx, x0_u, x0_s, weights, bounds=ControlBounds(), **tol).cost
 
 
 def _scipy_problem(i):
@@ -62,6 +64,7 @@ def _scipy_problem(i):
     u0 = torch.zeros(1, T, 2, dtype=torch.float64)
     weights = PlannerWeights().double()
     res = solve(scene, pred, u0, b0, weights, iterations=200, ftol=1e-9)
+    assert (res.controls[:, 1:, 1] - res.controls[:, :-1, 1]).abs().max() < ControlBounds().steering_rate - 1e-3
     return ctx, u0, b0, weights, res
 
 
@@ -200,6 +203,7 @@ def test_compliance_over_200_random_scenes():
     assert ((res.decisions.sum(-1) - 1).abs() < 1e-5).all()  # every step an exact convex combination
     assert (res.decisions >= 0).all() and (res.decisions <= 1 + 1e-6).all()
     assert not bool(res.failed.any())
+    assert bool(within_bounds(res.controls, ControlBounds()).all())  # every planned control within the default bounds
 
 
 def test_infer_mode_outputs_and_best_iterate():
@@ -279,7 +283,10 @@ def test_lane_starts_find_the_lane_change_a_lane_keeping_start_misses():
     assert single.alpha_star.item() == 0
     assert best.alpha_star.item() == -1
     y = best.trajectory[0, :, 1]
-    assert y.max().item() > 3.5 and y[-1].item() > 2.0  # it reaches the left lane's centre and ends in that lane
+    # it heads for the left lane's centre (4 m) and ends in that lane; the acceleration bound binds here
+    # (4 m/s^2, where the unbounded plan asks 15.5), so within the 10 iterations it gets to 3.25 m
+    assert y.max().item() > 3.0 and y[-1].item() > 2.0
+    assert best.controls[0, :, 0].max().item() == pytest.approx(ControlBounds().acceleration[1])
     assert best.final_cost.item() < 0.7 * single.final_cost.item()
     assert best.b_init[0, :, 0].min().item() > 0.9  # the start that won: the left lane's vertex
 

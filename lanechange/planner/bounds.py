@@ -1,0 +1,95 @@
+"""Control bounds by construction: the planned controls u (B, T, 2) = (a, delta) lie in a
+:class:`lanechange.planner.config.ControlBounds` at every iterate.
+
+The solver's control step is a projected (box-constrained) Levenberg-Marquardt step:
+
+* :func:`feasible_controls` maps any controls into the feasible set (the acceleration and the
+  steering clamped to their ranges, then the steering clamped forward in time to within the rate
+  bound of the step before); it is the identity on feasible controls, so where no bound is active
+  the solver's iterates, values and gradients are those of the unbounded solver. It is applied to
+  the initial controls and to every trial point.
+* :func:`hold_at_bounds` holds the variables at a range's end whose gradient pushes outward (their
+  rows and columns of the normal equations become the identity, their gradient 0), so the step
+  moves the free variables only.
+
+:func:`bound_violation` and :func:`within_bounds` check a control tensor against the bounds (the
+tests, and the agents' ``plan_bound_violation_rate``).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .config import ControlBounds
+
+BOUND_TOL = 1e-6
+"""The tolerance of :func:`within_bounds` (m/s^2, rad, rad per step)."""
+
+
+def bound_violation(u: torch.Tensor, bounds: ControlBounds) -> torch.Tensor:
+    """(B,): the largest amount by which the controls u (B, T, 2) leave the bounds (0 where inside):
+    acceleration and steering outside their ranges, a steering change between consecutive steps
+    above the rate bound. Non-finite controls count as infinitely far outside."""
+    a, delta = u[..., 0], u[..., 1]
+    (a_lo, a_hi), (d_lo, d_hi) = bounds.acceleration, bounds.steering
+    out = torch.stack(((a - a_hi).amax(-1), (a_lo - a).amax(-1), (delta - d_hi).amax(-1), (d_lo - delta).amax(-1)), -1).amax(-1)
+    if u.shape[1] > 1:
+        out = torch.maximum(out, ((delta[:, 1:] - delta[:, :-1]).abs() - bounds.steering_rate).amax(-1))
+    out = out.clamp_min(0.0)
+    return torch.where(torch.isfinite(u).all(-1).all(-1), out, torch.full_like(out, float("inf")))
+
+
+def within_bounds(u: torch.Tensor, bounds: ControlBounds, tol: float = BOUND_TOL) -> torch.Tensor:
+    """(B,) bool: the controls u (B, T, 2) lie within the bounds, up to ``tol``."""
+    return bound_violation(u, bounds) <= tol
+
+
+def feasible_controls(u: torch.Tensor, bounds: ControlBounds | None) -> torch.Tensor:
+    """u (B, T, 2) mapped into the bounds: acceleration and steering clamped to their ranges, then
+    each steering clamped to within ``steering_rate`` of the (already mapped) one before, forward in
+    time. Feasible controls are returned unchanged (the same tensor); differentiable (a clamped
+    entry passes no gradient). ``bounds`` None: u itself."""
+    if bounds is None:
+        return u
+    (a_lo, a_hi), (d_lo, d_hi), rate = bounds.acceleration, bounds.steering, bounds.steering_rate
+    if bool(within_bounds(u, bounds, tol=0.0).all()):
+        return u
+    a = u[..., 0].clamp(a_lo, a_hi)
+    delta = u[..., 1].clamp(d_lo, d_hi)
+    if bool(((delta[:, 1:] - delta[:, :-1]).abs() > rate).any()):
+        steps = [delta[:, 0]]
+        for t in range(1, delta.shape[1]):
+            prev = steps[-1]
+            steps.append(torch.minimum(torch.maximum(delta[:, t], (prev - rate).clamp_min(d_lo)), (prev + rate).clamp_max(d_hi)))
+        delta = torch.stack(steps, 1)
+    return torch.stack((a, delta), -1)
+
+
+def hold_at_bounds(A: torch.Tensor, g: torch.Tensor, u: torch.Tensor, bounds: ControlBounds | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The normal equations A (B, 2T, 2T), g (B, 2T) of the controls u (B, T, 2) with the variables
+    held that sit at an end of their range and whose gradient g pushes outward (at the low end
+    g > 0, at the high end g < 0): their rows and columns of A become those of the identity and
+    their entries of g 0, so the step leaves them where they are. Unchanged where none is held."""
+    if bounds is None:
+        return A, g
+    B, T = u.shape[:2]
+    lo = torch.tensor((bounds.acceleration[0], bounds.steering[0]), dtype=u.dtype, device=u.device)
+    hi = torch.tensor((bounds.acceleration[1], bounds.steering[1]), dtype=u.dtype, device=u.device)
+    gu = g.detach().view(B, T, 2)
+    held = (((u <= lo) & (gu > 0)) | ((u >= hi) & (gu < 0))).reshape(B, 2 * T)
+    if not bool(held.any()):
+        return A, g
+    free = (~held).to(A.dtype)
+    A = A * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1 - free)
+    return A, g * free
+
+
+def control_extremes(*controls: torch.Tensor) -> dict[str, float]:
+    """The largest planned |a| (m/s^2), |delta| (rad) and |delta(t) - delta(t-1)| (rad per step) over
+    control tensors (B, T, 2): what a benchmark reports next to the bounds."""
+    u = torch.cat([c.detach().reshape(-1, c.shape[-2], 2).float().cpu() for c in controls])
+    return {
+        "max_abs_accel_planned": float(u[..., 0].abs().max()),
+        "max_abs_steer_planned": float(u[..., 1].abs().max()),
+        "max_steer_rate_planned": float((u[:, 1:, 1] - u[:, :-1, 1]).abs().max()) if u.shape[1] > 1 else 0.0,
+    }

@@ -26,7 +26,7 @@ from lanechange.report import render_evaluation_report
 
 SHIPPED = ROOT / "models" / "difflane-small.pt"
 IL_SHIPPED = ROOT / "models" / "il-small.pt"
-OLD_SOLVER_KEYS = {"convergence_rate", "compliance_rate", "solver_failures", "olc_rate"}
+OLD_SOLVER_KEYS = {"convergence_rate", "compliance_rate", "solver_failures", "olc_rate", "plan_bound_violation_rate"}
 
 
 # ---------------------------------------------------------------- confusion matrix and scores

@@ -14,7 +14,9 @@ one block Gauss-Seidel sweep, controls first, with the paper's step size beta fo
    system by Cholesky and take ``beta * du`` (Levenberg-Marquardt damping ``lambda diag(A)``,
    adapted per element: a step that does not lower the cost is rejected and lambda grows, so the
    current iterate is always the best one so far). A non-finite step (or a failed factorisation)
-   keeps the last good iterate and sets ``failed``.
+   keeps the last good iterate and sets ``failed``. The step is projected onto the settings'
+   :class:`lanechange.planner.config.ControlBounds` (:mod:`lanechange.planner.bounds`): the initial
+   and every trial control lie within them, and the variables at a bound pushed outward are held.
 2. **decisions** -- a step at the new controls, :func:`decision_step`: b(t) moves by beta towards
    the vertex that a step of that size lowers the cost of step t the most towards. At fixed
    controls the decision part of the objective is exactly linear lane costs plus the concave

@@ -97,7 +97,7 @@ def decision_from_b(b: torch.Tensor) -> torch.Tensor:
 class PlanResult:
     """Output of :func:`solve`. B batch, T horizon.
 
-    controls    (B, T, 2)  optimised (a, delta)
+    controls    (B, T, 2)  optimised (a, delta), within the settings' ControlBounds
     trajectory  (B, T, 4)  ``rollout(x0, controls)``: states x(1..T) = (x, y, heading, v)
     decisions   (B, T, 3)  optimised b per step (lanes alpha = -1, 0, +1), b = s^2
     alpha_star  (B,)       :func:`decision_from_b` of ``decisions``, in {-1, 0, 1}

@@ -328,10 +328,11 @@ def test_bench_planner_makes_the_inputs_of_its_solves_on_the_device_and_scipys_o
         solves.append((scene.batch_size, _devices(scene, preds, u0, b0, weights)))
         B = scene.batch_size
         grad = torch.is_grad_enabled()
-        return SimpleNamespace(final_cost=torch.ones(B, requires_grad=grad), trajectory=torch.zeros(B, 50, 4, requires_grad=grad))
+        cost, trajectory = torch.ones(B, requires_grad=grad), torch.zeros(B, 50, 4, requires_grad=grad)
+        return SimpleNamespace(final_cost=cost, trajectory=trajectory, controls=torch.zeros(B, 50, 2))
 
     monkeypatch.setattr(planner, "solve", solve)
-    def least_squares(ctx, u, s0, weights):
+    def least_squares(ctx, u, s0, weights, bounds=None):
         scipy.append(_devices(ctx.x0, u, s0, weights))
         return SimpleNamespace(cost=0.5, nfev=3)
 
@@ -340,6 +341,7 @@ def test_bench_planner_makes_the_inputs_of_its_solves_on_the_device_and_scipys_o
     add_arguments(parser)
     result = run_here(parser.parse_args(["--repeats", "1", "--scipy-repeats", "1"]), META)
     assert result["device"] == "meta" and result["scipy_final_cost"] == 1.0
+    assert result["max_abs_accel_planned"] == result["max_abs_steer_planned"] == result["max_steer_rate_planned"] == 0.0
     assert {b for b, _ in solves} == {1, 32} and all(devices == {META} for _, devices in solves), solves
     assert scipy and all(devices == {torch.device("cpu")} for devices in scipy)
 

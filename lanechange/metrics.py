@@ -67,6 +67,10 @@ AGGREGATE_KEYS: dict[str, tuple[str, str]] = {
     "plan_collision_rate": ("plan_collision_rate", "share of solves whose plan overlaps a predicted neighbour's footprint"),
     "plan_red_light_rate": ("plan_red_light_rate", "share of solves whose plan crosses a red stop line ahead"),
     "plan_road_edge_rate": ("plan_road_edge_rate", "share of solves whose plan puts an ego corner beyond the road's outer edge"),
+    "plan_bound_violation_rate": (
+        "plan_bound_violation_rate",
+        "share of solves whose planned controls leave the planner's control bounds (tolerance 1e-6)",
+    ),
 }
 
 
@@ -79,6 +83,7 @@ OPTIMIZER_KEYS = (
     "plan_collision_rate",
     "plan_red_light_rate",
     "plan_road_edge_rate",
+    "plan_bound_violation_rate",
 )
 CORE_KEYS = tuple(k for k in AGGREGATE_KEYS if k not in OPTIMIZER_KEYS)
 

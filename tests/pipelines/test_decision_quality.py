@@ -34,6 +34,7 @@ OLD_SOLVER_KEYS = {
     "plan_collision_rate",
     "plan_red_light_rate",
     "plan_road_edge_rate",
+    "plan_bound_violation_rate",
 }
 
 

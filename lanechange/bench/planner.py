@@ -69,7 +69,7 @@ def add_arguments(parser) -> None:
         type=batch_sizes,
         default=(1,),
         metavar="N[,N...]",
-        help="inference batch sizes, comma-separated (default 1; e.g. 1,32,1024; batch 1 is always measured)",
+        help="inference batch sizes, comma-separated (e.g. 1,32,1024; batch 1 is always measured)",
     )
     add_device_argument(parser, "the solves of (a) and (b)", default="cpu")
 

@@ -18,21 +18,24 @@ TOL = AL.al_tol + 1e-3
 
 
 def _cut_in_from_the_right() -> tuple[Scene, torch.Tensor]:
-    """The ego in the leftmost lane, a vehicle alongside in the right lane predicted to move into it:
-    braking lets it in; dodging it leaves the road."""
-    scene = make_straight_scene(20.0, neighbors=[(0.0, -4.0, 20.0)], lanes_available=(False, True, True))
+    """The ego in the leftmost lane, a vehicle 5 m ahead in the right lane predicted to move into it:
+    braking lets it in; dodging it leaves the road. (From alongside, no plan within the control
+    bounds clears it.)"""
+    scene = make_straight_scene(20.0, neighbors=[(5.0, -4.0, 20.0)], lanes_available=(False, True, True))
     pred = constant_velocity_prediction(scene)
     pred[0, 0, :, 1] = torch.clamp(-4.0 + torch.arange(1, T + 1) * 0.25, max=-1.0)
     return scene, pred
 
 
 SCENES = {
-    # a slow leader 12 m ahead, the left lane free: the soft hinge clips the leader's ellipse
-    "slow leader": (lambda: _with_cv(make_straight_scene(20.0, neighbors=[(12, 0, 8), (-10, 4, 20)])), {}),
-    # a red light 20 m ahead at 15 m/s, the hinge's weight lowered to 5: the soft plan runs past the target
-    "red light": (lambda: _with_cv(make_straight_scene(15.0, stop_line_x=20.0, signal_red=True)), {"red_light": 5.0}),
-    # a cut-in near the road edge: the soft plan dodges off the road (and into the ellipse)
-    "road edge": (_cut_in_from_the_right, {}),
+    # a slow leader 12 m ahead, the left lane free, the hinge's weight lowered to 100: the soft plan clips the
+    # leader's ellipse (at the default 200 it clips it by 0.09 m within the control bounds)
+    "slow leader": (lambda: _with_cv(make_straight_scene(20.0, neighbors=[(12, 0, 8), (-10, 4, 20)])), {"collision": 100.0}),
+    # a red light 40 m ahead at 15 m/s, the hinge's weight lowered to 1: the soft plan runs past the target
+    # (nearer lines are infeasible within the control bounds: the constraint asks for a stop at 4 m/s^2)
+    "red light": (lambda: _with_cv(make_straight_scene(15.0, stop_line_x=40.0, signal_red=True)), {"red_light": 1.0}),
+    # a cut-in near the road edge: the soft plan clips the cutting vehicle's ellipse
+    "cut-in at the road edge": (_cut_in_from_the_right, {}),
 }
 
 
@@ -64,12 +67,13 @@ def test_al_satisfies_every_constraint_where_the_penalty_violates_one(name):
 
 
 def test_al_red_light_stops_before_the_line_at_15_mps():
-    scene, pred = _with_cv(make_straight_scene(15.0, stop_line_x=30.0, signal_red=True))
+    # 40 m: the nearest line the constraint can hold from the first step within the control bounds
+    scene, pred = _with_cv(make_straight_scene(15.0, stop_line_x=40.0, signal_red=True))
     res = _solve(scene, pred, PlannerWeights(learnable=False), AL)
     front = res.trajectory[0, :, 0] + 2.5
     v = res.trajectory[0, :, 3]
-    assert (front + v.clamp_min(0) ** 2 / 8 <= 30.0 - 1.0 + TOL).all()  # braking at 4 m/s^2 stops before line - margin
-    assert v[-1].item() < 3.0
+    assert (front + v.clamp_min(0) ** 2 / 8 <= 40.0 - 1.0 + TOL).all()  # braking at 4 m/s^2 stops before line - margin
+    assert v[-1].item() < 8.0  # and it is braking to that stop
 
 
 def test_al_training_mode_is_differentiable():

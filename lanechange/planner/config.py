@@ -158,5 +158,8 @@ class SolverSettings:
         return self
 
     def record(self) -> dict:
-        """The settings as a JSON-ready dict (what a run records about its solver)."""
-        return dataclasses.asdict(self)
+        """The settings as a JSON-ready dict (what a run records about its solver; the bounds' ranges as lists)."""
+        out = dataclasses.asdict(self)
+        if out["bounds"] is not None:
+            out["bounds"] = {k: list(v) if isinstance(v, tuple) else v for k, v in out["bounds"].items()}
+        return out

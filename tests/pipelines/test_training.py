@@ -160,7 +160,8 @@ def test_olc_rate_counts_changes_whose_optimized_decision_differs_from_the_initi
     # initialisation, then a change to the right the predictor proposed
     steps = [(1, 0, 0), (1, 0, -1), (1, -1, -1), (0, 0, 0), (0, 1, 1), (1, 0, 0)]
     agent.solves = [SolveRecord(lane, a0, a, converged=True, compliant=True, failed=False) for lane, a0, a in steps]
-    assert agent.episode_metrics() == {"convergence_rate": 1.0, "compliance_rate": 1.0, "solver_failures": 0.0, "olc_rate": 0.5}
+    solver_keys = {"convergence_rate": 1.0, "compliance_rate": 1.0, "solver_failures": 0.0, "olc_rate": 0.5}
+    assert {k: v for k, v in agent.episode_metrics().items() if not k.startswith("plan_")} == solver_keys
     from agents.dipp import DIPPAgent
 
     dipp = DIPPAgent(run / "export.pt")  # its lane is given: no OLC (the report's n/a)

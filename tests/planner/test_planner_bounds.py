@@ -4,6 +4,7 @@ in training, with the gradient intact and the unbounded solution kept where no b
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import pytest
 import torch
@@ -195,5 +196,6 @@ def test_where_no_bound_is_active_the_solution_is_the_unbounded_one(neighbors, s
 
 def test_settings_record_carries_the_bounds():
     rec = SolverSettings.inference(bounds=dataclasses.replace(BOUNDS, steering_rate=0.2)).record()
-    assert rec["bounds"] == {"acceleration": (-6.0, 4.0), "steering": (-0.5, 0.5), "steering_rate": 0.2}
+    assert rec["bounds"] == {"acceleration": [-6.0, 4.0], "steering": [-0.5, 0.5], "steering_rate": 0.2}  # JSON-ready
+    assert json.loads(json.dumps(rec)) == rec
     assert SolverSettings.inference(bounds=None).record()["bounds"] is None

@@ -226,6 +226,7 @@ def test_an_evaluation_run_records_its_reference_and_reports_one_pair_without_an
 
 def test_the_paper_setting_ablations_are_paired_with_the_single_start_agent(tmp_path):
     doc = json.loads((COMPARISON / "results.json").read_text())
+    doc["results"] = {k: doc["results"][k] for k in ("difflane", "difflane-single-start", "il")}
     single = doc["results"]["difflane-single-start"]["episodes"]
     minus = [{**e, "progress_m": e["progress_m"] - 2.0} for e in single]
     doc["results"]["difflane-single-start-cv-prediction"] = {"episodes": minus, "aggregate": aggregate(minus)}

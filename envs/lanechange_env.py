@@ -150,6 +150,11 @@ def check_continuous_action(action: Any, space: spaces.Box) -> None:
         raise ActionError(f"action {action!r} is outside the action space: it must be {valid}")
 
 
+def bumper_gap(lead: Vehicle, follower: Vehicle) -> float:
+    """The longitudinal gap (m) from ``follower``'s front bumper to ``lead``'s rear bumper."""
+    return float(lead.position[0] - follower.position[0] - (lead.LENGTH + follower.LENGTH) / 2)
+
+
 class LaneChangeEnv(AbstractEnv):
     """The base environment; a scenario family sets ``FAMILY`` (see envs.scenarios)."""
 
@@ -461,23 +466,15 @@ class LaneChangeEnv(AbstractEnv):
     def front_vehicle(self) -> Vehicle | None:
         return self.road.neighbour_vehicles(self.vehicle, self.vehicle.lane_index)[0]
 
-    def relevant_gaps(self) -> list[float]:
+    def relevant_gaps(self, front: Vehicle | None, indicating: int) -> list[float]:
         """Bumper-to-bumper gaps (m) to the agents most relevant to the ego's safety: the leader in its
-        lane and, while it indicates into another lane (:meth:`ego_indicating`), that lane's leader and
-        follower (lanechange.metrics.step_safety_index)."""
+        lane (``front``) and, while it indicates into another lane (``indicating``, :meth:`ego_indicating`),
+        that lane's leader and follower (lanechange.metrics.step_safety_index)."""
         ego = self.vehicle
-        gaps = []
-        front = self.front_vehicle()
-        if front is not None:
-            gaps.append(float(front.position[0] - ego.position[0] - (front.LENGTH + ego.LENGTH) / 2))
-        side = self.ego_indicating()
-        if side:
-            target = (*ego.lane_index[:2], ego.lane_index[2] + side)
-            ahead, behind = self.road.neighbour_vehicles(ego, target)
-            if ahead is not None:
-                gaps.append(float(ahead.position[0] - ego.position[0] - (ahead.LENGTH + ego.LENGTH) / 2))
-            if behind is not None:
-                gaps.append(float(ego.position[0] - behind.position[0] - (behind.LENGTH + ego.LENGTH) / 2))
+        gaps = [] if front is None else [bumper_gap(front, ego)]
+        if indicating:
+            ahead, behind = self.road.neighbour_vehicles(ego, (*ego.lane_index[:2], ego.lane_index[2] + indicating))
+            gaps += [bumper_gap(v, w) for v, w in ((ahead, ego), (ego, behind)) if v is not None and w is not None]
         return gaps
 
     def _info(self, obs, action=None) -> dict:
@@ -488,7 +485,8 @@ class LaneChangeEnv(AbstractEnv):
         lon_acc = float(acc @ direction)
         lat_acc = float(direction[0] * acc[1] - direction[1] * acc[0])
         front = self.front_vehicle()
-        gap = float(front.position[0] - ego.position[0] - (front.LENGTH + ego.LENGTH) / 2) if front is not None else None
+        gap = bumper_gap(front, ego) if front is not None else None
+        indicating = self.ego_indicating()
         limit = float(ego.lane.speed_limit)
         sig = self.road.signal
         return {
@@ -507,10 +505,10 @@ class LaneChangeEnv(AbstractEnv):
             "distance_to_stop_line": float(sig.x - ego.position[0] - ego.LENGTH / 2) if sig is not None else None,
             "gap_m": gap,
             "headway_s": (gap / max(ego.speed, 0.1)) if gap is not None else None,
-            "relevant_gaps_m": self.relevant_gaps(),
+            "relevant_gaps_m": self.relevant_gaps(front, indicating),
             "time": float(self.time),
             "family": getattr(self, "family", self.FAMILY),
-            "indicating": self.ego_indicating(),
+            "indicating": indicating,
             "action": action,
         }
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import torch
 
 from lanechange.planner.context import lateral_offsets
+from lanechange.planner.terms.base import const_tensor
 from lanechange.scene import Scene
 
 VIOLATIONS = ("collision", "red_light", "road_edge")
@@ -33,7 +34,7 @@ def box_corners(pose: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
     in the order front-left, front-right, rear-right, rear-left."""
     c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
     hl, hw = size[..., 0] / 2, size[..., 1] / 2
-    signs = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]], dtype=pose.dtype, device=pose.device)
+    signs = const_tensor(((1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0)), pose.dtype, pose.device)
     lon = signs[:, 0] * hl[..., None]  # (..., 4)
     lat = signs[:, 1] * hw[..., None]
     x = pose[..., 0, None] + lon * c[..., None] - lat * s[..., None]

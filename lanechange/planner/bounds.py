@@ -21,6 +21,7 @@ from __future__ import annotations
 import torch
 
 from .config import ControlBounds
+from .terms.base import const_tensor
 
 BOUND_TOL = 1e-6
 """The tolerance of :func:`within_bounds` (m/s^2, rad, rad per step)."""
@@ -73,8 +74,8 @@ def hold_at_bounds(A: torch.Tensor, g: torch.Tensor, u: torch.Tensor, bounds: Co
     if bounds is None:
         return A, g
     B, T = u.shape[:2]
-    lo = torch.tensor((bounds.acceleration[0], bounds.steering[0]), dtype=u.dtype, device=u.device)
-    hi = torch.tensor((bounds.acceleration[1], bounds.steering[1]), dtype=u.dtype, device=u.device)
+    lo = const_tensor((bounds.acceleration[0], bounds.steering[0]), u.dtype, u.device)
+    hi = const_tensor((bounds.acceleration[1], bounds.steering[1]), u.dtype, u.device)
     gu = g.detach().view(B, T, 2)
     held = (((u <= lo) & (gu > 0)) | ((u >= hi) & (gu < 0))).reshape(B, 2 * T)
     if not bool(held.any()):

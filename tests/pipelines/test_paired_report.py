@@ -110,6 +110,14 @@ def _check_marks(md: str, doc: dict, reference: str) -> dict[str, dict]:
     return rows
 
 
+def _written(tmp_path, name: str, doc: dict):
+    """A folder ``name`` under tmp_path holding ``doc`` as its results.json."""
+    out = tmp_path / name
+    out.mkdir()
+    (out / "results.json").write_text(json.dumps(doc))
+    return out
+
+
 def _comparison_doc(tmp_path):
     """The shipped comparison's results.json with three made-up rows beside difflane: the same episodes,
     +1 m of progress on every seed (listed in reverse), and -5 m on one seed only."""
@@ -123,10 +131,7 @@ def _comparison_doc(tmp_path):
         "plus-one": {"episodes": plus, "aggregate": aggregate(plus)},
         "minus-once": {"episodes": once, "aggregate": aggregate(once)},
     }
-    out = tmp_path / "cmp"
-    out.mkdir()
-    (out / "results.json").write_text(json.dumps(doc))
-    return out, doc
+    return _written(tmp_path, "cmp", doc), doc
 
 
 def test_the_comparison_report_marks_exactly_the_differences_whose_interval_excludes_zero(tmp_path):
@@ -150,9 +155,7 @@ def test_the_evaluation_report_has_the_section_with_two_agents_and_none_with_one
     worse = [{**e, "collision": 1.0} if i % 2 else e for i, e in enumerate(ref)]
     doc = {**base, "results": {"idm": base["results"]["idm"], "difflane": base["results"]["difflane"]}}
     doc["results"]["worse"] = {"episodes": worse, "aggregate": aggregate(worse)}
-    out = tmp_path / "ev"
-    out.mkdir()
-    (out / "results.json").write_text(json.dumps(doc))
+    out = _written(tmp_path, "ev", doc)
     assert evaluate.main(["--report-from", str(out)]) == 0
     md = (out / "report.md").read_text()
     rows = _check_marks(md, doc, "difflane")  # difflane by default, though not the first agent
@@ -230,9 +233,7 @@ def test_the_paper_setting_ablations_are_paired_with_the_single_start_agent(tmp_
     single = doc["results"]["difflane-single-start"]["episodes"]
     minus = [{**e, "progress_m": e["progress_m"] - 2.0} for e in single]
     doc["results"]["difflane-single-start-cv-prediction"] = {"episodes": minus, "aggregate": aggregate(minus)}
-    out = tmp_path / "cmp"
-    out.mkdir()
-    (out / "results.json").write_text(json.dumps(doc))
+    out = _written(tmp_path, "cmp", doc)
     assert compare.main(["--report-from", str(out)]) == 0
     md = (out / "report.md").read_text()
     head = "## The ablations in the paper's setting: paired differences from difflane-single-start (same seeds)"

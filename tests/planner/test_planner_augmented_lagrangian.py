@@ -179,8 +179,7 @@ def _plan(scene, settings=PENALTY):
 
 @pytest.mark.parametrize("stop_x", [0.0, 1.0, 2.5, -2.0])
 def test_red_line_at_or_under_the_ego_keeps_the_plan_stopping(stop_x):
-    # at 0 m the line was taken for inactive (the plan sped up to 24.9 m/s); under the bumper the
-    # hinge on the line itself pushed the plan backwards (reversing at -13 m/s)
+    # a line at 0 m is active, and one under the bumper asks for a stop, not for reversing behind it
     res = _plan(make_straight_scene(15.0, stop_line_x=stop_x, signal_red=True))
     v = res.trajectory[0, :, 3]
     assert v.max().item() <= 15.0  # never accelerates through the line

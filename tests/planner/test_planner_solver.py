@@ -334,7 +334,7 @@ def test_the_equality_weight_enters_no_step_so_table_v_w_eq_row_equals_difflane_
 
 def test_a_leader_out_of_reach_over_the_horizon_does_not_hold_the_plan_below_the_limit():
     # a leader 209 m ahead at 23 m/s: at the lane's 30 m/s the ego closes 35 m in the 5 s horizon and
-    # stays 170 m (> 2 s) behind, so its speed does not bind the plan (make play's episode held 25 m/s)
+    # stays 170 m (> 2 s) behind, so its speed does not bind the plan
     far = make_straight_scene(25.0, neighbors=[(209.0, 0.0, 23.0)], lanes_available=(False, True, False), speed_limits=(30.0, 30.0, 30.0))
     ctx = PlannerContext.from_scene(far, constant_velocity_prediction(far))
     assert not bool(ctx.lv_mask[0, 1])

@@ -33,7 +33,11 @@ class PlannerGeometry:
     red_smooth: float = 0.5
     """m: width of the red-light hinge's smoothed (softplus) corner."""
     red_decel: float = 4.0
-    """m/s^2: the red-light hinge is on the point where the ego would stop braking at this deceleration."""
+    """m/s^2: the red-light hinge is on the point where the ego would stop braking at this deceleration
+    (or at the deceleration the stop needs, up to ``red_decel_max``)."""
+    red_decel_max: float = 6.0
+    """m/s^2: the hardest braking the red-light term asks for (the default braking bound); a stop
+    that needs more is planned at this deceleration beyond the line."""
     speeding_gain: float = 4.0
     """G: the efficiency's speeding hinge weighs G^2 times the efficiency weight."""
 

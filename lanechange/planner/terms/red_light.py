@@ -1,17 +1,20 @@
 """Red light (paper Eq. 17): ``sqrt(w_red) s softplus((x + l/2 + v^2 / (2 d) - x_target) / s)`` while
-the signal is red: the hinge on the point where the ego would stop braking at d = ``red_decel``, its
-corner smoothed over s = ``red_smooth`` (a sharp hinge is blind until entered, and full Gauss-Newton
-steps then ran the plan far over the line).
+the signal is red: the hinge on the point where the ego would stop braking at d, its corner
+smoothed over s = ``red_smooth`` (a sharp hinge is blind until entered, and full Gauss-Newton steps
+then ran the plan far over the line).
 
-The target x_target is the stop line less ``stop_margin`` while the line lies ahead of the ego's
-front bumper. A line the front bumper has reached or passed (by less than the ego's length:
-:func:`lanechange.planner.context.stop_line_active`) cannot be kept behind the bumper any more, and
-the hinge on the line itself would push the plan backwards (to reverse behind it); there the target
-is where the ego stops braking at d from now, ``x_0 + l/2 + v_0^2 / (2 d)``, plus ``stop_margin`` and
-twice the smoothing width s (so that a plan braking at d lies on the smoothed hinge's flat part; on
-its slope a stopped ego was pushed backwards): the plan brakes to a stop and never accelerates
-through the line (the efficiency term's reference is 0 there,
-:func:`lanechange.planner.terms.efficiency.red_light_speed_cap`).
+d is ``red_decel``, or the deceleration the stop needs from now where that is more, up to
+``red_decel_max`` (:func:`stop_deceleration`). The target x_target is the stop line less
+``stop_margin`` while the stop before it is within reach. A stop out of reach (the line closer than
+the ego can stop at ``red_decel_max``, or one the front bumper has reached or passed by less than the
+ego's length: :func:`lanechange.planner.context.stop_line_active`) cannot be kept behind the line,
+and the hinge on the line itself would be violated by every plan, so that any lever that lowers x,
+such as steering off the road, would lower it (and under the bumper it would push the plan
+backwards, to reverse behind the line); there the target is where the ego stops braking at d from
+now, ``x_0 + l/2 + v_0^2 / (2 d)``, plus ``stop_margin`` and twice the smoothing width s (so that a
+plan braking at d lies on the smoothed hinge's flat part; on its slope a stopped ego was pushed
+backwards): the plan brakes straight to a stop and never accelerates through the line (the
+efficiency term's reference is 0 there, :func:`lanechange.planner.terms.efficiency.red_light_speed_cap`).
 
 As a constraint (:mod:`lanechange.planner.augmented_lagrangian`): ``c = x + l/2 + v^2 / (2 d) - x_target``
 (m) where the light is red."""
@@ -33,9 +36,22 @@ class RedLightConstants(NamedTuple):
     red_offset: torch.Tensor  # (B, 1) l / 2 - x_target
     w_red: torch.Tensor  # (B, 1) sqrt(w_red) where the light is red and the line not behind the ego
     smooth: float  # s
-    decel: float  # d
+    decel: torch.Tensor  # (B, 1) d
     active: torch.Tensor  # (B, 1) bool: the light is red and the line not behind the ego
     al: ConstraintShift | None = None  # the augmented-Lagrangian row, None: the penalty hinge
+
+
+def stop_deceleration(ctx, geometry) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B,) d, the hinge's braking deceleration, and (B,) bool, whether the stop before the target is
+    out of reach: d is the deceleration that stops the front bumper at the target from now, at least
+    ``red_decel`` and at most ``red_decel_max``; out of reach where even that is too little, or the
+    front bumper has reached the line."""
+    front = ctx.x0[:, 0] + ctx.ego_length / 2
+    v0 = ctx.x0[:, 3].clamp_min(0.0)
+    room = ctx.stop_x - geometry.stop_margin - front
+    needed = v0 * v0 / (2 * room.clamp_min(1e-6))
+    out_of_reach = (needed > geometry.red_decel_max) | (ctx.stop_x <= front)
+    return needed.clamp(geometry.red_decel, geometry.red_decel_max), out_of_reach
 
 
 class RedLight(StateTerm):
@@ -43,17 +59,16 @@ class RedLight(StateTerm):
     weights = (Weight("red_light", 200.0, False, "w_stop"),)
 
     def constants(self, ctx, shared, geometry) -> RedLightConstants:
-        half = ctx.ego_length / 2
+        decel, out_of_reach = stop_deceleration(ctx, geometry)
         ahead = ctx.ego_length / 2 - ctx.stop_x + geometry.stop_margin  # l / 2 - (x_stop - margin)
         v0 = ctx.x0[:, 3].clamp_min(0.0)
         slack = geometry.stop_margin + 2 * geometry.red_smooth
-        stop_now = -(ctx.x0[:, 0] + v0 * v0 / (2 * geometry.red_decel) + slack)  # l / 2 - (front + v0^2 / 2d + slack)
-        passed = ctx.stop_x <= ctx.x0[:, 0] + half  # the front bumper has reached the line
+        stop_now = -(ctx.x0[:, 0] + v0 * v0 / (2 * decel) + slack)  # l / 2 - (front + v0^2 / 2d + slack)
         return RedLightConstants(
-            red_offset=torch.where(passed, stop_now, ahead)[:, None],
+            red_offset=torch.where(out_of_reach, stop_now, ahead)[:, None],
             w_red=(shared.sw["red_light"] * ctx.stop_active.to(shared.dtype))[:, None],
             smooth=geometry.red_smooth,
-            decel=geometry.red_decel,
+            decel=decel[:, None],
             active=ctx.stop_active[:, None],
         )
 

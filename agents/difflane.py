@@ -38,7 +38,8 @@ on the device its Scene came on (the closed loop's action is always a numpy arra
 
 The solver's control bounds are the env's action ranges (set at ``reset(env)``,
 :class:`lanechange.planner.ControlBounds`), so the executed first control is the planned one, never
-clipped by the action's mapping; each solve records whether its plan lies within the bounds
+clipped by the action's mapping; in closed loop the first planned steering also lies within the
+steering-rate bound of the steering in effect (``ControlBounds.steering_now``); each solve records whether its plan lies within the bounds
 (``plan_bound_violation_rate``). A solve that fails (non-finite step) falls back to braking along the
 current lane; fallbacks are counted and never end the episode.
 
@@ -247,7 +248,8 @@ class DiffLaneAgent:
         self.solves: list[SolveRecord] = []
         config = getattr(getattr(env, "unwrapped", None), "config", None)
         ranged = isinstance(config, dict) and "acceleration_range" in config and "steering_range" in config
-        self.bounds = ControlBounds.from_env_config(config) if ranged else ControlBounds()
+        self.env_bounds = ControlBounds.from_env_config(config) if ranged else ControlBounds()
+        self.bounds = self.env_bounds
 
     @torch.inference_mode()
     def predict(self, scene):
@@ -314,7 +316,12 @@ class DiffLaneAgent:
 
         scene = scene_from_env(env)
         ego = env.unwrapped.vehicle
-        step = self.plan_step(env, scene)
+        # the steering in effect now bounds the first planned one (highway-env's steering turns right)
+        self.bounds = self.env_bounds.at(-float(ego.action.get("steering", 0.0)))
+        try:
+            step = self.plan_step(env, scene)
+        finally:
+            bounds, self.bounds = self.bounds, self.env_bounds
         result, preds, d0, alpha = step.result, step.predictions, step.decision_init, step.alpha
         failed = bool(result.failed[0]) or not bool(torch.isfinite(result.controls).all())
         violations = plan_violations(scene, result.trajectory, preds)
@@ -330,7 +337,7 @@ class DiffLaneAgent:
                 plan_collision=bool(violations["collision"][0]),
                 plan_red_light=bool(violations["red_light"][0]),
                 plan_road_edge=bool(violations["road_edge"][0]),
-                within_bounds=bool(within_bounds(result.controls, self.bounds)[0]),
+                within_bounds=bool(within_bounds(result.controls, bounds)[0]),
             )
         )
         valid = scene.neighbor_mask[0].numpy()

@@ -5,7 +5,8 @@ The solver's control step is a projected (box-constrained) Levenberg-Marquardt s
 
 * :func:`feasible_controls` maps any controls into the feasible set (the acceleration and the
   steering clamped to their ranges, then the steering clamped forward in time to within the rate
-  bound of the step before); it is the identity on feasible controls, so where no bound is active
+  bound of the step before, the first step's of the steering in effect now where the bounds know
+  it: ``ControlBounds.steering_now``); it is the identity on feasible controls, so where no bound is active
   the solver's iterates, values and gradients are those of the unbounded solver. It is applied to
   the initial controls and to every trial point.
 * :func:`hold_at_bounds` holds the variables at a range's end whose gradient pushes outward (their
@@ -30,12 +31,15 @@ BOUND_TOL = 1e-6
 def bound_violation(u: torch.Tensor, bounds: ControlBounds) -> torch.Tensor:
     """(B,): the largest amount by which the controls u (B, T, 2) leave the bounds (0 where inside):
     acceleration and steering outside their ranges, a steering change between consecutive steps
-    above the rate bound. Non-finite controls count as infinitely far outside."""
+    above the rate bound (and, where ``bounds.steering_now`` is set, between it and the first step).
+    Non-finite controls count as infinitely far outside."""
     a, delta = u[..., 0], u[..., 1]
     (a_lo, a_hi), (d_lo, d_hi) = bounds.acceleration, bounds.steering
     out = torch.stack(((a - a_hi).amax(-1), (a_lo - a).amax(-1), (delta - d_hi).amax(-1), (d_lo - delta).amax(-1)), -1).amax(-1)
     if u.shape[1] > 1:
         out = torch.maximum(out, ((delta[:, 1:] - delta[:, :-1]).abs() - bounds.steering_rate).amax(-1))
+    if bounds.steering_now is not None:
+        out = torch.maximum(out, (delta[:, 0] - bounds.steering_now).abs() - bounds.steering_rate)
     out = out.clamp_min(0.0)
     return torch.where(torch.isfinite(u).all(-1).all(-1), out, torch.full_like(out, float("inf")))
 
@@ -48,8 +52,9 @@ def within_bounds(u: torch.Tensor, bounds: ControlBounds, tol: float = BOUND_TOL
 def feasible_controls(u: torch.Tensor, bounds: ControlBounds | None) -> torch.Tensor:
     """u (B, T, 2) mapped into the bounds: acceleration and steering clamped to their ranges, then
     each steering clamped to within ``steering_rate`` of the (already mapped) one before, forward in
-    time. Feasible controls are returned unchanged (the same tensor); differentiable (a clamped
-    entry passes no gradient). ``bounds`` None: u itself."""
+    time, the first within ``steering_rate`` of ``bounds.steering_now`` where that is set. Feasible
+    controls are returned unchanged (the same tensor); differentiable (a clamped entry passes no
+    gradient). ``bounds`` None: u itself."""
     if bounds is None:
         return u
     (a_lo, a_hi), (d_lo, d_hi), rate = bounds.acceleration, bounds.steering, bounds.steering_rate
@@ -57,6 +62,9 @@ def feasible_controls(u: torch.Tensor, bounds: ControlBounds | None) -> torch.Te
         return u
     a = u[..., 0].clamp(a_lo, a_hi)
     delta = u[..., 1].clamp(d_lo, d_hi)
+    if bounds.steering_now is not None:
+        first_lo, first_hi = first_steering_range(bounds)
+        delta = torch.cat((delta[:, :1].clamp(first_lo, first_hi), delta[:, 1:]), 1)
     if bool(((delta[:, 1:] - delta[:, :-1]).abs() > rate).any()):
         steps = [delta[:, 0]]
         for t in range(1, delta.shape[1]):
@@ -66,9 +74,18 @@ def feasible_controls(u: torch.Tensor, bounds: ControlBounds | None) -> torch.Te
     return torch.stack((a, delta), -1)
 
 
+def first_steering_range(bounds: ControlBounds) -> tuple[float, float]:
+    """(low, high) of the first planned steering: the steering range, narrowed to within
+    ``steering_rate`` of ``steering_now`` where that is set."""
+    lo, hi = bounds.steering
+    if bounds.steering_now is None:
+        return lo, hi
+    return max(lo, bounds.steering_now - bounds.steering_rate), min(hi, bounds.steering_now + bounds.steering_rate)
+
+
 def hold_at_bounds(A: torch.Tensor, g: torch.Tensor, u: torch.Tensor, bounds: ControlBounds | None) -> tuple[torch.Tensor, torch.Tensor]:
     """The normal equations A (B, 2T, 2T), g (B, 2T) of the controls u (B, T, 2) with the variables
-    held that sit at an end of their range and whose gradient g pushes outward (at the low end
+    held that sit at an end of their range (:func:`first_steering_range` for the first steering) and whose gradient g pushes outward (at the low end
     g > 0, at the high end g < 0): their rows and columns of A become those of the identity and
     their entries of g 0, so the step leaves them where they are. Unchanged where none is held."""
     if bounds is None:
@@ -76,6 +93,11 @@ def hold_at_bounds(A: torch.Tensor, g: torch.Tensor, u: torch.Tensor, bounds: Co
     B, T = u.shape[:2]
     lo = const_tensor((bounds.acceleration[0], bounds.steering[0]), u.dtype, u.device)
     hi = const_tensor((bounds.acceleration[1], bounds.steering[1]), u.dtype, u.device)
+    if bounds.steering_now is not None:  # the first steering's range is narrower
+        first_lo, first_hi = first_steering_range(bounds)
+        lo = lo.expand(T, 2).clone()
+        hi = hi.expand(T, 2).clone()
+        lo[0, 1], hi[0, 1] = first_lo, first_hi
     gu = g.detach().view(B, T, 2)
     held = (((u <= lo) & (gu > 0)) | ((u >= hi) & (gu < 0))).reshape(B, 2 * T)
     if not bool(held.any()):

@@ -59,6 +59,16 @@ class ControlBounds:
     """rad: (lowest, highest) steering angle (positive: to the left)."""
     steering_rate: float = STEERING_RATE
     """rad per step: the largest |delta(t) - delta(t-1)| between consecutive planned steps."""
+    steering_now: float | None = None
+    """rad: the steering in effect now (the control executed last); the first planned steering lies
+    within ``steering_rate`` of it. None: the first step is free (a batch of unrelated scenes)."""
+
+    def at(self, steering_now: float | None) -> ControlBounds:
+        """These bounds with the steering in effect now set to ``steering_now`` (clamped into the
+        steering range)."""
+        if steering_now is not None:
+            steering_now = min(max(float(steering_now), self.steering[0]), self.steering[1])
+        return dataclasses.replace(self, steering_now=steering_now)
 
     @classmethod
     def from_env_config(cls, config: dict, steering_rate: float = STEERING_RATE) -> ControlBounds:
@@ -79,6 +89,8 @@ class ControlBounds:
                 raise PlannerInputError(f"bounds.{name} must be finite (low, high) with low < high, got {(lo, hi)}")
         if not (math.isfinite(self.steering_rate) and self.steering_rate > 0):
             raise PlannerInputError(f"bounds.steering_rate must be finite and > 0, got {self.steering_rate}")
+        if self.steering_now is not None and not (self.steering[0] <= self.steering_now <= self.steering[1]):
+            raise PlannerInputError(f"bounds.steering_now must lie in the steering range {self.steering}, got {self.steering_now}")
         return self
 
 
@@ -162,8 +174,9 @@ class SolverSettings:
         return self
 
     def record(self) -> dict:
-        """The settings as a JSON-ready dict (what a run records about its solver; the bounds' ranges as lists)."""
+        """The settings as a JSON-ready dict (what a run records about its solver; the bounds' ranges as
+        lists, without the steering in effect, which changes every step)."""
         out = dataclasses.asdict(self)
         if out["bounds"] is not None:
-            out["bounds"] = {k: list(v) if isinstance(v, tuple) else v for k, v in out["bounds"].items()}
+            out["bounds"] = {k: list(v) if isinstance(v, tuple) else v for k, v in out["bounds"].items() if k != "steering_now"}
         return out

@@ -74,3 +74,27 @@ def test_dipp_and_il_opt_plan_within_their_envs_ranges_too(monkeypatch, name, ch
     assert all(-2.0 - 1e-6 <= a <= 0.5 + 1e-6 for a, *_ in seen)
     assert all(bool(((u[..., 0] >= -2.0 - 1e-6) & (u[..., 0] <= 0.5 + 1e-6)).all()) for u in plans)
     assert torch.cat(plans)[..., 0].max().item() == pytest.approx(0.5)
+
+
+def test_the_steering_in_effect_bounds_the_first_planned_one_in_closed_loop():
+    # the ego steers 0.4 rad to the right (highway-env's sign) when the agent plans: the plan's first
+    # steering unwinds it by at most the rate bound, and the agent's own bounds stay the env's
+    agent, env = make_agent_env("difflane", "slow-leader", checkpoint=str(SHIPPED))
+    try:
+        obs, _ = env.reset(seed=7)
+        agent.reset(env)
+        env.unwrapped.vehicle.action = {"acceleration": 0.0, "steering": 0.4}
+        plans = []
+        real_plan = agent.plan
+
+        def plan(scene):
+            out = real_plan(scene)
+            plans.append(out[0].controls.clone())
+            return out
+
+        agent.plan = plan
+        agent.act(env, obs)
+    finally:
+        env.close()
+    assert plans[0][0, 0, 1].item() == pytest.approx(-0.3, abs=1e-5)  # as far from -0.4 as the rate allows
+    assert agent.bounds.steering_now is None and agent.solves[-1].within_bounds

@@ -203,3 +203,25 @@ def test_stop_line_activity_follows_the_rear_bumper():
     assert not PlannerContext.from_scene(green, constant_velocity_prediction(green)).stop_active.item()
     # a line behind the rear bumper is left behind: the plan drives on
     assert _plan(make_straight_scene(15.0, stop_line_x=-3.0, signal_red=True)).trajectory[0, -1, 3].item() > 20.0
+
+
+@pytest.mark.parametrize("settings", [PENALTY, AL], ids=["penalty", "augmented-lagrangian"])
+@pytest.mark.parametrize("lanes", [(True, True, True), (False, True, False)], ids=["three-lanes", "one-lane"])
+def test_red_line_out_of_braking_reach_is_a_straight_stop_beyond_it(settings, lanes):
+    # 26 m/s with the line 45 m ahead: a stop before it needs 8 m/s^2, the bound allows 6; the plan
+    # brakes at the bound, straight, instead of steering to shorten its x
+    res = _plan(make_straight_scene(26.0, stop_line_x=45.0, signal_red=True, lanes_available=lanes), settings)
+    traj, u = res.trajectory[0], res.controls[0]
+    assert u[:, 1].abs().max().item() < 0.02 and traj[:, 1].abs().max().item() < 0.3
+    assert u[:20, 0].max().item() < -5.0  # hard braking from the start
+    assert traj[-1, 3].item() < 1.0 and traj[:, 3].min().item() > -0.5
+
+
+@pytest.mark.parametrize("settings", [PENALTY, AL], ids=["penalty", "augmented-lagrangian"])
+def test_red_line_within_braking_reach_but_beyond_comfort_is_still_kept(settings):
+    # 20 m/s, 40 m of room before the margin: 5 m/s^2 stops there, more than the hinge's comfortable 4
+    line = 40.0 + 1.0 + 2.5  # the room, the margin and the half-length
+    scene = make_straight_scene(20.0, stop_line_x=line, signal_red=True)
+    traj = _plan(scene, settings).trajectory[0]
+    assert (traj[:, 0] + scene.ego_size[0, 0] / 2).max().item() < line  # the front bumper stays behind the line
+    assert traj[-1, 3].item() < 1.0

@@ -55,6 +55,8 @@ def test_env_steering_range_is_mirrored_into_the_planner_frame():
         (ControlBounds(acceleration=(1.0, -1.0)), "bounds.acceleration"),
         (ControlBounds(steering=(0.0, float("nan"))), "bounds.steering"),
         (ControlBounds(steering_rate=0.0), "bounds.steering_rate"),
+        (ControlBounds(steering_now=0.7), "bounds.steering_now"),
+        (ControlBounds(steering_now=float("nan")), "bounds.steering_now"),
     ],
 )
 def test_bad_bounds_are_refused_naming_the_field(bad, names):
@@ -83,6 +85,36 @@ def test_feasible_controls_is_the_identity_inside_and_maps_into_the_bounds():
     # a steering already within range and rate is kept; a step that jumps is limited to the rate
     steer = torch.tensor([[[0.0, 0.0], [0.0, 0.4], [0.0, 0.4]]])
     assert feasible_controls(steer, BOUNDS)[0, :, 1].tolist() == pytest.approx([0.0, 0.1, 0.2])
+
+
+def test_the_steering_in_effect_bounds_the_first_planned_one():
+    now = BOUNDS.at(0.3)
+    assert now.steering_now == 0.3 and BOUNDS.at(0.9).steering_now == 0.5  # clamped into the range
+    u = torch.zeros(2, 3, 2)
+    u[1, :, 1] = 0.25
+    assert bound_violation(u, now).tolist() == pytest.approx([0.2, 0.0])  # 0 is 0.3 from the steering now
+    assert bound_violation(u, BOUNDS).tolist() == [0.0, 0.0]  # without it the first step is free
+    # the first steering is mapped to within the rate of the steering now, the rest follow at the rate
+    assert feasible_controls(u, now)[0, :, 1].tolist() == pytest.approx([0.2, 0.1, 0.0])
+    # held where it sits at its narrowed bound and the gradient pushes outward
+    A = torch.eye(6)[None] * 2
+    g = torch.tensor([[0.0, 1.0, 0.0, 0.0, 0.0, 0.0]])  # pushes delta(0) down, out of [0.2, 0.4]
+    at_edge = feasible_controls(u, now)[:1]  # delta(0) at 0.2, the low end of its narrowed range
+    assert hold_at_bounds(A, g, at_edge, now)[1][0, 1].item() == 0.0
+    assert hold_at_bounds(A, g, at_edge, BOUNDS)[0] is A  # within the plain range: nothing held
+    assert "steering_now" not in SolverSettings.inference(bounds=now).record()["bounds"]  # a state, not a setting
+
+
+@pytest.mark.parametrize("steering_now", [0.45, -0.3])
+def test_a_solve_from_a_steering_in_effect_starts_within_its_rate(steering_now):
+    # a straight road wants steering 0: the plan unwinds the steering now at no more than the rate
+    scene = make_straight_scene(20.0)
+    bounds = BOUNDS.at(steering_now)
+    settings = SolverSettings.inference(bounds=bounds)
+    res = solve(scene, constant_velocity_prediction(scene), torch.zeros(1, T, 2), torch.tensor([[0.0, 1.0, 0.0]]), settings=settings)
+    delta = res.controls[0, :, 1]
+    assert bool(within_bounds(res.controls, bounds)[0])
+    assert abs(delta[0].item() - steering_now) <= 0.1 + 1e-6 and abs(delta[0].item()) >= abs(steering_now) - 0.1 - 1e-6
 
 
 def test_held_variables_are_those_at_a_bound_pushed_outward():

@@ -21,6 +21,7 @@ from lanechange.errors import ConfigError
 # the ego covers 16 km in 400 s, so an episode never reaches the end of the road.
 MAX_DURATION = 400.0  # s
 MAX_SPEED_LIMIT = 40.0  # m/s, highway-env's top vehicle speed
+MIN_SPEED_LIMIT = 1.0  # m/s: slower lanes are no road (the traffic's IDM divides by its lane's limit)
 
 # Keys a user may set on any lanechange scenario, with their defaults. A family adds its own.
 COMMON_DEFAULTS: dict[str, Any] = {
@@ -248,7 +249,7 @@ SIGNAL_FIELDS = Fields(
 )
 
 TRAFFIC_DENSITY = Number(0, 5)  # vehicles per 100 m per lane
-SPEED_LIMITS = SpeedLimits(Number(0, MAX_SPEED_LIMIT, low_open=True))
+SPEED_LIMITS = SpeedLimits(Number(MIN_SPEED_LIMIT, MAX_SPEED_LIMIT))
 PENALTY = Number(-1000, 0)
 
 # Checked in this order: a key's check may read the keys above it.

@@ -98,7 +98,8 @@ NAN, INF = float("nan"), float("inf")
         ("dense", {"lanes_count": True}, "'lanes_count' must be an integer from 2 to 5 (got True)"),
         ("dense", {"ego_lane": True}, "'ego_lane' must be None (drawn from the seed) or an integer from 0 to 2 (got True)"),
         ("dense", {"lanes_count": 2, "ego_lane": 2}, "'ego_lane' must be None (drawn from the seed) or an integer from 0 to 1 (got 2)"),
-        ("dense", {"speed_limits": [30, NAN, 20]}, "'speed_limits' must hold speeds in m/s, each a finite number in (0, 40]"),
+        ("dense", {"speed_limits": [30, NAN, 20]}, "'speed_limits' must hold speeds in m/s, each a finite number in [1, 40]"),
+        ("dense", {"speed_limits": [30, 5e-324, 20]}, "'speed_limits' must hold speeds in m/s, each a finite number in [1, 40]"),
         ("dense", {"traffic_speed_factor": [0.9, 0.5]}, "'traffic_speed_factor' must be [low, high] with low <= high"),
         ("dense", {"acceleration_range": [1.0, 4.0]}, "'acceleration_range' must be [low, high] with low < 0 < high"),
         (

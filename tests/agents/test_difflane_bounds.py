@@ -15,10 +15,23 @@ from lanechange.planner import ControlBounds
 SHIPPED = ROOT / "models" / "difflane-small.pt"
 
 
+def _recording_plans(agent) -> list[torch.Tensor]:
+    """The list that every plan's controls are appended to from now on."""
+    plans, real_plan = [], agent.plan
+
+    def plan(scene):
+        out = real_plan(scene)
+        plans.append(out[0].controls.clone())
+        return out
+
+    agent.plan = plan
+    return plans
+
+
 def _episode(monkeypatch, agent_name: str, config: dict, seed: int, checkpoint=SHIPPED):
     """A short episode; every (acceleration, steering) the agent hands to normalize_continuous, with the
     env's ranges, and every solve's planned controls."""
-    seen, plans = [], []
+    seen = []
     real = difflane.normalize_continuous
 
     def recording(env, acceleration, steering):
@@ -28,14 +41,7 @@ def _episode(monkeypatch, agent_name: str, config: dict, seed: int, checkpoint=S
 
     monkeypatch.setattr(difflane, "normalize_continuous", recording)
     agent, env = make_agent_env(agent_name, "slow-leader", {"duration": 0.5, **config}, checkpoint=checkpoint and str(checkpoint))
-    real_plan = agent.plan
-
-    def plan(scene):
-        out = real_plan(scene)
-        plans.append(out[0].controls.clone())
-        return out
-
-    agent.plan = plan
+    plans = _recording_plans(agent)
     try:
         record, _ = run_episode(agent, env, seed=seed)
     finally:
@@ -84,15 +90,7 @@ def test_the_steering_in_effect_bounds_the_first_planned_one_in_closed_loop():
         obs, _ = env.reset(seed=7)
         agent.reset(env)
         env.unwrapped.vehicle.action = {"acceleration": 0.0, "steering": 0.4}
-        plans = []
-        real_plan = agent.plan
-
-        def plan(scene):
-            out = real_plan(scene)
-            plans.append(out[0].controls.clone())
-            return out
-
-        agent.plan = plan
+        plans = _recording_plans(agent)
         agent.act(env, obs)
     finally:
         env.close()

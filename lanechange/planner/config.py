@@ -36,10 +36,18 @@ class PlannerGeometry:
     """m/s^2: the red-light hinge is on the point where the ego would stop braking at this deceleration
     (or at the deceleration the stop needs, up to ``red_decel_max``)."""
     red_decel_max: float = 6.0
-    """m/s^2: the hardest braking the red-light term asks for (the default braking bound); a stop
-    that needs more is planned at this deceleration beyond the line."""
+    """m/s^2: the hardest braking the red-light term asks for (the default braking bound; a solve
+    within bounds that brake less uses theirs, :meth:`braking_within`); a stop that needs more is
+    planned at this deceleration beyond the line."""
     speeding_gain: float = 4.0
     """G: the efficiency's speeding hinge weighs G^2 times the efficiency weight."""
+
+    def braking_within(self, bounds: ControlBounds | None) -> PlannerGeometry:
+        """These constants with ``red_decel_max`` no harder than the braking ``bounds`` allow (None:
+        unchanged)."""
+        if bounds is None or -bounds.acceleration[0] >= self.red_decel_max:
+            return self
+        return dataclasses.replace(self, red_decel_max=max(-bounds.acceleration[0], 0.1))
 
 
 CONSTRAINT_MODES = ("penalty", "augmented-lagrangian")

@@ -672,7 +672,7 @@ def finalise(sc: StepConstants, x: Iterate, b0: torch.Tensor) -> PlanResult:
 def _solve(ctx: PlannerContext, u: torch.Tensor, b_init: torch.Tensor, weights, settings: SolverSettings) -> PlanResult:
     objective = objective_of(weights)
     sw = sqrt_weights(weights, ctx.dtype, objective, ctx.x0.device)
-    sc = step_constants(ctx, sw, geometry_of(weights), objective)
+    sc = step_constants(ctx, sw, geometry_of(weights).braking_within(settings.bounds), objective)
     w_bi = sw["binary"] ** 2  # the decision step is exact for the binary term's form
     al = AugmentedLagrangian.start(sc, settings) if settings.constraints == "augmented-lagrangian" else None
     if al is not None:  # hard constraints: rounds of Gauss-Newton iterations, the multipliers updated after each

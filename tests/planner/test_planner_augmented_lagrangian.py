@@ -2,11 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 from planner_scenes import random_b_init, random_batch
 
-from lanechange.planner import PlannerContext, PlannerInputError, PlannerWeights, SolverSettings, solve, solve_lane_starts
+from lanechange.planner import (
+    ControlBounds,
+    PlannerContext,
+    PlannerGeometry,
+    PlannerInputError,
+    PlannerWeights,
+    SolverSettings,
+    solve,
+    solve_lane_starts,
+)
 from lanechange.planner import augmented_lagrangian as al
 from lanechange.planner.objective import geometry_of, sqrt_weights, step_constants
 from lanechange.scene import Scene, constant_velocity_prediction, make_straight_scene
@@ -225,3 +236,15 @@ def test_red_line_within_braking_reach_but_beyond_comfort_is_still_kept(settings
     traj = _plan(scene, settings).trajectory[0]
     assert (traj[:, 0] + scene.ego_size[0, 0] / 2).max().item() < line  # the front bumper stays behind the line
     assert traj[-1, 3].item() < 1.0
+
+
+@pytest.mark.parametrize("settings", [PENALTY, AL], ids=["penalty", "augmented-lagrangian"])
+def test_red_line_reach_is_judged_at_the_bounds_braking(settings):
+    # bounds that brake at 3 m/s^2: 26 m/s with the line 90 m out needs 3.9, out of their reach
+    bounds = ControlBounds(acceleration=(-3.0, 4.0))
+    assert PlannerGeometry().braking_within(bounds).red_decel_max == 3.0
+    assert PlannerGeometry().braking_within(None) == PlannerGeometry() == PlannerGeometry().braking_within(ControlBounds())
+    res = _plan(make_straight_scene(26.0, stop_line_x=90.0, signal_red=True), dataclasses.replace(settings, bounds=bounds))
+    traj, u = res.trajectory[0], res.controls[0]
+    assert u[:, 1].abs().max().item() < 0.02 and traj[:, 1].abs().max().item() < 0.3
+    assert u[:20, 0].mean().item() < -2.5 and u[:, 0].min().item() >= -3.0 - 1e-6

@@ -40,6 +40,8 @@ import torch
 
 from lanechange.dynamics import WHEELBASE, step
 from lanechange.metrics import safety_index, step_safety_index
+from lanechange.plan_checks import box_corners
+from lanechange.plan_checks import boxes_overlap as corners_overlap
 from lanechange.scene import DT, HISTORY_STEPS, Scene
 from lanechange.waymo.convert import STOP_STATES, EgoPast, Prepared, as_float32, prepare, scene_at
 
@@ -55,25 +57,16 @@ LOG_ERR_S = (1.0, 3.0, 5.0)
 # ---------------------------------------------------------------------- geometry
 def boxes_overlap(c1: np.ndarray, h1: float, size1: np.ndarray, c2: np.ndarray, h2: np.ndarray, size2: np.ndarray) -> np.ndarray:
     """(N,) bool: the box at c1 (heading h1, (length, width) size1) overlaps each box (c2 (N, 2),
-    h2 (N,), size2 (N, 2)), by the separating-axis test."""
+    h2 (N,), size2 (N, 2)): :func:`lanechange.plan_checks.boxes_overlap` on their corners, in float64
+    (boxes that only touch do not overlap)."""
     if not len(c2):
         return np.zeros(0, dtype=bool)
-
-    def axes(h):
-        h = np.asarray(h, dtype=np.float64)
-        return np.stack((np.cos(h), np.sin(h)), -1), np.stack((-np.sin(h), np.cos(h)), -1)
-
-    u1, v1 = (a[None].repeat(len(c2), 0) for a in axes(h1))
-    u2, v2 = axes(h2)
-    d = c2 - c1
-    half1 = np.asarray(size1, dtype=np.float64) / 2
-    half2 = np.asarray(size2, dtype=np.float64) / 2
-    separated = np.zeros(len(c2), dtype=bool)
-    for ax in (u1, v1, u2, v2):
-        r1 = half1[0] * np.abs((u1 * ax).sum(-1)) + half1[1] * np.abs((v1 * ax).sum(-1))
-        r2 = half2[:, 0] * np.abs((u2 * ax).sum(-1)) + half2[:, 1] * np.abs((v2 * ax).sum(-1))
-        separated |= np.abs((d * ax).sum(-1)) > r1 + r2
-    return ~separated
+    f64 = torch.float64
+    pose1 = torch.tensor([float(c1[0]), float(c1[1]), float(h1)], dtype=f64)
+    pose2 = torch.as_tensor(np.column_stack((np.asarray(c2, dtype=np.float64), np.asarray(h2, dtype=np.float64))))
+    ego = box_corners(pose1, torch.as_tensor(np.asarray(size1, dtype=np.float64)))
+    others = box_corners(pose2, torch.as_tensor(np.asarray(size2, dtype=np.float64)))
+    return corners_overlap(ego[None], others).numpy()
 
 
 def _route_arc(route: np.ndarray, p: np.ndarray) -> tuple[float, float]:

@@ -75,11 +75,12 @@ def test_plan_bound_violation_rate_counts_the_solves_outside_the_bounds():
 
 @pytest.mark.parametrize("name, checkpoint", [("dipp", SHIPPED), ("il-opt", None)])
 def test_dipp_and_il_opt_plan_within_their_envs_ranges_too(monkeypatch, name, checkpoint):
-    _, record, seen, plans = _episode(monkeypatch, name, {"acceleration_range": [-2.0, 0.5]}, seed=7, checkpoint=checkpoint)
+    top = 0.2  # m/s^2: below what both plan in this episode, so the bound binds
+    _, record, seen, plans = _episode(monkeypatch, name, {"acceleration_range": [-2.0, top]}, seed=7, checkpoint=checkpoint)
     assert record["plan_bound_violation_rate"] == 0.0
-    assert all(-2.0 - 1e-6 <= a <= 0.5 + 1e-6 for a, *_ in seen)
-    assert all(bool(((u[..., 0] >= -2.0 - 1e-6) & (u[..., 0] <= 0.5 + 1e-6)).all()) for u in plans)
-    assert torch.cat(plans)[..., 0].max().item() == pytest.approx(0.5)
+    assert all(-2.0 - 1e-6 <= a <= top + 1e-6 for a, *_ in seen)
+    assert all(bool(((u[..., 0] >= -2.0 - 1e-6) & (u[..., 0] <= top + 1e-6)).all()) for u in plans)
+    assert torch.cat(plans)[..., 0].max().item() == pytest.approx(top)
 
 
 def test_the_steering_in_effect_bounds_the_first_planned_one_in_closed_loop():

@@ -254,11 +254,9 @@ def test_dipp_plans_along_the_lane_the_expert_chooses_at_each_step():
         references.append(reference)
         assert agent.plan_info.alpha == agent.solves[-1].alpha == agent.solves[-1].alpha_init == reference
         assert agent.plan_info.decision_final[[0, 2]].sum() == 0.0  # a single candidate lane
-        if agent.solves[-1].converged:  # an unfinished solve's plan may end anywhere on the way
-            assert lane_ending_nearest(agent.plan_info.plan, scene.lanes[0], scene.lane_mask[0]) == reference
+        assert lane_ending_nearest(agent.plan_info.plan, scene.lanes[0], scene.lane_mask[0]) == reference
         env.step(action)
     assert -1 in references or 1 in references  # the expert changed lanes, so a plan along another lane fails
-    assert sum(r.converged for r in agent.solves) >= 27
 
 
 def test_dipp_plans_open_loop_along_the_lane_the_expert_drove(data):

@@ -6,9 +6,9 @@ The solver's control step is a projected (box-constrained) Levenberg-Marquardt s
 * :func:`feasible_controls` maps any controls into the feasible set (the acceleration and the
   steering clamped to their ranges, then the steering clamped forward in time to within the rate
   bound of the step before, the first step's of the steering in effect now where the bounds know
-  it: ``ControlBounds.steering_now``); it is the identity on feasible controls, so where no bound is active
-  the solver's iterates, values and gradients are those of the unbounded solver. It is applied to
-  the initial controls and to every trial point.
+  it: ``ControlBounds.steering_now``); it is the identity on feasible controls, so where no bound
+  is active the solver's iterates, values and gradients are those of the unbounded solver. It is
+  applied to the initial controls and to every trial point.
 * :func:`hold_at_bounds` holds the variables at a range's end whose gradient pushes outward (their
   rows and columns of the normal equations become the identity, their gradient 0), so the step
   moves the free variables only.
@@ -85,9 +85,10 @@ def first_steering_range(bounds: ControlBounds) -> tuple[float, float]:
 
 def hold_at_bounds(A: torch.Tensor, g: torch.Tensor, u: torch.Tensor, bounds: ControlBounds | None) -> tuple[torch.Tensor, torch.Tensor]:
     """The normal equations A (B, 2T, 2T), g (B, 2T) of the controls u (B, T, 2) with the variables
-    held that sit at an end of their range (:func:`first_steering_range` for the first steering) and whose gradient g pushes outward (at the low end
-    g > 0, at the high end g < 0): their rows and columns of A become those of the identity and
-    their entries of g 0, so the step leaves them where they are. Unchanged where none is held."""
+    held that sit at an end of their range (:func:`first_steering_range` for the first steering) and
+    whose gradient g pushes outward (at the low end g > 0, at the high end g < 0): their rows and
+    columns of A become those of the identity and their entries of g 0, so the step leaves them
+    where they are. Unchanged where none is held."""
     if bounds is None:
         return A, g
     B, T = u.shape[:2]

@@ -40,8 +40,9 @@ The solver's control bounds are the env's action ranges (set at ``reset(env)``,
 :class:`lanechange.planner.ControlBounds`), so the executed first control is the planned one, never
 clipped by the action's mapping; in closed loop the first planned steering also lies within the
 steering-rate bound of the steering in effect (``ControlBounds.steering_now``); each solve records
-whether its plan lies within the bounds (``plan_bound_violation_rate``). A solve that fails (non-finite step) falls back to braking along the
-current lane; fallbacks are counted and never end the episode.
+whether its plan lies within the bounds (``plan_bound_violation_rate``). A solve that fails
+(non-finite step) falls back to braking along the current lane; fallbacks are counted and never end
+the episode.
 
 Each solve records the decision head's own proposal (its argmax, before this variant's changes),
 so the episode's metrics also count the steps by the decision proposed and by the one executed

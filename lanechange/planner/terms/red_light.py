@@ -1,20 +1,18 @@
 """Red light (paper Eq. 17): ``sqrt(w_red) s softplus((x + l/2 + v^2 / (2 d) - x_target) / s)`` while
 the signal is red: the hinge on the point where the ego would stop braking at d, its corner
-smoothed over s = ``red_smooth`` (a sharp hinge is blind until entered, and full Gauss-Newton steps
-then ran the plan far over the line).
+smoothed over s = ``red_smooth`` (a sharp hinge has no gradient until entered).
 
 d is ``red_decel``, or the deceleration the stop needs from now where that is more, up to
-``red_decel_max`` (:func:`stop_deceleration`). The target x_target is the stop line less
-``stop_margin`` while the stop before it is within reach. A stop out of reach (the line closer than
-the ego can stop at ``red_decel_max``, or one the front bumper has reached or passed by less than the
-ego's length: :func:`lanechange.planner.context.stop_line_active`) cannot be kept behind the line,
-and the hinge on the line itself would be violated by every plan, so that any lever that lowers x,
-such as steering off the road, would lower it (and under the bumper it would push the plan
-backwards, to reverse behind the line); there the target is where the ego stops braking at d from
-now, ``x_0 + l/2 + v_0^2 / (2 d)``, plus ``stop_margin`` and twice the smoothing width s (so that a
-plan braking at d lies on the smoothed hinge's flat part; on its slope a stopped ego was pushed
-backwards): the plan brakes straight to a stop and never accelerates through the line (the
-efficiency term's reference is 0 there, :func:`lanechange.planner.terms.efficiency.red_light_speed_cap`).
+``red_decel_max`` (:func:`stop_deceleration`). While the stop before the line is within reach,
+x_target is the stop line less ``stop_margin``. A stop out of reach (the line closer than the ego
+can stop at ``red_decel_max``, or reached by the front bumper and not yet passed by the rear one:
+:func:`lanechange.planner.context.stop_line_active`) cannot be kept behind the line, and a hinge
+that every plan violates rewards any lever that lowers x, steering off the road or reversing
+included. There x_target is where the ego stops braking at d from now, ``x_0 + l/2 + v_0^2 / (2 d)``,
+plus ``stop_margin`` and twice s, so that a plan braking at d lies on the hinge's flat part: the
+plan brakes straight to a stop and never accelerates through the line (the efficiency term's
+reference is 0 there, :func:`lanechange.planner.terms.efficiency.red_light_speed_cap`). The
+reasons and the episodes behind them: docs/design-notes.md.
 
 As a constraint (:mod:`lanechange.planner.augmented_lagrangian`): ``c = x + l/2 + v^2 / (2 d) - x_target``
 (m) where the light is red."""

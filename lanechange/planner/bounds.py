@@ -19,6 +19,8 @@ tests, and the agents' ``plan_bound_violation_rate``).
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from .config import ControlBounds
@@ -58,7 +60,7 @@ def feasible_controls(u: torch.Tensor, bounds: ControlBounds | None) -> torch.Te
     if bounds is None:
         return u
     (a_lo, a_hi), (d_lo, d_hi), rate = bounds.acceleration, bounds.steering, bounds.steering_rate
-    if bool(within_bounds(u, bounds, tol=0.0).all()):
+    if _inside(u, bounds):
         return u
     a = u[..., 0].clamp(a_lo, a_hi)
     delta = u[..., 1].clamp(d_lo, d_hi)
@@ -72,6 +74,42 @@ def feasible_controls(u: torch.Tensor, bounds: ControlBounds | None) -> torch.Te
             steps.append(torch.minimum(torch.maximum(delta[:, t], (prev - rate).clamp_min(d_lo)), (prev + rate).clamp_max(d_hi)))
         delta = torch.stack(steps, 1)
     return torch.stack((a, delta), -1)
+
+
+def _inside(u: torch.Tensor, bounds: ControlBounds) -> bool:
+    """Every control of u (B, T, 2) lies within the bounds exactly (``within_bounds`` with tol 0, by
+    the same comparisons: a difference of two floats is <= 0 exactly where the first is <= the second)."""
+    lo, hi = _range_ends(bounds, u.dtype, u.device)
+    inside = ((u >= lo) & (u <= hi)).all()
+    delta = u[..., 1]
+    if u.shape[1] > 1:
+        inside = inside & ((delta[:, 1:] - delta[:, :-1]).abs() <= bounds.steering_rate).all()
+    if bounds.steering_now is not None:
+        inside = inside & ((delta[:, 0] - bounds.steering_now).abs() <= bounds.steering_rate).all()
+    return bool(inside)
+
+
+@functools.lru_cache(maxsize=64)
+def _range_ends(bounds: ControlBounds, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The lowest and highest (acceleration, steering) (2,) of the ranges."""
+    lo = const_tensor((bounds.acceleration[0], bounds.steering[0]), dtype, device)
+    hi = const_tensor((bounds.acceleration[1], bounds.steering[1]), dtype, device)
+    return lo, hi
+
+
+@functools.lru_cache(maxsize=64)
+def _held_ends(bounds: ControlBounds, T: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The lowest and highest (acceleration, steering) of every step (T, 2), the first steering's
+    range narrowed (:func:`first_steering_range`); normal tensors even when made under inference mode."""
+    lo, hi = _range_ends(bounds, dtype, device)
+    if bounds.steering_now is None:
+        return lo, hi
+    with torch.inference_mode(False):
+        first_lo, first_hi = first_steering_range(bounds)
+        lo = lo.expand(T, 2).clone()
+        hi = hi.expand(T, 2).clone()
+        lo[0, 1], hi[0, 1] = first_lo, first_hi
+    return lo, hi
 
 
 def first_steering_range(bounds: ControlBounds) -> tuple[float, float]:
@@ -92,13 +130,7 @@ def hold_at_bounds(A: torch.Tensor, g: torch.Tensor, u: torch.Tensor, bounds: Co
     if bounds is None:
         return A, g
     B, T = u.shape[:2]
-    lo = const_tensor((bounds.acceleration[0], bounds.steering[0]), u.dtype, u.device)
-    hi = const_tensor((bounds.acceleration[1], bounds.steering[1]), u.dtype, u.device)
-    if bounds.steering_now is not None:  # the first steering's range is narrower
-        first_lo, first_hi = first_steering_range(bounds)
-        lo = lo.expand(T, 2).clone()
-        hi = hi.expand(T, 2).clone()
-        lo[0, 1], hi[0, 1] = first_lo, first_hi
+    lo, hi = _held_ends(bounds, T, u.dtype, u.device)
     gu = g.detach().view(B, T, 2)
     held = (((u <= lo) & (gu > 0)) | ((u >= hi) & (gu < 0))).reshape(B, 2 * T)
     if not bool(held.any()):

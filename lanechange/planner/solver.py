@@ -593,10 +593,13 @@ def control_step(ctx: PlannerContext, sc: StepConstants, x: Iterate, settings: S
     step = beta * du.reshape(B, T, 2)
     new = trial_point(ctx, sc, x, x.u + step, jac=not last, bounds=bounds)
     accept = ok & torch.isfinite(new.cost) & (new.cost <= x.cost) & active
-    backtracked = torch.zeros_like(accept)
+    backtracked = None  # (B,) bool once a halved step was tried
+    all_accepted = bool(accept.all())
     for _ in range(settings.backtracks):
         # a rejected step is halved and retried within the iteration (a hinge that is inactive at the
         # iterate, e.g. the red light's, makes the full step overshoot)
+        if all_accepted:
+            break
         retry = ok & active & ~accept
         if not bool(retry.any()):
             break
@@ -604,19 +607,29 @@ def control_step(ctx: PlannerContext, sc: StepConstants, x: Iterate, settings: S
         trial = trial_point(ctx, sc, x, x.u + step, jac=not last, bounds=bounds)
         good = retry & torch.isfinite(trial.cost) & (trial.cost <= x.cost)
         new = trial.select(good, new)
-        accept, backtracked = accept | good, backtracked | good
-    # the damped step's predicted decrease, scaled by (1 + lambda) to bound the undamped one's
-    if bool((accept | ~active).all()):
+        accept, backtracked = accept | good, good if backtracked is None else backtracked | good
+        all_accepted = bool(accept.all())
+    lam = x.lam
+    if all_accepted:  # every element takes its step (the selections below would all pick it)
         stationary = torch.zeros_like(accept)
-    else:
+        x.u, x.states, x.st, x.ctrl_cost = new.u, new.states, new.st, new.ctrl
+        if backtracked is None:
+            x.lam = (lam * 0.3).clamp_min(1e-6)
+            x.failed = x.failed | (active & ~ok)
+            return accept, stationary
+    elif bool((accept | ~active).all()):
+        stationary = torch.zeros_like(accept)
+    else:  # the damped step's predicted decrease, scaled by (1 + lambda) to bound the undamped one's
         pred = -beta * (g * du).sum(-1) - 0.5 * beta * beta * (du * (A @ du[..., None]).squeeze(-1)).sum(-1)
         stationary = ok & active & ~accept & ((1 + x.lam) * pred <= settings.ftol * x.cost)
-    x.u = _where(accept, new.u, x.u)
-    x.states = _where(accept, new.states, x.states)
-    x.st = _select_terms(accept, new.st, x.st)  # (the last iteration keeps R and Q only)
-    x.ctrl_cost = _where(accept, new.ctrl, x.ctrl_cost)
-    lam, lam_up = x.lam, torch.where(accept, 2.0, 10.0)  # a step that had to be halved: the model was optimistic
-    x.lam = torch.where(accept & ~backtracked, (lam * 0.3).clamp_min(1e-6), torch.where(active, (lam * lam_up).clamp_max(1e6), lam))
+    if not all_accepted:
+        x.u = _where(accept, new.u, x.u)
+        x.states = _where(accept, new.states, x.states)
+        x.st = _select_terms(accept, new.st, x.st)  # (the last iteration keeps R and Q only)
+        x.ctrl_cost = _where(accept, new.ctrl, x.ctrl_cost)
+    lam_up = torch.where(accept, 2.0, 10.0)  # a step that had to be halved: the model was optimistic
+    smaller = accept if backtracked is None else accept & ~backtracked
+    x.lam = torch.where(smaller, (lam * 0.3).clamp_min(1e-6), torch.where(active, (lam * lam_up).clamp_max(1e6), lam))
     x.failed = x.failed | (active & ~ok)
     return accept, stationary
 
@@ -628,9 +641,11 @@ def decision_update(
     never raises the cost), for the active elements; updates ``x`` (b, penalty, cost). Returns the
     largest distance (B,) of any b(t) to its target vertex."""
     b_new, gap = decision_step(x.b, x.st.lane_cost, ctx.lane_mask, w_bi, gamma)
-    x.b = _where(active, b_new, x.b)
+    all_active = bool(active.all())
+    x.b = b_new if all_active else _where(active, b_new, x.b)
     x.penalty = _decision_penalty(x.b, sc)
-    x.cost = _where(active, _lane_cost(x.st, x.b) + x.ctrl_cost + x.penalty, x.cost)
+    cost = _lane_cost(x.st, x.b) + x.ctrl_cost + x.penalty
+    x.cost = cost if all_active else _where(active, cost, x.cost)
     return gap
 
 

@@ -87,6 +87,31 @@ def test_feasible_controls_is_the_identity_inside_and_maps_into_the_bounds():
     assert feasible_controls(steer, BOUNDS)[0, :, 1].tolist() == pytest.approx([0.0, 0.1, 0.2])
 
 
+@pytest.mark.parametrize("steering_now", [None, 0.2, -0.5])
+def test_feasible_controls_returns_its_input_exactly_where_within_bounds_holds_with_no_tolerance(steering_now):
+    # controls on the bounds, one float step beyond them, and non-finite ones
+    bounds = BOUNDS.at(steering_now)
+    g = torch.Generator().manual_seed(0)
+    edge = torch.tensor([-6.0, 4.0, -0.5, 0.5, 0.1, -0.1, 0.3, 0.2 if steering_now is None else steering_now])
+    beyond = torch.cat((torch.nextafter(edge, edge + 1), torch.nextafter(edge, edge - 1)))
+    cases = []
+    for i in range(300):
+        u = torch.zeros(1, 6, 2)
+        u[0, :, 0] = torch.cat((edge, beyond))[torch.randint(0, 24, (6,), generator=g)]
+        delta = (torch.randint(-1, 2, (6,), generator=g) * 0.1).cumsum(0) + (0.0 if steering_now is None else steering_now)
+        u[0, :, 1] = delta.clamp(-0.5, 0.5)
+        if i % 3 == 1:
+            j = int(torch.randint(0, 6, (1,), generator=g))
+            u[0, j, 1] = torch.nextafter(u[0, j, 1], torch.tensor(float(i % 2) * 2 - 1))
+        if i % 50 == 7:
+            u[0, 3, i % 2] = float("nan") if i % 100 == 7 else float("inf")
+        cases.append(u)
+    agree = [(feasible_controls(u, bounds) is u) == bool(within_bounds(u, bounds, tol=0.0).all()) for u in cases]
+    kept = sum(feasible_controls(u, bounds) is u for u in cases)
+    assert all(agree)
+    assert 0 < kept < len(cases)  # both outcomes occur
+
+
 def test_the_steering_in_effect_bounds_the_first_planned_one():
     now = BOUNDS.at(0.3)
     assert now.steering_now == 0.3 and BOUNDS.at(0.9).steering_now == 0.5  # clamped into the range

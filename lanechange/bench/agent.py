@@ -6,6 +6,11 @@ with the predictor and planner parts measured on the same scenes. ``--device`` (
 where the predictor and the solver run; the parts are timed on a scene already on that device, up
 to the device's finishing its queued work (``torch.cuda.synchronize`` on CUDA), and the step
 includes the scene's move there and the action's move back.
+
+``--shadow AGENT`` (a variant of difflane, e.g. ``difflane-single-start``) acts on the same states
+as difflane, which drives: both are timed at every step, in alternating order, and the report adds
+the shadow's step and planner times, the median of the per-step planner-time ratios, and how often
+the shadow's executed decision equals difflane's at the steps where difflane's is a lane change.
 """
 
 from __future__ import annotations
@@ -68,12 +73,44 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", type=scenario_name, default="mixed", help="scenario name or gymnasium id")
     p.add_argument("--seed", type=seed_value, default=0, help="first episode seed")
     p.add_argument("--threads", type=thread_count, default=1, help="torch threads")
+    p.add_argument(
+        "--shadow",
+        type=shadow_agent,
+        default=None,
+        metavar="AGENT",
+        help="a difflane variant (e.g. difflane-single-start, same model file) timed on the same states and "
+        "compared with difflane's decision at every step (default: none)",
+    )
     add_device_argument(p, "the agent's predictor and solver", default="cpu")
+
+
+def shadow_agent(text: str) -> str:
+    """argparse type for ``--shadow``: a built-in variant of difflane (``difflane-*``), which loads the same model file."""
+    from agents import AGENTS
+
+    name = text.strip()
+    variants = sorted(n for n in AGENTS if n.startswith("difflane-"))  # difflane's variants: the same model file
+    if name not in variants:
+        raise argparse.ArgumentTypeError(f"--shadow takes a variant of difflane ({', '.join(variants)}), got {text!r}")
+    return name
+
+
+def decision_agreement_at_lane_changes(driver: list[int], shadow: list[int]) -> dict[str, float | int | None]:
+    """The steps where the driver's executed decision is a lane change (alpha != 0), and the share of
+    them where the shadow's equals it; the steps where the shadow's alone is a lane change."""
+    changes = [i for i, a in enumerate(driver) if a != 0]
+    same = sum(shadow[i] == driver[i] for i in changes)
+    return {
+        "lane_change_steps": len(changes),
+        "shadow_agreement_at_lane_changes": round(same / len(changes), 4) if changes else None,
+        "shadow_only_lane_change_steps": sum(1 for d, s in zip(driver, shadow, strict=True) if d == 0 and s != 0),
+    }
 
 
 def run(args: argparse.Namespace) -> dict:
     import torch
 
+    from agents import make_agent
     from agents.difflane import scene_on
     from envs.scene_extraction import scene_from_env
     from lanechange.harness import make_agent_env
@@ -81,38 +118,71 @@ def run(args: argparse.Namespace) -> dict:
     device = resolve_device(args.device)
     torch.set_num_threads(args.threads)
     agent, env = make_agent_env("difflane", args.scenario, checkpoint=args.checkpoint, device=device)
+    shadow = make_agent(args.shadow, checkpoint=args.checkpoint, device=device) if getattr(args, "shadow", None) else None
+    agents = [a for a in (agent, shadow) if a is not None]
     sync = torch.cuda.synchronize if device.type == "cuda" else lambda: None
     obs, _ = env.reset(seed=args.seed)
-    agent.reset(env)
-    step_ms, predictor_ms, planner_ms, iterations = [], [], [], []
+    for a in agents:
+        a.reset(env)
+    times: dict[str, list[float]] = {key: [] for key in ("step", "predictor", "planner", "shadow_step", "shadow_planner")}
+    iterations, decisions, shadow_decisions = [], [], []
     episode = 0
-    for _ in range(args.steps):
-        t0 = time.perf_counter()
-        action = agent.act(env, obs)
-        step_ms.append(1000 * (time.perf_counter() - t0))
+    for i in range(args.steps):
+        order = [(agent, ""), (shadow, "shadow_")] if i % 2 == 0 else [(shadow, "shadow_"), (agent, "")]
+        action = None
+        for who, prefix in order:
+            if who is None:
+                continue
+            t0 = time.perf_counter()
+            act = who.act(env, obs)
+            times[prefix + "step"].append(1000 * (time.perf_counter() - t0))
+            if who is agent:
+                action = act
         scene = scene_on(scene_from_env(env), agent.device)
-        sync()
-        t0 = time.perf_counter()
-        preds, u0, d0 = agent.predict(scene)
-        sync()
-        predictor_ms.append(1000 * (time.perf_counter() - t0))
-        t0 = time.perf_counter()
-        result = agent.optimize(scene, preds, u0, d0)  # the agent's own starts (one per lane)
-        sync()
-        planner_ms.append(1000 * (time.perf_counter() - t0))
-        iterations.append(int(result.iterations[0]))
+        for who, prefix in order:
+            if who is None:
+                continue
+            sync()
+            t0 = time.perf_counter()
+            preds, u0, d0 = who.predict(scene)
+            sync()
+            if who is agent:
+                times["predictor"].append(1000 * (time.perf_counter() - t0))
+            t0 = time.perf_counter()
+            result = who.optimize(scene, preds, u0, d0)  # the agent's own starts (difflane: one per lane)
+            sync()
+            times[prefix + "planner"].append(1000 * (time.perf_counter() - t0))
+            if who is agent:
+                iterations.append(int(result.iterations[0]))
+        if shadow is not None:
+            decisions.append(agent.solves[-1].alpha)
+            shadow_decisions.append(shadow.solves[-1].alpha)
         obs, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             episode += 1
             obs, _ = env.reset(seed=args.seed + episode)
-            agent.reset(env)
-    return {
-        "agent_step_ms": round(statistics.median(step_ms), 2),
-        "predictor_ms": round(statistics.median(predictor_ms), 2),
-        "planner_ms": round(statistics.median(planner_ms), 2),
+            for a in agents:
+                a.reset(env)
+    out = {
+        "agent_step_ms": round(statistics.median(times["step"]), 2),
+        "predictor_ms": round(statistics.median(times["predictor"]), 2),
+        "planner_ms": round(statistics.median(times["planner"]), 2),
         "planner_iterations_median": statistics.median(iterations),
         "steps": args.steps,
         "threads": args.threads,
         "device": str(device),
         "target_ms": 10.0,
     }
+    if shadow is not None:
+        ratios = [s / d for s, d in zip(times["shadow_planner"], times["planner"], strict=True)]
+        out.update(
+            {
+                "shadow": args.shadow,
+                "shadow_agent_step_ms": round(statistics.median(times["shadow_step"]), 2),
+                "shadow_planner_ms": round(statistics.median(times["shadow_planner"]), 2),
+                "shadow_planner_ratio": round(statistics.median(ratios), 3),
+                "episodes": episode + 1,
+                **decision_agreement_at_lane_changes(decisions, shadow_decisions),
+            }
+        )
+    return out

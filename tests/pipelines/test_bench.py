@@ -116,6 +116,24 @@ def test_checkpoint_takes_a_bare_path_or_difflane_equals_path_and_refuses_anothe
         assert "needs a PATH" in refusal(bench_main, ["agent", "--checkpoint", "difflane="])
 
 
+def test_shadow_takes_a_variant_of_difflane_only():
+    with _no_run("agent"):
+        for bad in ("difflane", "ppo", "il-opt", "nope"):
+            line = refusal(bench_main, ["agent", "--shadow", bad])
+            assert line.startswith("error: argument --shadow:") and "difflane-single-start" in line and repr(bad) in line, line
+
+
+def test_shadow_agreement_counts_the_drivers_lane_change_steps():
+    from lanechange.bench.agent import decision_agreement_at_lane_changes
+
+    driver = [0, -1, -1, -1, 0, 1, 1, 0]
+    shadow = [0, -1, 0, -1, 1, 1, -1, -1]
+    out = decision_agreement_at_lane_changes(driver, shadow)
+    # 5 lane-change steps of the driver; the shadow takes the same side at 3 (a change to the other side counts as no agreement)
+    assert out == {"lane_change_steps": 5, "shadow_agreement_at_lane_changes": 0.6, "shadow_only_lane_change_steps": 2}
+    assert decision_agreement_at_lane_changes([0, 0], [1, 0])["shadow_agreement_at_lane_changes"] is None
+
+
 def test_against_refuses_a_path_that_is_not_a_checkout_before_any_work(tmp_path):
     with _no_run("planner"):
         for path in (tmp_path, tmp_path / "nowhere"):
@@ -177,3 +195,16 @@ def test_the_entry_point_turns_an_error_inside_a_benchmark_into_one_line(tmp_pat
         runpy.run_module("lanechange.bench", run_name="__main__")
     lines = err.getvalue().strip().splitlines()
     assert exit_info.value.code == 2 and len(lines) == 1 and str(bad) in lines[0], err.getvalue()
+
+
+def test_a_shadow_acts_on_the_drivers_states_and_is_timed_beside_it():
+    parser = ArgumentParser(prog="x")
+    module = _module("agent")
+    module.add_arguments(parser)
+    args = parser.parse_args(["--steps", "3", "--seed", "5000", "--shadow", "difflane-track"])
+    out = module.run(args)
+    # difflane-track plans as difflane does (only the execution differs), so on difflane's states it decides the same
+    assert out["shadow"] == "difflane-track" and out["steps"] == 3
+    assert out["shadow_only_lane_change_steps"] == 0
+    assert out["shadow_agreement_at_lane_changes"] in (None, 1.0)
+    assert out["shadow_planner_ms"] > 0 and out["shadow_planner_ratio"] > 0

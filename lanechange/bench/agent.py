@@ -78,21 +78,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=shadow_agent,
         default=None,
         metavar="AGENT",
-        help="a difflane variant (e.g. difflane-single-start, same model file) timed on the same states and "
-        "compared with difflane's decision at every step (default: none)",
+        help="a difflane variant (e.g. difflane-single-start, same model file) or a MODULE:CLASS{JSON kwargs} "
+        "spec of one, timed on the same states and compared with difflane's decision at every step (default: none)",
     )
     add_device_argument(p, "the agent's predictor and solver", default="cpu")
 
 
 def shadow_agent(text: str) -> str:
-    """argparse type for ``--shadow``: a built-in variant of difflane (``difflane-*``), which loads the same model file."""
-    from agents import AGENTS
+    """argparse type for ``--shadow``: a built-in variant of difflane (``difflane-*``, which loads the
+    same model file) or a third-party spec ``MODULE:CLASS{JSON kwargs}`` (checked to resolve here; that
+    it builds a difflane agent is checked when it is built)."""
+    from agents import AGENTS, check_agent_name
 
     name = text.strip()
     variants = sorted(n for n in AGENTS if n.startswith("difflane-"))  # difflane's variants: the same model file
-    if name not in variants:
-        raise argparse.ArgumentTypeError(f"--shadow takes a variant of difflane ({', '.join(variants)}), got {text!r}")
-    return name
+    if name in variants:
+        return name
+    if ":" in name and name not in AGENTS:
+        try:
+            check_agent_name(name)
+        except (ConfigError, ValueError) as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        return name
+    choices = ", ".join(variants)
+    raise argparse.ArgumentTypeError(f"--shadow takes a variant of difflane ({choices}) or MODULE:CLASS{{JSON kwargs}}, got {text!r}")
 
 
 def decision_agreement_at_lane_changes(driver: list[int], shadow: list[int]) -> dict[str, float | int | None]:
@@ -111,7 +120,7 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     from agents import make_agent
-    from agents.difflane import scene_on
+    from agents.difflane import DiffLaneAgent, scene_on
     from envs.scene_extraction import scene_from_env
     from lanechange.harness import make_agent_env
 
@@ -119,6 +128,8 @@ def run(args: argparse.Namespace) -> dict:
     torch.set_num_threads(args.threads)
     agent, env = make_agent_env("difflane", args.scenario, checkpoint=args.checkpoint, device=device)
     shadow = make_agent(args.shadow, checkpoint=args.checkpoint, device=device) if getattr(args, "shadow", None) else None
+    if shadow is not None and not isinstance(shadow, DiffLaneAgent):
+        raise ConfigError(f"--shadow {args.shadow!r} builds {type(shadow).__name__}, not a difflane agent (agents.difflane.DiffLaneAgent)")
     agents = [a for a in (agent, shadow) if a is not None]
     sync = torch.cuda.synchronize if device.type == "cuda" else lambda: None
     obs, _ = env.reset(seed=args.seed)

@@ -21,6 +21,7 @@ import lanechange.planner.solver as solver
 from lanechange.bench.__main__ import main as bench_main
 from lanechange.bench.planner import PROFILE_STAGES, bench_scene, profile_inference
 from lanechange.cli import MAX_THREADS, ArgumentParser
+from lanechange.errors import ConfigError
 from lanechange.planner import PlannerWeights, solve
 from lanechange.scene import constant_velocity_prediction
 
@@ -121,6 +122,17 @@ def test_shadow_takes_a_variant_of_difflane_only():
         for bad in ("difflane", "ppo", "il-opt", "nope"):
             line = refusal(bench_main, ["agent", "--shadow", bad])
             assert line.startswith("error: argument --shadow:") and "difflane-single-start" in line and repr(bad) in line, line
+        line = refusal(bench_main, ["agent", "--shadow", "nomodule_here:Agent"])
+        assert line.startswith("error: argument --shadow:") and "cannot import module 'nomodule_here'" in line, line
+
+
+def test_a_shadow_spec_that_builds_no_difflane_agent_is_refused_in_one_line():
+    parser = ArgumentParser(prog="x")
+    module = _module("agent")
+    module.add_arguments(parser)
+    args = parser.parse_args(["--steps", "1", "--shadow", "agents.idm:IDMAgent"])
+    with pytest.raises(ConfigError, match="builds IDMAgent, not a difflane agent"):
+        module.run(args)
 
 
 def test_shadow_agreement_counts_the_drivers_lane_change_steps():

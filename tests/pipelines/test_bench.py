@@ -77,7 +77,7 @@ def test_every_typed_argument_has_its_bad_values_here(which):
     _module(which).add_arguments(parser)
     typed = {a.option_strings[0]: a.type for a in parser._actions if a.type is not None}
     assert all(t not in (int, float) for t in typed.values()), typed  # plain int/float would take 0 and -1
-    numeric = {opt for opt, t in typed.items() if t.__name__ not in ("difflane_model", "scenario_name", "checkout_root")}
+    numeric = {opt for opt, t in typed.items() if t.__name__ not in ("difflane_model", "scenario_name", "checkout_root", "shadow_agent")}
     assert numeric == set(BAD_NUMBERS[which])
 
 

@@ -106,13 +106,17 @@ def shadow_agent(text: str) -> str:
 
 def decision_agreement_at_lane_changes(driver: list[int], shadow: list[int]) -> dict[str, float | int | None]:
     """The steps where the driver's executed decision is a lane change (alpha != 0), and the share of
-    them where the shadow's equals it; the steps where the shadow's alone is a lane change."""
-    changes = [i for i, a in enumerate(driver) if a != 0]
-    same = sum(shadow[i] == driver[i] for i in changes)
+    them where the shadow's equals it; the steps where the shadow's alone is a lane change (from
+    :func:`lanechange.metrics.confusion_matrix`, rows the driver's, columns the shadow's)."""
+    from lanechange.metrics import confusion_matrix
+
+    c = confusion_matrix(driver, shadow)  # classes left, keep, right
+    changes = int(c[0].sum() + c[2].sum())
+    same = int(c[0, 0] + c[2, 2])
     return {
-        "lane_change_steps": len(changes),
-        "shadow_agreement_at_lane_changes": round(same / len(changes), 4) if changes else None,
-        "shadow_only_lane_change_steps": sum(1 for d, s in zip(driver, shadow, strict=True) if d == 0 and s != 0),
+        "lane_change_steps": changes,
+        "shadow_agreement_at_lane_changes": round(same / changes, 4) if changes else None,
+        "shadow_only_lane_change_steps": int(c[1, 0] + c[1, 2]),
     }
 
 
@@ -130,20 +134,18 @@ def run(args: argparse.Namespace) -> dict:
     shadow = make_agent(args.shadow, checkpoint=args.checkpoint, device=device) if getattr(args, "shadow", None) else None
     if shadow is not None and not isinstance(shadow, DiffLaneAgent):
         raise ConfigError(f"--shadow {args.shadow!r} builds {type(shadow).__name__}, not a difflane agent (agents.difflane.DiffLaneAgent)")
-    agents = [a for a in (agent, shadow) if a is not None]
+    timed = [(agent, ""), (shadow, "shadow_")] if shadow is not None else [(agent, "")]  # (agent, key prefix)
     sync = torch.cuda.synchronize if device.type == "cuda" else lambda: None
     obs, _ = env.reset(seed=args.seed)
-    for a in agents:
-        a.reset(env)
+    for who, _ in timed:
+        who.reset(env)
     times: dict[str, list[float]] = {key: [] for key in ("step", "predictor", "planner", "shadow_step", "shadow_planner")}
     iterations, decisions, shadow_decisions = [], [], []
     episode = 0
     for i in range(args.steps):
-        order = [(agent, ""), (shadow, "shadow_")] if i % 2 == 0 else [(shadow, "shadow_"), (agent, "")]
+        order = timed if i % 2 == 0 else timed[::-1]
         action = None
         for who, prefix in order:
-            if who is None:
-                continue
             t0 = time.perf_counter()
             act = who.act(env, obs)
             times[prefix + "step"].append(1000 * (time.perf_counter() - t0))
@@ -151,8 +153,6 @@ def run(args: argparse.Namespace) -> dict:
                 action = act
         scene = scene_on(scene_from_env(env), agent.device)
         for who, prefix in order:
-            if who is None:
-                continue
             sync()
             t0 = time.perf_counter()
             preds, u0, d0 = who.predict(scene)
@@ -172,8 +172,8 @@ def run(args: argparse.Namespace) -> dict:
         if terminated or truncated:
             episode += 1
             obs, _ = env.reset(seed=args.seed + episode)
-            for a in agents:
-                a.reset(env)
+            for who, _ in timed:
+                who.reset(env)
     out = {
         "agent_step_ms": round(statistics.median(times["step"]), 2),
         "predictor_ms": round(statistics.median(times["predictor"]), 2),

@@ -613,23 +613,22 @@ def control_step(ctx: PlannerContext, sc: StepConstants, x: Iterate, settings: S
     if all_accepted:  # every element takes its step (the selections below would all pick it)
         stationary = torch.zeros_like(accept)
         x.u, x.states, x.st, x.ctrl_cost = new.u, new.states, new.st, new.ctrl
-        if backtracked is None:
-            x.lam = (lam * 0.3).clamp_min(1e-6)
-            x.failed = x.failed | (active & ~ok)
-            return accept, stationary
-    elif bool((accept | ~active).all()):
-        stationary = torch.zeros_like(accept)
-    else:  # the damped step's predicted decrease, scaled by (1 + lambda) to bound the undamped one's
-        pred = -beta * (g * du).sum(-1) - 0.5 * beta * beta * (du * (A @ du[..., None]).squeeze(-1)).sum(-1)
-        stationary = ok & active & ~accept & ((1 + x.lam) * pred <= settings.ftol * x.cost)
-    if not all_accepted:
+    else:
+        if bool((accept | ~active).all()):
+            stationary = torch.zeros_like(accept)
+        else:  # the damped step's predicted decrease, scaled by (1 + lambda) to bound the undamped one's
+            pred = -beta * (g * du).sum(-1) - 0.5 * beta * beta * (du * (A @ du[..., None]).squeeze(-1)).sum(-1)
+            stationary = ok & active & ~accept & ((1 + x.lam) * pred <= settings.ftol * x.cost)
         x.u = _where(accept, new.u, x.u)
         x.states = _where(accept, new.states, x.states)
         x.st = _select_terms(accept, new.st, x.st)  # (the last iteration keeps R and Q only)
         x.ctrl_cost = _where(accept, new.ctrl, x.ctrl_cost)
-    lam_up = torch.where(accept, 2.0, 10.0)  # a step that had to be halved: the model was optimistic
-    smaller = accept if backtracked is None else accept & ~backtracked
-    x.lam = torch.where(smaller, (lam * 0.3).clamp_min(1e-6), torch.where(active, (lam * lam_up).clamp_max(1e6), lam))
+    if all_accepted and backtracked is None:  # every step taken whole: the damping shrinks everywhere
+        x.lam = (lam * 0.3).clamp_min(1e-6)
+    else:
+        lam_up = torch.where(accept, 2.0, 10.0)  # a step that had to be halved: the model was optimistic
+        smaller = accept if backtracked is None else accept & ~backtracked
+        x.lam = torch.where(smaller, (lam * 0.3).clamp_min(1e-6), torch.where(active, (lam * lam_up).clamp_max(1e6), lam))
     x.failed = x.failed | (active & ~ok)
     return accept, stationary
 

@@ -52,6 +52,12 @@ weights the decision loss's classes by the inverse frequency of that label on th
 model for fine-tuning on WOMD: its model and cost weights only (its config must be ``--config``'s),
 with a new optimizer state and schedule; the provenance records the parent checkpoint and its data
 hash beside this run's data. With ``--resume`` the run's own checkpoint is loaded instead.
+
+``--train-only decision-head`` (with ``--init-from``) retrains the decision head alone: every other
+parameter of the model and the cost weights are frozen (and the frozen layers run without dropout),
+each epoch minimises the decision loss of the most likely future's logits (the one the agent
+reads) against ``--decision-label``, and the optimizer is not run, so the predictions, initial
+controls and cost weights of the exported model are those of its parent.
 """
 
 from __future__ import annotations
@@ -107,6 +113,7 @@ from lanechange.training_config import (
     CLASS_WEIGHTINGS,
     DECISION_LABELS,
     DEFAULTS,
+    TRAINED_PARTS,
     LossWeights,
     TrainSettings,
     defaulted_fields,
@@ -214,6 +221,33 @@ def joint_step(
     lambdas = loss_weights.as_dict()
     total = sum(lambdas[k] * v for k, v in parts.items())
     return StepLosses(total, {k: float(v.detach()) for k, v in parts.items()}), info
+
+
+def decision_head_step(
+    model: Predictor, batch: Batch, decision: DecisionTarget, loss_weights: LossWeights = DEFAULTS.loss_weights
+) -> StepLosses:
+    """The decision loss of one batch alone, of the most likely future's logits (``--train-only decision-head``)."""
+    loss = decision.loss(model(batch.scene).most_likely().decision_logits, batch)
+    return StepLosses(loss_weights.decision * loss, {"decision": float(loss.detach())})
+
+
+def trained_parameters(model: Predictor, weights: PlannerWeights, train_only: str) -> list[torch.nn.Parameter]:
+    """The parameters a run updates: all of the model's and the cost weights', or (``decision-head``) the
+    decision head's alone, every other one frozen (``requires_grad`` False)."""
+    if train_only == "all":
+        return list(model.parameters()) + list(weights.parameters())
+    for p in (*model.parameters(), *weights.parameters()):
+        p.requires_grad_(False)
+    head = list(model.decision_decoder.parameters())
+    for p in head:
+        p.requires_grad_(True)
+    return head
+
+
+def set_training_mode(model: Predictor, train_only: str) -> None:
+    """Training mode for the parts being trained; the frozen parts of a ``decision-head`` run in eval mode (no dropout)."""
+    model.train(train_only == "all")
+    model.decision_decoder.train()
 
 
 @torch.no_grad()
@@ -391,9 +425,20 @@ def build_parser() -> ArgumentParser:
     add_setting(p, "decision_label", choices=list(DECISION_LABELS))
     add_setting(p, "decision_class_weights", choices=list(CLASS_WEIGHTINGS))
     add_setting(p, "decision_focal_gamma", type=focal_gamma)
+    add_setting(p, "train_only", choices=list(TRAINED_PARTS))
     p.add_argument("--init-from", default=None, help="start from this checkpoint's model and cost weights (fine-tuning; new optimizer)")
     p.add_argument("--export", default=None, help="at the end, copy the checkpoint here with a provenance .json beside it")
     return p
+
+
+def check_trained_part(settings: TrainSettings, args: argparse.Namespace) -> None:
+    """Refuse a decision-head run without a model to start from, or as the Vanilla-IL baseline."""
+    if settings.train_only == "all":
+        return
+    if args.imitation_only:
+        raise UsageError(f"--train-only {settings.train_only} and --imitation-only exclude each other (the baseline trains every part)")
+    if not args.init_from and not args.resume:
+        raise UsageError(f"--train-only {settings.train_only} needs --init-from CHECKPOINT: the model whose decision head it retrains")
 
 
 def check_stream_settings(settings: TrainSettings) -> None:
@@ -519,7 +564,8 @@ def main(argv: list[str] | None = None) -> int:
 def train(args: argparse.Namespace, argv: list[str] | None, world: World, device: torch.device) -> int:
     """The run of parsed arguments, as this rank of ``world`` on ``device`` (rank 0 writes every file)."""
     settings = dataclasses.replace(TrainSettings.from_args(args), world_size=world.size)
-    if not args.imitation_only and args.pretrain_epochs > args.epochs:
+    check_trained_part(settings, args)
+    if not args.imitation_only and settings.train_only == "all" and args.pretrain_epochs > args.epochs:
         raise UsageError(f"--pretrain-epochs {args.pretrain_epochs} is more than --epochs {args.epochs}")
     check_stream_settings(settings)
     check_world(settings, world)
@@ -546,7 +592,7 @@ def train(args: argparse.Namespace, argv: list[str] | None, world: World, device
         weights.load_state_dict(init_weights.state_dict())
     model.to(device)
     weights.to(device)
-    params = list(model.parameters()) + list(weights.parameters())
+    params = trained_parameters(model, weights, settings.train_only)
     optimizer = torch.optim.Adam(params, lr=settings.lr)
     start_epoch, history = 0, []
     if args.resume:
@@ -593,9 +639,11 @@ def train(args: argparse.Namespace, argv: list[str] | None, world: World, device
     for epoch in range(start_epoch, settings.epochs):
         pretrain = epoch < settings.pretrain_epochs or settings.imitation_only
         phase = "imitation" if settings.imitation_only else "pretrain" if pretrain else "joint"
+        if settings.train_only != "all":
+            phase = settings.train_only
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(settings.lr, epoch, settings.epochs, settings.lr_floor)
-        model.train()
+        set_training_mode(model, settings.train_only)
         rank_seed(settings.seed, epoch, world)
         sums: dict[str, float] = {}
         skipped = 0
@@ -604,7 +652,10 @@ def train(args: argparse.Namespace, argv: list[str] | None, world: World, device
             if i >= n_batches:
                 break
             batch = batch.to(device)
-            losses, _ = joint_step(model, weights, batch, pretrain, settings.imitation_only, settings.loss_weights, decision)
+            if settings.train_only == "all":
+                losses, _ = joint_step(model, weights, batch, pretrain, settings.imitation_only, settings.loss_weights, decision)
+            else:
+                losses = decision_head_step(model, batch, decision, settings.loss_weights)
             reported = mean_losses(losses, world)
             if not torch.isfinite(reported.total):
                 kept = f"the last good checkpoint {ckpt_path} is kept"

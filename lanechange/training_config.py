@@ -19,6 +19,7 @@ STREAM = "stream"  # a field's ``resume``: compared on --resume only in a --stre
 DEFAULTED = "defaulted"  # a field's ``resume``: compared on --resume, stored only when not the default (older checkpoints: the default)
 DECISION_LABELS = ("expert", "teacher", "first_change")  # lanechange.data.DECISION_LABELS
 CLASS_WEIGHTINGS = ("none", "balanced")
+TRAINED_PARTS = ("all", "decision-head")
 
 
 def _doc(text: str, cli: str | None = None, resume: bool | str = False, label: str | None = None) -> dict[str, Any]:
@@ -109,6 +110,15 @@ class TrainSettings:
         default=0.0,
         metadata=_doc("focal loss exponent of the decision loss, (1 - p)^gamma; 0: cross-entropy", "--decision-focal-gamma", DEFAULTED),
     )
+    train_only: str = field(
+        default="all",
+        metadata=_doc(
+            "all: every parameter; decision-head: only the decision head of --init-from's model, by the decision loss alone "
+            "and without the optimizer (the rest of the model and the cost weights stay as they are)",
+            "--train-only",
+            DEFAULTED,
+        ),
+    )
     lr_floor: float = field(default=0.1, metadata=_doc("the cosine schedule's last learning rate, as a fraction of lr"))
     grad_clip: float = field(default=5.0, metadata=_doc("the gradients' total norm is clipped to this"))
     max_skipped_steps: int = field(default=20, metadata=_doc("steps with non-finite gradients an epoch may skip before the run stops"))
@@ -121,14 +131,14 @@ class TrainSettings:
 
     def resume_identity(self) -> dict[str, Any]:
         """What ``--resume`` compares with the checkpoint's ``settings``, in the order differences are listed:
-        the flagged settings that change the result, ``pretrain_epochs`` None where ``imitation_only`` leaves it unused,
+        the flagged settings that change the result, ``pretrain_epochs`` None where ``imitation_only`` or ``train_only`` leaves it unused,
         and in a ``stream`` run the stream's settings and the world size (which change its sample order). In memory
         the world size is not compared: every rank takes its slice of the same global batches, so only the
         summation order of the gradient changes. A :data:`DEFAULTED` setting is in it only where it is not the default."""
         compared = (True, STREAM) if self.stream else (True,)
         identity = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.metadata["resume"] in compared}
         identity.update({name: getattr(self, name) for name in defaulted_fields() if getattr(self, name) != getattr(DEFAULTS, name)})
-        if self.imitation_only:
+        if self.imitation_only or self.train_only != "all":
             identity["pretrain_epochs"] = None
         return identity
 

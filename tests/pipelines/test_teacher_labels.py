@@ -232,3 +232,42 @@ def test_the_teacher_can_take_a_checkpoints_learned_cost_weights(tmp_path):
     assert "--teacher-weights only applies with --teacher" in line and not (tmp_path / "a").exists()
     line = refusal(datagen.main, [*TWO_EPISODES, "--teacher", "--teacher-weights", str(tmp_path / "none.pt"), "--out", str(tmp_path / "b")])
     assert "none.pt" in line and not (tmp_path / "b").exists()
+
+
+# ---------------------------------------------------------------------- retraining the decision head alone
+def test_train_only_decision_head_changes_the_head_alone(teacher_data, tmp_path):
+    from lanechange.model.checkpoint import load_checkpoint
+
+    root = teacher_data[0]
+    base = [*QUICK_TRAIN_ARGS, "--batch-size", "4", "--data", str(root)]
+    parent = tmp_path / "parent"
+    assert train.main([*base, "--out", str(parent), "--epochs", "1", "--pretrain-epochs", "1"]) == 0
+    child = tmp_path / "child"
+    head_only = [*base, "--out", str(child), "--decision-label", "teacher", "--train-only", "decision-head"]
+    assert train.main([*head_only, "--epochs", "2", "--lr", "0.01", "--init-from", str(parent / "checkpoint.pt")]) == 0
+    before, after = load_checkpoint(parent / "checkpoint.pt"), load_checkpoint(child / "checkpoint.pt")
+    for part in ("model", "weights"):
+        frozen = [k for k in before[part] if not k.startswith("decision_decoder.")]
+        assert frozen and all(torch.equal(before[part][k], after[part][k]) for k in frozen), part
+    head = [k for k in before["model"] if k.startswith("decision_decoder.")]
+    assert head and any(not torch.equal(before["model"][k], after["model"][k]) for k in head)
+    history = json.loads((child / "history.json").read_text())["history"]
+    assert [r["phase"] for r in history] == ["decision-head"] * 2 and set(history[0]) >= {"train/decision", "val/decision_acc_teacher"}
+    assert "train/prediction" not in history[0]  # the predictor's losses are not computed, nor the optimizer run
+    assert after["settings"]["train_only"] == "decision-head" and after["settings"]["pretrain_epochs"] is None
+    line = refusal(train.main, [*base, "--out", str(tmp_path / "a"), "--train-only", "decision-head"])
+    assert "--train-only decision-head needs --init-from" in line and not (tmp_path / "a").exists()
+    line = refusal(
+        train.main,
+        [
+            *base,
+            "--out",
+            str(tmp_path / "b"),
+            "--train-only",
+            "decision-head",
+            "--imitation-only",
+            "--init-from",
+            str(parent / "checkpoint.pt"),
+        ],
+    )
+    assert "exclude each other" in line

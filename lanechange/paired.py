@@ -30,8 +30,13 @@ DEFAULT_METRICS = tuple(ep_key for ep_key, _ in AGGREGATE_KEYS.values())
 
 
 def load_side(spec: str) -> tuple[str, dict[int, dict[str, Any]]]:
-    """``RESULTS_JSON:AGENT`` -> (label, the agent's episodes by seed); a one-line UsageError otherwise."""
-    path_text, sep, agent = spec.rpartition(":")
+    """``RESULTS_JSON:AGENT`` -> (label, the agent's episodes by seed); a one-line UsageError otherwise.
+    The path ends at the first ``.json:``, so an agent spec with colons (``MODULE:CLASS{...}``) is one agent."""
+    path_text, sep, agent = spec.partition(".json:")
+    if sep:
+        path_text += ".json"
+    else:
+        path_text, sep, agent = spec.rpartition(":")
     if not sep or not path_text or not agent:
         raise UsageError(f"'{spec}' must be RESULTS_JSON:AGENT, e.g. results/mixed-100/results.json:difflane")
     path = Path(path_text)

@@ -62,3 +62,10 @@ def test_keys_one_side_lacks_are_listed_and_identity_holds_on_the_shared_ones(tm
     newer["results"]["x"]["episodes"][1]["progress_m"] = 600.5  # a shared value differs
     (tmp_path / "b.json").write_text(json.dumps(newer))
     assert not paired.compare_sides(side_a, paired.load_side(f"{tmp_path / 'b.json'}:x")[1], ("progress_m",))["identical"]
+
+
+def test_an_agent_spec_with_colons_is_one_agent(tmp_path):
+    spec = 'agents.difflane:DiffLaneAgent{"starts":"predicted","name":"x"}'
+    side = _results(tmp_path / "a.json", spec, [500.0, 600.0], [0, 0])
+    assert side == f"{tmp_path / 'a.json'}:{spec}"
+    assert sorted(paired.load_side(side)[1]) == [100, 101]

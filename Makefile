@@ -45,6 +45,10 @@ models: setup
 	$(PY) -m lanechange.datagen --scenario mixed --episodes $(DATA_EPISODES) --seed 0 --out data/synth --workers 2
 	$(PY) -m lanechange.train --config small --data data/synth --out runs/difflane-small --epochs $(EPOCHS) \
 		--pretrain-epochs $(PRETRAIN_EPOCHS) --seed 0 --threads 1 --export models/difflane-small.pt
+	$(PY) -m lanechange.datagen --scenario mixed --episodes $(DATA_EPISODES) --seed 0 --out data/teacher --workers 2 --teacher
+	$(PY) -m lanechange.train --config small --data data/teacher --out runs/difflane-small-teacher --epochs $(EPOCHS) --lr 0.001 \
+		--seed 0 --threads 1 --decision-label teacher --train-only decision-head --init-from models/difflane-small.pt \
+		--export models/difflane-small-teacher.pt
 
 # The baselines' models: Vanilla IL (il, il-opt) on the same data, and PPO.
 models-baselines: setup

@@ -18,11 +18,13 @@ if TYPE_CHECKING:
     Device = str | torch.device
 
 
-def _difflane(**variant) -> Callable[..., Agent]:
-    def build(checkpoint: str | Path | None = None, device: Device = "cpu") -> Agent:
-        from agents.difflane import DiffLaneAgent
+def _difflane(teacher: bool = False, **variant) -> Callable[..., Agent]:
+    """A DiffLaneAgent variant; ``teacher``: its default model is the one whose decision head learned the teacher's labels."""
 
-        return DiffLaneAgent(checkpoint, device=device, **variant)
+    def build(checkpoint: str | Path | None = None, device: Device = "cpu") -> Agent:
+        from agents.difflane import TEACHER_CHECKPOINT, DiffLaneAgent
+
+        return DiffLaneAgent(checkpoint or (TEACHER_CHECKPOINT if teacher else None), device=device, **variant)
 
     return build
 
@@ -54,6 +56,15 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "cv-prediction": {"cv_prediction": True},
 }
 
+# the variants of models/difflane-small-teacher.pt (the shipped model, its decision head retrained on
+# the privileged teacher's lane labels): name -> the DiffLaneAgent arguments it changes
+TEACHER_VARIANTS: dict[str, dict[str, Any]] = {
+    "difflane-teacher": {},
+    "difflane-teacher-no-decision-init": {"decision_init": False},
+    "difflane-teacher-single-start": {"starts": "predicted"},
+    "difflane-teacher-single-start-no-decision-init": {"starts": "predicted", "decision_init": False},
+}
+
 AGENTS: dict[str, Callable[..., Agent]] = {
     "idm": lambda checkpoint=None: IDMAgent(),
     "difflane": _difflane(),
@@ -66,6 +77,9 @@ AGENTS: dict[str, Callable[..., Agent]] = {
         f"difflane-single-start-{ablation}": _difflane(starts="predicted", beta=None, **change, name=f"difflane-single-start-{ablation}")
         for ablation, change in ABLATIONS.items()
     },
+    # the model whose decision head learned the teacher's labels: one start per lane, and one start
+    # from the predicted decision with difflane's beta 1; each also from lane keeping
+    **{name: _difflane(teacher=True, name=name, **change) for name, change in TEACHER_VARIANTS.items()},
     "dipp": _dipp,  # one reference lane
     "difflane-wbi1-weq1000": _difflane(constraint_weights={"binary": 1.0, "equality": 1000.0}, name="difflane-wbi1-weq1000"),
     "difflane-wbi10-weq100": _difflane(constraint_weights={"binary": 10.0, "equality": 100.0}, name="difflane-wbi10-weq100"),

@@ -67,6 +67,8 @@ if TYPE_CHECKING:
     from lanechange.scene import Scene
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "difflane-small.pt"
+# the same model with its decision head retrained on the privileged teacher's lane labels
+TEACHER_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("difflane-small-teacher.pt")
 FALLBACK_DECEL = -3.0  # m/s^2
 COMPLIANCE_TOL_BINARY = 0.05
 COMPLIANCE_TOL_SUM = 0.01
@@ -220,7 +222,7 @@ class DiffLaneAgent:
             raise ValueError(f"starts must be one of {START_MODES}, got {starts!r}")
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not path.exists():
-            raise FileNotFoundError(f"no difflane checkpoint at {path}; {recipes.how_to_make('difflane-small')}")
+            raise FileNotFoundError(f"no difflane checkpoint at {path}; {recipes.how_to_make(recipes.model_recipe(path))}")
         self.model, self.weights = model_from_checkpoint(load_checkpoint(path), source=path)
         if fixed_weights:
             self.weights = PlannerWeights(learnable=False)

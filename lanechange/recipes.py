@@ -1,7 +1,7 @@
 """The commands that made the shipped models, in one place.
 
 Each recipe is the exact command recorded in the provenance of what it made (``models/NAME.json``,
-and for the data ``models/difflane-small.data-manifest.json``). The missing-model messages of the
+and for the data ``models/NAME.data-manifest.json``, a copy of the dataset's manifest). The missing-model messages of the
 checkpoint loader and of the agents name these commands; tests/test_recipes.py checks that the
 Makefile's ``models`` and ``models-baselines`` targets, the README and docs/method.md say the same.
 """
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import shlex
 from dataclasses import dataclass
+from pathlib import Path
 
 # the Makefile's variables, at their defaults: the values the shipped difflane model was made with
 DATA_EPISODES = 300
@@ -64,6 +65,25 @@ RECIPES: dict[str, Recipe] = {
             needs=("data",),
         ),
         Recipe(
+            "teacher-data",
+            "lanechange.datagen",
+            _args(f"--scenario mixed --episodes {DATA_EPISODES} --seed 0 --out data/teacher --workers 2 --teacher"),
+            makes="data/teacher",
+            target="models",
+        ),
+        Recipe(
+            "difflane-small-teacher",
+            "lanechange.train",
+            _args(
+                f"--config small --data data/teacher --out runs/difflane-small-teacher --epochs {EPOCHS} --lr 0.001 --seed 0 "
+                "--threads 1 --decision-label teacher --train-only decision-head --init-from models/difflane-small.pt "
+                "--export models/difflane-small-teacher.pt"
+            ),
+            makes="models/difflane-small-teacher.pt",
+            target="models",
+            needs=("difflane-small", "teacher-data"),
+        ),
+        Recipe(
             "il-small",
             "lanechange.train",
             _args(
@@ -83,6 +103,13 @@ RECIPES: dict[str, Recipe] = {
         ),
     )
 }
+
+
+def model_recipe(path: str | Path) -> str:
+    """The recipe whose artefact has this file name (``models/difflane-small-teacher.pt`` ->
+    ``difflane-small-teacher``); ``difflane-small`` for any other name."""
+    name = Path(path).name
+    return next((r.name for r in RECIPES.values() if r.module == "lanechange.train" and Path(r.makes).name == name), "difflane-small")
 
 
 def how_to_make(name: str) -> str:

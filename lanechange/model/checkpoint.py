@@ -21,7 +21,7 @@ from lanechange.errors import ModelFileError, UsageError
 from lanechange.model.config import PredictorConfig
 from lanechange.model.predictor import Predictor
 from lanechange.planner import PlannerWeights
-from lanechange.recipes import how_to_make
+from lanechange.recipes import how_to_make, model_recipe
 from lanechange.tensor_file import first_nonfinite, load_tensor_file
 
 CHECKPOINT_FORMAT = 1
@@ -52,7 +52,7 @@ def load_checkpoint(path: str | Path) -> dict:
     a ModelFileError of one line naming the file (and the key) where it is unreadable, unsafe or incomplete."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"no checkpoint at {path}; {how_to_make('difflane-small')}")
+        raise FileNotFoundError(f"no checkpoint at {path}; {how_to_make(model_recipe(path))}")
     if path.is_dir():
         raise ModelFileError(f"checkpoint {path} is a directory, not a checkpoint file")
     return check_checkpoint(load_tensor_file(path, f"checkpoint {path}"), path)

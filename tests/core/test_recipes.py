@@ -10,6 +10,7 @@ import shlex
 from pathlib import Path
 
 import pytest
+import torch
 from repo import ROOT
 
 from agents import make_agent
@@ -20,17 +21,21 @@ from lanechange.recipes import MAKE_VARIABLES, RECIPES, how_to_make
 PROVENANCE = {
     "data": "models/difflane-small.data-manifest.json",
     "difflane-small": "models/difflane-small.json",
+    "teacher-data": "models/difflane-small-teacher.data-manifest.json",
+    "difflane-small-teacher": "models/difflane-small-teacher.json",
     "il-small": "models/il-small.json",
     "ppo": "models/ppo.json",
 }
+
+
 # ---------------------------------------------------------------------- the truth: what made the shipped models
 @pytest.mark.parametrize("name", list(RECIPES))
 def test_each_recipe_is_the_command_recorded_with_what_it_made(name):
     recipe = RECIPES[name]
     assert json.loads((ROOT / PROVENANCE[name]).read_text())["command"] == recipe.command
-    flag = "--out" if name == "data" else "--export"
+    flag = "--out" if recipe.module == "lanechange.datagen" else "--export"
     assert recipe.args[recipe.args.index(flag) + 1] == recipe.makes
-    if name != "data":
+    if recipe.module != "lanechange.datagen":
         assert (ROOT / recipe.makes).is_file()
 
 
@@ -42,6 +47,19 @@ def test_the_shipped_models_were_trained_on_what_the_data_recipe_makes():
         assert made["data_hash"] == manifest["content_hash"] and made["data"] == RECIPES["data"].makes, name
         assert recipe.needs == ("data",) and recipe.args[recipe.args.index("--data") + 1] == RECIPES["data"].makes
         assert made["epochs"] == int(recipe.args[recipe.args.index("--epochs") + 1]), name
+
+
+def test_the_teacher_model_is_the_shipped_model_with_a_head_trained_on_the_teacher_data():
+    manifest = json.loads((ROOT / PROVENANCE["teacher-data"]).read_text())
+    made = json.loads((ROOT / PROVENANCE["difflane-small-teacher"]).read_text())
+    assert made["data_hash"] == manifest["content_hash"] and made["data"] == RECIPES["teacher-data"].makes
+    assert "teacher" in manifest["labels"] and made["train_settings"]["train_only"] == "decision-head"
+    parent = json.loads((ROOT / PROVENANCE["difflane-small"]).read_text())
+    assert made["init_from"] == {"checkpoint": RECIPES["difflane-small"].makes, "data_hash": parent["data_hash"]}
+    base, child = load_checkpoint(ROOT / RECIPES["difflane-small"].makes), load_checkpoint(ROOT / RECIPES["difflane-small-teacher"].makes)
+    assert all(torch.equal(base["weights"][k], child["weights"][k]) for k in base["weights"])
+    assert all(torch.equal(v, child["model"][k]) for k, v in base["model"].items() if not k.startswith("decision_decoder."))
+    assert any(not torch.equal(v, child["model"][k]) for k, v in base["model"].items() if k.startswith("decision_decoder."))
 
 
 # ---------------------------------------------------------------------- the Makefile
@@ -113,6 +131,7 @@ def doc_commands(path: Path) -> list[list[str]]:
 def recipe_mentions(path: Path, name: str) -> list[list[str]]:
     """The doc's commands that run the recipe's module to make the recipe's artefact."""
     recipe = RECIPES[name]
+
     def writes(argv: list[str]) -> bool:
         return any(flag in ("--export", "--out") and value == recipe.makes for flag, value in zip(argv, argv[1:], strict=False))
 
@@ -150,15 +169,15 @@ def _missing(build) -> str:
 @pytest.mark.parametrize(
     "what, recipe",
     [("loader", "difflane-small"), ("difflane", "difflane-small"), ("dipp", "difflane-small"), ("il", "il-small"), ("il-opt", "il-small")]
-    + [("ppo", "ppo")],
+    + [("ppo", "ppo"), ("difflane-teacher-single-start", "difflane-small-teacher"), ("loader", "difflane-small-teacher")],
 )
 def test_a_missing_model_names_the_recipe_that_makes_it(tmp_path, what, recipe):
-    path = tmp_path / "none.pt"
+    path = tmp_path / ("difflane-small-teacher.pt" if recipe == "difflane-small-teacher" else "none.pt")
     msg = _missing(lambda: load_checkpoint(path) if what == "loader" else make_agent(what, checkpoint=path))
     assert str(path) in msg and msg.endswith(how_to_make(recipe))
     assert f"`{RECIPES[recipe].command}`" in msg
-    if RECIPES[recipe].needs:
-        assert f"(after `{RECIPES['data'].command}`)" in msg
+    for need in RECIPES[recipe].needs:
+        assert f"(after `{RECIPES[need].command}`)" in msg
 
 
 def test_other_copies_of_the_commands_agree():

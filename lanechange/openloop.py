@@ -133,10 +133,12 @@ def open_loop_metrics(
     return out
 
 
-# label name -> what it is; both from the expert's future lanes (lanechange.data)
+# label name -> what it is; the first two from the expert's future lanes (lanechange.data), the
+# teacher's only where the dataset stores it (datagen --teacher)
 DECISION_LABELS = {
     "expert_alpha": "the stored label: the lane the expert holds longest over the horizon (the planner's alpha*)",
     "first_change": "the first lane other than the current one within the horizon, else keep (lanechange.data.decision_label)",
+    "teacher": "the privileged teacher's lane (datagen --teacher), where the data stores it",
 }
 
 
@@ -157,13 +159,14 @@ def head_decisions(agent, plan) -> torch.Tensor | None:
 
 def decision_results(decisions: dict[str, list[int]]) -> dict[str, Any]:
     """The ``"decision"`` entry of an agent's open-loop results from its per-sample decisions
-    (``predicted``, ``optimized`` and each label of DECISION_LABELS)."""
+    (``predicted``, ``optimized`` and the labels of DECISION_LABELS it holds)."""
     pred, opt = decisions["predicted"], decisions["optimized"]
+    labels = [label for label in DECISION_LABELS if label in decisions]
     return {
         "classes": list(DECISION_CLASSES),
         "rows": "reference (label, or the head's proposal); columns: the decision scored",
-        "predicted": {label: decision_scores(confusion_matrix(decisions[label], pred)) for label in DECISION_LABELS},
-        "optimized": {label: decision_scores(confusion_matrix(decisions[label], opt)) for label in DECISION_LABELS},
+        "predicted": {label: decision_scores(confusion_matrix(decisions[label], pred)) for label in labels},
+        "optimized": {label: decision_scores(confusion_matrix(decisions[label], opt)) for label in labels},
         "optimized_vs_predicted": decision_scores(confusion_matrix(pred, opt)),
     }
 
@@ -188,12 +191,12 @@ def decision_report_lines(results: dict[str, Any]) -> list[str]:
         f"Confusion matrices: rows the reference's class, columns the decision's ({classes}); recall and precision per "
         f"class ({classes}; n/a: the class never occurs as reference, resp. is never decided); balanced accuracy: the "
         "mean recall over the reference's classes that occur. The head's proposal is its argmax before optimization. Labels: "
-        + "; ".join(f"`{k}` {v}" for k, v in DECISION_LABELS.items())
+        + "; ".join(f"`{k}` {v}" for k, v in DECISION_LABELS.items() if any(k in d["predicted"] for d in agents.values()))
         + ".",
     ]
     for name, d in agents.items():
-        rows = [(f"head vs `{label}`", d["predicted"][label]) for label in DECISION_LABELS]
-        rows += [(f"optimized vs `{label}`", d["optimized"][label]) for label in DECISION_LABELS]
+        rows = [(f"head vs `{label}`", scores) for label, scores in d["predicted"].items()]
+        rows += [(f"optimized vs `{label}`", scores) for label, scores in d["optimized"].items()]
         rows.append(("optimized vs head", d["optimized_vs_predicted"]))
         lines += ["", f"### {name}", "", "| decision vs reference | confusion | recall | precision | balanced accuracy |"]
         lines.append("|---|---|---|---|---|")
@@ -244,6 +247,8 @@ def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: in
             head = head_decisions(agent, plan)
             if head is not None:
                 labels = {"expert_alpha": batch.expert_alpha, "first_change": decision_label(batch.expert_lanes.cpu())}
+                if batch.teacher_decision is not None:
+                    labels["teacher"] = batch.teacher_decision
                 for k, v in {"predicted": head, "optimized": plan.alpha_star, **labels}.items():
                     decisions.setdefault(k, []).extend(torch.as_tensor(v).reshape(-1).tolist())
         agg = {}

@@ -214,6 +214,7 @@ def test_open_loop_decision_scores_are_those_of_the_head_the_plan_and_both_label
         assert d["optimized"][name]["confusion"] == confusion_matrix(label, optimized).tolist()
         assert d["predicted"][name]["n"] == 6
     assert d["optimized_vs_predicted"]["confusion"] == confusion_matrix(head, optimized).tolist()
+    assert set(d["predicted"]) == set(labels)  # no teacher's label in this data, so no row for it
     il = results["il"]["decision"]  # no optimizer: its decision is its head's
     assert il["predicted"] == il["optimized"] and np.trace(np.array(il["optimized_vs_predicted"]["confusion"])) == 6
     assert "decision" not in results["dipp"]  # its lane is given, not decided

@@ -271,3 +271,17 @@ def test_train_only_decision_head_changes_the_head_alone(teacher_data, tmp_path)
         ],
     )
     assert "exclude each other" in line
+
+
+def test_open_loop_scores_the_head_against_the_teacher_where_the_data_stores_it(teacher_data):
+    from agents.difflane import DiffLaneAgent
+    from lanechange import openloop
+    from lanechange.metrics import confusion_matrix
+
+    data = SceneDataset(teacher_data[0] / "val", verify_hash=False)
+    results = openloop.open_loop({"difflane": DiffLaneAgent()}, data, batch_size=4, max_batches=1)
+    batch = next(data.batches(4))
+    head = (DiffLaneAgent().model(batch.scene).most_likely().decision_probs.argmax(-1) - 1).tolist()
+    scores = results["difflane"]["decision"]["predicted"]["teacher"]
+    assert scores["n"] == 4 and scores["confusion"] == confusion_matrix(batch.teacher_decision.tolist(), head).tolist()
+    assert any(line.startswith("| head vs `teacher` |") for line in openloop.decision_report_lines(results))

@@ -1,0 +1,112 @@
+"""One episode of one agent, step by step: what the ego met and what the agent decided.
+
+    python -m lanechange.trace --agent difflane-teacher-single-start --scenario mixed --seed 100000 --from-step 60
+
+One row per policy step (0.1 s): the ego's lane, speed and gap to its leader (the env's info), the
+decision head's proposal (its argmax, with its probability) and the executed decision (-1 left, 0
+keep, +1 right), whether the solve converged and in how many iterations, and whether the ego
+crashed. An agent without a plan (idm, ppo) shows '-' for the plan's columns. ``--json`` prints one
+JSON object per step instead of the table. For finding out why an episode went wrong: the
+evaluate tools give the episode's totals, this gives the steps that made them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from typing import Any
+
+from lanechange.cli import ArgumentParser, UsageError, nonnegative_int, parse_json_object, run_cli, seed_value
+
+COLUMNS = ("step", "lane", "speed", "gap", "proposed", "p", "alpha", "converged", "iterations", "crashed")
+
+
+def step_row(step: int, info: dict[str, Any], plan_info) -> dict[str, Any]:
+    """The trace's row of one step from the env's ``info`` and the agent's ``plan_info`` (None: no plan)."""
+    row: dict[str, Any] = {
+        "step": step,
+        "lane": info.get("lane_index"),
+        "speed": info.get("speed"),
+        "gap": info.get("gap_m"),
+        "crashed": bool(info.get("crashed")),
+    }
+    if plan_info is not None and plan_info.decision_init is not None:
+        probs = [float(p) for p in plan_info.decision_init]
+        best = max(range(3), key=probs.__getitem__)
+        solver = plan_info.solver or {}
+        row.update(
+            proposed=best - 1,
+            p=probs[best],
+            alpha=int(plan_info.alpha),
+            converged=solver.get("converged"),
+            iterations=solver.get("iterations"),
+        )
+    return row
+
+
+def _cell(value: Any) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return f"{value:.2f}"
+    return str(value)
+
+
+def trace(agent, env, seed: int, first: int = 0, last: int | None = None):
+    """Yield the rows of steps ``first`` to ``last`` (inclusive; None: to the end) of one episode."""
+    from lanechange.harness import drive
+
+    for step, info in enumerate(drive(agent, env, seed)):
+        if step == 0:
+            continue  # the reset: nothing decided yet
+        if last is not None and step > last:
+            break
+        if step >= first:
+            yield step_row(step, info, agent.plan_info)
+
+
+def build_parser() -> ArgumentParser:
+    from agents import AGENTS
+    from envs import SCENARIOS
+
+    p = ArgumentParser(prog="python -m lanechange.trace", description="One episode of one agent, step by step.")
+    p.add_argument("--agent", default="difflane", help=f"the agent ({', '.join(AGENTS)}) or your own MODULE:CLASS[{{JSON kwargs}}]")
+    p.add_argument("--checkpoint", default=None, help="model file for a learned agent (default: its shipped model in models/)")
+    p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)})")
+    p.add_argument("--seed", type=seed_value, default=0, help="the episode's seed")
+    p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides")
+    p.add_argument("--from-step", type=nonnegative_int, default=0, help="first step shown")
+    p.add_argument("--to-step", type=nonnegative_int, default=None, help="last step shown (default: the episode's end)")
+    p.add_argument("--json", action="store_true", help="one JSON object per step instead of the table")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from lanechange.agent_options import build_agents
+    from lanechange.harness import make_env
+
+    args = build_parser().parse_args(argv)
+    if args.to_step is not None and args.to_step < args.from_step:
+        raise UsageError(f"--to-step {args.to_step} is before --from-step {args.from_step}")
+    config = parse_json_object(args.scenario_config, "--scenario-config")
+    import torch
+
+    torch.set_num_threads(1)  # batch-1 inference
+    agent = build_agents([args.agent], {args.agent: args.checkpoint})[args.agent]
+    env = make_env(args.scenario, {**config, "action_type": agent.action_type})
+    if not args.json:
+        print("| " + " | ".join(COLUMNS) + " |\n|" + "---|" * len(COLUMNS))
+    for row in trace(agent, env, args.seed, args.from_step, args.to_step):
+        if args.json:
+            print(json.dumps(row))
+        else:
+            print("| " + " | ".join(_cell(row.get(c)) for c in COLUMNS) + " |")
+        sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    run_cli(main)

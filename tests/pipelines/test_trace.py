@@ -1,0 +1,56 @@
+"""lanechange.trace: one episode's steps, as the env and the agent saw them, and its refusals."""
+
+import io
+import json
+from contextlib import redirect_stdout
+
+import numpy as np
+from cli_checks import refusal
+
+from agents.base import PlanInfo
+from lanechange import trace
+from lanechange.harness import drive, make_agent_env
+
+
+def test_a_row_has_the_heads_proposal_the_executed_decision_and_the_solve():
+    info = {"lane_index": 1, "speed": 20.0, "gap_m": 12.5, "crashed": False}
+    plan = PlanInfo(decision_init=np.array([0.1, 0.3, 0.6]), alpha=-1, solver={"converged": False, "iterations": 10})
+    row = trace.step_row(7, info, plan)
+    assert row == {
+        "step": 7,
+        "lane": 1,
+        "speed": 20.0,
+        "gap": 12.5,
+        "crashed": False,
+        "proposed": 1,
+        "p": 0.6,
+        "alpha": -1,
+        "converged": False,
+        "iterations": 10,
+    }
+    assert set(trace.step_row(7, info, None)) == {"step", "lane", "speed", "gap", "crashed"}  # no plan, no plan columns
+
+
+def test_json_rows_are_the_episodes_own_steps_in_the_asked_range():
+    out = io.StringIO()
+    with redirect_stdout(out):
+        assert trace.main(["--agent", "idm", "--seed", "3", "--from-step", "2", "--to-step", "4", "--json"]) == 0
+    rows = [json.loads(line) for line in out.getvalue().splitlines()]
+    agent, env = make_agent_env("idm", "mixed")
+    infos = [info for _, info in zip(range(5), drive(agent, env, 3), strict=False)]
+    assert [r["step"] for r in rows] == [2, 3, 4]
+    assert [(r["speed"], r["gap"]) for r in rows] == [(infos[s]["speed"], infos[s]["gap_m"]) for s in (2, 3, 4)]
+
+
+def test_the_table_has_a_header_and_one_line_per_step():
+    out = io.StringIO()
+    with redirect_stdout(out):
+        assert trace.main(["--agent", "idm", "--seed", "3", "--to-step", "3"]) == 0
+    lines = out.getvalue().splitlines()
+    assert lines[0].startswith("| step | lane | speed | gap |") and len(lines) == 2 + 3
+
+
+def test_bad_arguments_are_one_line():
+    assert "--to-step 2 is before --from-step 5" in refusal(trace.main, ["--from-step", "5", "--to-step", "2"])
+    assert "unknown agent 'nope'" in refusal(trace.main, ["--agent", "nope"])
+    assert "unknown scenario 'nope'" in refusal(trace.main, ["--agent", "idm", "--scenario", "nope"])

@@ -85,8 +85,8 @@ def build_parser() -> ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from envs import make_env
     from lanechange.agent_options import build_agents
-    from lanechange.harness import make_env
 
     args = build_parser().parse_args(argv)
     if args.to_step is not None and args.to_step < args.from_step:

@@ -10,7 +10,7 @@ import shlex
 from pathlib import Path
 
 import pytest
-import torch
+from model_checks import assert_only_the_decision_head_differs
 from repo import ROOT
 
 from agents import make_agent
@@ -57,9 +57,7 @@ def test_the_teacher_model_is_the_shipped_model_with_a_head_trained_on_the_teach
     parent = json.loads((ROOT / PROVENANCE["difflane-small"]).read_text())
     assert made["init_from"] == {"checkpoint": RECIPES["difflane-small"].makes, "data_hash": parent["data_hash"]}
     base, child = load_checkpoint(ROOT / RECIPES["difflane-small"].makes), load_checkpoint(ROOT / RECIPES["difflane-small-teacher"].makes)
-    assert all(torch.equal(base["weights"][k], child["weights"][k]) for k in base["weights"])
-    assert all(torch.equal(v, child["model"][k]) for k, v in base["model"].items() if not k.startswith("decision_decoder."))
-    assert any(not torch.equal(v, child["model"][k]) for k, v in base["model"].items() if k.startswith("decision_decoder."))
+    assert_only_the_decision_head_differs(base, child)
 
 
 # ---------------------------------------------------------------------- the Makefile

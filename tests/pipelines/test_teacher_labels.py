@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from cli_checks import refusal
+from model_checks import assert_only_the_decision_head_differs
 from tiny_runs import QUICK_TRAIN_ARGS
 
 from lanechange import datagen, train
@@ -245,12 +246,8 @@ def test_train_only_decision_head_changes_the_head_alone(teacher_data, tmp_path)
     child = tmp_path / "child"
     head_only = [*base, "--out", str(child), "--decision-label", "teacher", "--train-only", "decision-head"]
     assert train.main([*head_only, "--epochs", "2", "--lr", "0.01", "--init-from", str(parent / "checkpoint.pt")]) == 0
-    before, after = load_checkpoint(parent / "checkpoint.pt"), load_checkpoint(child / "checkpoint.pt")
-    for part in ("model", "weights"):
-        frozen = [k for k in before[part] if not k.startswith("decision_decoder.")]
-        assert frozen and all(torch.equal(before[part][k], after[part][k]) for k in frozen), part
-    head = [k for k in before["model"] if k.startswith("decision_decoder.")]
-    assert head and any(not torch.equal(before["model"][k], after["model"][k]) for k in head)
+    after = load_checkpoint(child / "checkpoint.pt")
+    assert_only_the_decision_head_differs(load_checkpoint(parent / "checkpoint.pt"), after)
     history = json.loads((child / "history.json").read_text())["history"]
     assert [r["phase"] for r in history] == ["decision-head"] * 2 and set(history[0]) >= {"train/decision", "val/decision_acc_teacher"}
     assert "train/prediction" not in history[0]  # the predictor's losses are not computed, nor the optimizer run

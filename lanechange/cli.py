@@ -154,9 +154,14 @@ def progress_bar(**kwargs):
 
 
 def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> None:
-    """Run ``main``; turn user errors into 'error: ...' on stderr with exit code 2."""
+    """Run ``main``; turn user errors into 'error: ...' on stderr with exit code 2, and a stdout
+    closed by its reader into a quiet exit with code 1."""
     try:
         code = main(argv)
+        sys.stdout.flush()  # a closed pipe shows here, not at the interpreter's exit
+    except BrokenPipeError:  # the reader of stdout left (`... | head`): not an error of this command
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # Python's recipe: no second error at exit
+        sys.exit(1)
     except (UserError, FileNotFoundError) as exc:
         print(f"error: {_one_line(exc)}", file=sys.stderr)
         sys.exit(2)

@@ -288,3 +288,16 @@ def test_help_of_every_cli_shows_each_default_once():
                 assert "default" not in action.help, (name, action.option_strings, action.help)  # argparse appends it
                 shown = "".join(f"(default: {action.default})".split())
                 assert shown in "".join(text.split()), (name, action.option_strings)  # argparse may break a long value
+
+
+def test_a_stdout_closed_by_its_reader_ends_the_command_without_a_traceback():
+    import subprocess
+    import sys
+
+    program = "from lanechange.cli import run_cli\nrun_cli(lambda argv: [print('row ' * 20) for _ in range(200000)] and 0)\n"
+    proc = subprocess.Popen([sys.executable, "-c", program], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout.readline().startswith(b"row ")
+    proc.stdout.close()  # what `| head -1` does
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1
+    assert b"Traceback" not in err and b"BrokenPipe" not in err, err.decode()

@@ -63,6 +63,9 @@ TEACHER_VARIANTS: dict[str, dict[str, Any]] = {
     "difflane-teacher-no-decision-init": {"decision_init": False},
     "difflane-teacher-single-start": {"starts": "predicted"},
     "difflane-teacher-single-start-no-decision-init": {"starts": "predicted", "decision_init": False},
+    # the single start that holds a lane change under way as its next start (DiffLaneSettings.hold)
+    "difflane-teacher-single-start-hold": {"starts": "predicted", "hold": True},
+    "difflane-teacher-single-start-hold-no-decision-init": {"starts": "predicted", "hold": True, "decision_init": False},
 }
 
 AGENTS: dict[str, Callable[..., Agent]] = {

@@ -18,6 +18,10 @@ Variants (the paper's ablations and baselines share this loop):
     action_init=False    the optimizer starts from zero controls instead of the predicted ones
     fixed_weights=True   hand-set cost weights (the planner's defaults) instead of the learned ones
     cv_prediction=True   neighbours move at constant velocity instead of the predicted futures
+    hold=True            not in the paper: in closed loop, while the lane change of the last executed
+                         plan is under way (the ego still in the lane it left), the solve starts from
+                         that lane's vertex instead of the predicted decision, so that a change is not
+                         re-decided from the head's proposal at every step (docs/experiments.md)
     constraint_weights   {"binary": w_bi, "equality": w_eq} instead of the paper's (10, 1000), the
                          learned soft weights kept (the rows of the paper's Table V)
     constraints="augmented-lagrangian"  not in the paper (its future work): collision, red light and
@@ -110,6 +114,9 @@ class DiffLaneSettings:
     """The solver's iteration cap; None: ``SolverSettings.inference().iterations`` (the paper's 10)."""
     starts: str = "lanes"
     """"lanes": one solve per available lane, the cheapest kept; "predicted": from the predicted decision only."""
+    hold: bool = False
+    """Closed loop: while the lane change of the last executed plan is under way, start from its
+    lane's vertex instead of the predicted decision (:func:`held_lane_change`)."""
     execute: str = "first-control"
     """"first-control": the plan's first control; "track": pure pursuit of the planned path."""
     constraints: str = "penalty"
@@ -209,6 +216,7 @@ class DiffLaneAgent:
         execute: str = DEFAULT_SETTINGS.execute,
         starts: str = DEFAULT_SETTINGS.starts,
         constraints: str = DEFAULT_SETTINGS.constraints,
+        hold: bool = DEFAULT_SETTINGS.hold,
         name: str | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
@@ -233,7 +241,9 @@ class DiffLaneAgent:
         self.model.to(self.device)
         self.weights.to(self.device)
         self.decision_init, self.action_init, self.cv_prediction = decision_init, action_init, cv_prediction
-        self.settings = DiffLaneSettings(beta=beta, iterations=iterations, starts=starts, execute=execute, constraints=constraints)
+        self.settings = DiffLaneSettings(
+            beta=beta, iterations=iterations, starts=starts, execute=execute, constraints=constraints, hold=hold
+        )
         self.settings.solver().validated()  # an unknown constraints mode is refused here
         self.iterations, self.beta, self.execute, self.starts = iterations, beta, execute, starts
         if name:
@@ -249,6 +259,7 @@ class DiffLaneAgent:
 
         self.plan_info = None
         self.solves: list[SolveRecord] = []
+        self.held: int | None = None  # the lane change this step starts from (settings.hold), else None
         config = getattr(getattr(env, "unwrapped", None), "config", None)
         ranged = isinstance(config, dict) and "acceleration_range" in config and "steering_range" in config
         self.env_bounds = ControlBounds.from_env_config(config) if ranged else ControlBounds()
@@ -276,6 +287,8 @@ class DiffLaneAgent:
         if not self.decision_init:
             d0 = torch.zeros_like(d0)
             d0[:, 1] = 1.0
+        if self.held is not None:
+            d0 = torch.nn.functional.one_hot(torch.full_like(self.head_decision, self.held + 1), 3).to(d0)
         return preds, u0, d0
 
     def optimize(self, scene, preds, u0, d0):
@@ -321,10 +334,12 @@ class DiffLaneAgent:
         ego = env.unwrapped.vehicle
         # the steering in effect now bounds the first planned one (highway-env's steering turns right)
         self.bounds = self.env_bounds.at(-float(ego.action.get("steering", 0.0)))
+        if self.settings.hold:
+            self.held = held_lane_change(self.solves[-1] if self.solves else None, ego.lane_index[2], scene.lane_mask[0])
         try:
             step = self.plan_step(env, scene)
         finally:
-            bounds, self.bounds = self.bounds, self.env_bounds
+            bounds, self.bounds, self.held = self.bounds, self.env_bounds, None
         result, preds, d0, alpha = step.result, step.predictions, step.decision_init, step.alpha
         failed = bool(result.failed[0]) or not bool(torch.isfinite(result.controls).all())
         violations = plan_violations(scene, result.trajectory, preds)
@@ -394,6 +409,15 @@ class DiffLaneAgent:
             if starts:
                 out["lane_change_proposed_rate"] = sum(int(solves[s].proposed == d) for s, d in starts) / len(starts)
         return out
+
+
+def held_lane_change(last: SolveRecord | None, lane: int, lane_mask: torch.Tensor) -> int | None:
+    """The lane change (-1 left, +1 right) a solve holds as its start: the one the ``last`` solve
+    executed, while the ego is still in the lane it left (``lane``, its lane index now) and the target
+    lane exists (``lane_mask`` (3,)); else None (the predicted decision starts)."""
+    if last is None or last.alpha == 0 or last.lane != lane or not bool(lane_mask[last.alpha + 1]):
+        return None
+    return last.alpha
 
 
 def lane_change_starts(solves: list[SolveRecord]) -> list[tuple[int, int]]:

@@ -17,4 +17,5 @@ def test_each_teacher_variant_loads_the_teacher_model_and_solves_as_its_name_say
         assert agent.name == name
         assert agent.starts == change.get("starts", "lanes") and agent.beta == 1.0 and agent.iterations == shipped.iterations
         assert agent.decision_init == change.get("decision_init", True)
+        assert agent.settings.hold == change.get("hold", False)
         assert_only_the_decision_head_differs(_state(shipped), _state(agent))

@@ -260,6 +260,7 @@ class DiffLaneAgent:
         self.plan_info = None
         self.solves: list[SolveRecord] = []
         self.held: int | None = None  # the lane change this step starts from (settings.hold), else None
+        self.last_held: int | None = None  # the one the last act started from
         config = getattr(getattr(env, "unwrapped", None), "config", None)
         ranged = isinstance(config, dict) and "acceleration_range" in config and "steering_range" in config
         self.env_bounds = ControlBounds.from_env_config(config) if ranged else ControlBounds()
@@ -336,6 +337,7 @@ class DiffLaneAgent:
         self.bounds = self.env_bounds.at(-float(ego.action.get("steering", 0.0)))
         if self.settings.hold:
             self.held = held_lane_change(self.solves[-1] if self.solves else None, ego.lane_index[2], scene.lane_mask[0])
+        self.last_held = self.held
         try:
             step = self.plan_step(env, scene)
         finally:

@@ -155,7 +155,11 @@ def run(args: argparse.Namespace) -> dict:
         for who, prefix in order:
             sync()
             t0 = time.perf_counter()
-            preds, u0, d0 = who.predict(scene)
+            who.held = who.last_held  # the start its act used (DiffLaneSettings.hold)
+            try:
+                preds, u0, d0 = who.predict(scene)
+            finally:
+                who.held = None
             sync()
             if who is agent:
                 times["predictor"].append(1000 * (time.perf_counter() - t0))

@@ -37,10 +37,11 @@ def test_nothing_is_held(last, lane, mask, why):
     assert held_lane_change(last, lane, mask) is None, why
 
 
-def _second_start(agent_name: str) -> tuple[torch.Tensor, torch.Tensor, int]:
+def _second_start(agent_name: str) -> tuple[torch.Tensor, torch.Tensor, int, int | None]:
     """(the head's proposal probabilities, the initial decision) of the second closed-loop solve after
     a first solve whose executed decision is replaced by a lane change (towards a lane that exists,
-    the ego still in its lane), and that change."""
+    the ego still in its lane), that change, and the start the agent records as held (``last_held``,
+    what ``bench agent`` re-solves from)."""
     agent, env = make_agent_env(agent_name, "slow-leader", {"duration": 1.0})
     seen = []
     real_predict = agent.predict
@@ -62,12 +63,14 @@ def _second_start(agent_name: str) -> tuple[torch.Tensor, torch.Tensor, int]:
     finally:
         env.close()
     head, start = seen[-1]
-    return head, start, change
+    return head, start, change, agent.last_held
 
 
 def test_the_held_change_is_the_next_start_and_without_hold_the_heads_proposal_is():
-    head, start, change = _second_start("difflane-teacher-single-start-hold")
+    head, start, change, held = _second_start("difflane-teacher-single-start-hold")
     assert torch.equal(start, torch.nn.functional.one_hot(torch.tensor(change + 1), 3).to(start))
     assert not torch.allclose(start, head)  # the head proposed something else: the hold decided
-    head, start, _ = _second_start("difflane-teacher-single-start")
+    assert held == change
+    head, start, _, held = _second_start("difflane-teacher-single-start")
     torch.testing.assert_close(start, head)
+    assert held is None

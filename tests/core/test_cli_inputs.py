@@ -7,6 +7,8 @@ import argparse
 import importlib
 import io
 import json
+import subprocess
+import sys
 from contextlib import redirect_stdout
 
 import pytest
@@ -291,9 +293,6 @@ def test_help_of_every_cli_shows_each_default_once():
 
 
 def test_a_stdout_closed_by_its_reader_ends_the_command_without_a_traceback():
-    import subprocess
-    import sys
-
     program = "from lanechange.cli import run_cli\nrun_cli(lambda argv: [print('row ' * 20) for _ in range(200000)] and 0)\n"
     proc = subprocess.Popen([sys.executable, "-c", program], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     assert proc.stdout.readline().startswith(b"row ")

@@ -18,6 +18,8 @@ Variants (the paper's ablations and baselines share this loop):
     action_init=False    the optimizer starts from zero controls instead of the predicted ones
     fixed_weights=True   hand-set cost weights (the planner's defaults) instead of the learned ones
     cv_prediction=True   neighbours move at constant velocity instead of the predicted futures
+    headway_s=0.5        not in the paper: the collision ellipse's longitudinal margin grows by this time
+                         headway at the ego's current speed (the paper's margin is fixed)
     hold=True            not in the paper: in closed loop, while the lane change of the last executed
                          plan is under way (the ego still in the lane it left), the solve starts from
                          that lane's vertex instead of the predicted decision, so that a change is not
@@ -121,6 +123,9 @@ class DiffLaneSettings:
     """"first-control": the plan's first control; "track": pure pursuit of the planned path."""
     constraints: str = "penalty"
     """The solver's ``SolverSettings.constraints``: "penalty" (the paper's hinges) or "augmented-lagrangian"."""
+    headway_s: float = 0.0
+    """s: the collision ellipse's longitudinal margin grows by this headway at the ego's current speed
+    (``PlannerGeometry.headway_s``; 0: the paper's fixed margin)."""
 
     def solver(self, bounds: ControlBounds | None = None) -> SolverSettings:
         """The solver's settings: inference, with this agent's beta and iterations where given, and the
@@ -217,6 +222,7 @@ class DiffLaneAgent:
         starts: str = DEFAULT_SETTINGS.starts,
         constraints: str = DEFAULT_SETTINGS.constraints,
         hold: bool = DEFAULT_SETTINGS.hold,
+        headway_s: float = DEFAULT_SETTINGS.headway_s,
         name: str | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
@@ -237,12 +243,16 @@ class DiffLaneAgent:
         if constraint_weights:
             learned = {k: float(v.detach()) for k, v in self.weights.values().items() if k in self.weights.soft_names}
             self.weights = PlannerWeights(soft=learned, hard=constraint_weights, learnable=False)
+        if not (isinstance(headway_s, (int, float)) and 0.0 <= headway_s < float("inf")):
+            raise ValueError(f"headway_s must be a finite number of seconds >= 0, got {headway_s!r}")
+        if headway_s:
+            self.weights.geometry = dataclasses.replace(self.weights.geometry, headway_s=float(headway_s))
         self.device = torch.device(device)
         self.model.to(self.device)
         self.weights.to(self.device)
         self.decision_init, self.action_init, self.cv_prediction = decision_init, action_init, cv_prediction
         self.settings = DiffLaneSettings(
-            beta=beta, iterations=iterations, starts=starts, execute=execute, constraints=constraints, hold=hold
+            beta=beta, iterations=iterations, starts=starts, execute=execute, constraints=constraints, hold=hold, headway_s=headway_s
         )
         self.settings.solver().validated()  # an unknown constraints mode is refused here
         self.iterations, self.beta, self.execute, self.starts = iterations, beta, execute, starts

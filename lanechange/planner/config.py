@@ -26,6 +26,8 @@ class PlannerGeometry:
     """m: the eps of the LV / NV distance residuals ``1 / sqrt(dd^2 + eps^2)``."""
     gap_lon: float = 2.0
     """m: added to the sum of the half-lengths of ego and agent for the collision ellipse."""
+    headway_s: float = 0.0
+    """s: a time headway at the ego's current speed, added to ``gap_lon`` (0: the fixed margin alone)."""
     gap_lat: float = 0.9
     """m: added to the sum of the half-widths; 0.9 puts the corners of two 5 x 2 m footprints inside the ellipse."""
     stop_margin: float = 1.0

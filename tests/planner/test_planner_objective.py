@@ -12,6 +12,7 @@ from lanechange.planner import (
     RESIDUALS_PER_STEP,
     TERM_SLICES,
     PlannerContext,
+    PlannerGeometry,
     PlannerInputError,
     PlannerWeights,
     dense_jacobian,
@@ -234,3 +235,19 @@ def test_nearest_segment_on_curved_lanes_is_a_nearest_segment():
     chosen = ((n_s - n[:, :, :, None]).abs().amax(-1) < 1e-12) & ((off_s - off[..., None]).abs() < 1e-9)
     at_min = (dist - dist.amin(-1, keepdim=True)) < 1e-9
     assert (chosen & at_min).any(-1).all()
+
+
+@pytest.mark.parametrize(("speed", "collides"), [(20.0, True), (4.0, False)])
+def test_a_time_headway_widens_the_collision_margin_with_the_egos_speed(speed, collides):
+    # a leader 14 m ahead (centre to centre) at the ego's own speed: outside the fixed 7 m ellipse
+    scene = make_straight_scene(speed, neighbors=[(14, 0, speed)]).to(dtype=torch.float64)
+    pred = constant_velocity_prediction(scene, steps=T)
+    ctx = PlannerContext.from_scene(scene, pred)
+    u = torch.zeros(1, T, 2, dtype=torch.float64)
+    b = torch.zeros(1, T, 3, dtype=torch.float64)
+    b[..., 1] = 1.0
+    fixed = objective_terms(u, b, ctx, PlannerWeights(learnable=False))["collision"].item()
+    headway = objective_terms(u, b, ctx, PlannerWeights(learnable=False, geometry=PlannerGeometry(headway_s=0.5)))["collision"].item()
+    assert fixed == 0.0
+    # 0.5 s at 20 m/s adds 10 m to the 2 m margin (ellipse 17 m > 14 m); at 4 m/s only 2 m (9 m < 14 m)
+    assert (headway > 0.0) == collides

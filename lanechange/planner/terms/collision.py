@@ -1,6 +1,7 @@
 """Collision (paper Eq. 15-16): ``sqrt(w_col) (L_x / 2) max(0, 1 - rho^2)``, rho the normalised
 distance to the nearest interacting agent (an ellipse L_x x L_y around it: the half-sizes of ego and
-agent plus ``gap_lon`` / ``gap_lat``). For an agent ahead in the ego's path now the longitudinal
+agent plus ``gap_lon`` / ``gap_lat``; ``gap_lon`` plus ``headway_s`` times the ego's current speed
+where that is set). For an agent ahead in the ego's path now the longitudinal
 offset is clamped at >= 0 (inside the ellipse the hinge pushes back or sideways, never through); an
 agent behind in the ego's path is left out (it follows the ego and brakes for it).
 
@@ -38,6 +39,8 @@ class Collision(StateTerm):
     def constants(self, ctx, shared, geometry) -> CollisionConstants:
         sw = shared.sw
         lx = (ctx.ego_length[:, None] + ctx.obs_size[..., 0]) / 2 + geometry.gap_lon  # (B,N)
+        if geometry.headway_s:
+            lx = lx + geometry.headway_s * ctx.x0[:, 3:4].clamp(min=0)
         ly = (ctx.ego_width[:, None] + ctx.obs_size[..., 1]) / 2 + geometry.gap_lat
         inf = torch.full_like(lx, float("inf"))
         zero = torch.zeros_like(lx)

@@ -3,9 +3,10 @@
     python -m lanechange.trace --agent difflane-teacher-single-start --scenario mixed --seed 100000 --from-step 60
 
 One row per policy step (0.1 s): the ego's lane, speed and gap to its leader (the env's info), the
-decision head's proposal (its argmax, with its probability) and the executed decision (-1 left, 0
-keep, +1 right), whether the solve converged and in how many iterations, and whether the ego
-crashed. An agent without a plan (idm, ppo) shows '-' for the plan's columns. ``--json`` prints one
+decision head's proposal (its argmax), the decision the solve started from (the proposal, unless a
+variant replaced it: lane keeping, a held lane change) with its probability, and the executed
+decision (-1 left, 0 keep, +1 right), whether the solve converged and in how many iterations, and
+whether the ego crashed. An agent without a plan (idm, ppo) shows '-' for the plan's columns. ``--json`` prints one
 JSON object per step instead of the table. For finding out why an episode went wrong: the
 evaluate tools give the episode's totals, this gives the steps that made them.
 """
@@ -19,11 +20,12 @@ from typing import Any
 
 from lanechange.cli import ArgumentParser, UsageError, nonnegative_int, parse_json_object, run_cli, seed_value
 
-COLUMNS = ("step", "lane", "speed", "gap", "proposed", "p", "alpha", "converged", "iterations", "crashed")
+COLUMNS = ("step", "lane", "speed", "gap", "proposed", "start", "p", "alpha", "converged", "iterations", "crashed")
 
 
-def step_row(step: int, info: dict[str, Any], plan_info) -> dict[str, Any]:
-    """The trace's row of one step from the env's ``info`` and the agent's ``plan_info`` (None: no plan)."""
+def step_row(step: int, info: dict[str, Any], plan_info, proposed: int | None = None) -> dict[str, Any]:
+    """The trace's row of one step from the env's ``info``, the agent's ``plan_info`` (None: no plan)
+    and the decision head's ``proposed`` decision (None: the agent has no head)."""
     row: dict[str, Any] = {
         "step": step,
         "lane": info.get("lane_index"),
@@ -36,7 +38,8 @@ def step_row(step: int, info: dict[str, Any], plan_info) -> dict[str, Any]:
         best = max(range(3), key=probs.__getitem__)
         solver = plan_info.solver or {}
         row.update(
-            proposed=best - 1,
+            proposed=proposed,
+            start=best - 1,
             p=probs[best],
             alpha=int(plan_info.alpha),
             converged=solver.get("converged"),
@@ -65,7 +68,8 @@ def trace(agent, env, seed: int, first: int = 0, last: int | None = None):
         if last is not None and step > last:
             break
         if step >= first:
-            yield step_row(step, info, agent.plan_info)
+            solves = getattr(agent, "solves", None)  # difflane's records hold the head's own proposal
+            yield step_row(step, info, agent.plan_info, solves[-1].proposed if solves else None)
 
 
 def build_parser() -> ArgumentParser:

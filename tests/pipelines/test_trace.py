@@ -15,7 +15,7 @@ from lanechange.harness import drive, make_agent_env
 def test_a_row_has_the_heads_proposal_the_executed_decision_and_the_solve():
     info = {"lane_index": 1, "speed": 20.0, "gap_m": 12.5, "crashed": False}
     plan = PlanInfo(decision_init=np.array([0.1, 0.3, 0.6]), alpha=-1, solver={"converged": False, "iterations": 10})
-    row = trace.step_row(7, info, plan)
+    row = trace.step_row(7, info, plan, proposed=1)
     assert row == {
         "step": 7,
         "lane": 1,
@@ -23,12 +23,31 @@ def test_a_row_has_the_heads_proposal_the_executed_decision_and_the_solve():
         "gap": 12.5,
         "crashed": False,
         "proposed": 1,
+        "start": 1,
         "p": 0.6,
         "alpha": -1,
         "converged": False,
         "iterations": 10,
     }
     assert set(trace.step_row(7, info, None)) == {"step", "lane", "speed", "gap", "crashed"}  # no plan, no plan columns
+
+
+def test_the_heads_proposal_and_the_start_are_shown_apart_where_a_variant_replaced_the_start():
+    # a held lane change (DiffLaneSettings.hold) starts the solve from the left lane's vertex while the head proposes keep
+    plan = PlanInfo(decision_init=np.array([1.0, 0.0, 0.0]), alpha=-1, solver={"converged": True, "iterations": 4})
+    row = trace.step_row(3, {"lane_index": 1}, plan, proposed=0)
+    assert (row["proposed"], row["start"], row["p"]) == (0, -1, 1.0)
+
+
+def test_a_difflane_trace_shows_the_proposal_its_solves_recorded():
+    out = io.StringIO()
+    with redirect_stdout(out):
+        assert trace.main(["--agent", "difflane-teacher-single-start-hold", "--seed", "3", "--to-step", "3", "--json"]) == 0
+    rows = [json.loads(line) for line in out.getvalue().splitlines()]
+    agent, env = make_agent_env("difflane-teacher-single-start-hold", "mixed")
+    for _ in zip(range(4), drive(agent, env, 3), strict=False):
+        pass
+    assert [r["proposed"] for r in rows] == [s.proposed for s in agent.solves[:3]]
 
 
 def test_json_rows_are_the_episodes_own_steps_in_the_asked_range():

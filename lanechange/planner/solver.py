@@ -29,20 +29,9 @@ towards the initial decision. Decisions first (this solver's first order), a sta
 was judged at the initial controls, which are still in the current lane, where that lane costs its
 whole tracking error, and it fell back at once (see :func:`solve_lane_starts`).
 
-Why not Gauss-Newton on the decisions too (what this solver did first, on s = sqrt(b), with a
-projection onto sum(b) = 1): measured on 200 random scenes, only ~80% ended with every b within
-0.05 of a vertex after the 10 inference iterations. Instrumenting the failing scenes showed two
-causes. (a) Gauss-Newton cannot see the binary term's concavity (its model of every residual is
-convex), and in s the lane costs b_k c_k = s_k^2 c_k add a curvature c_k that the true objective on
-the simplex does not have (the constraint's curvature cancels it), so the GN step towards the
-vertex is too short by a factor ~ (c_k - c_j + 2 w_bi) / (c_k + 2 w_bi) and, near b = 1/2, the
-iterate escapes the unstable mix only by ~20% per iteration. (b) Half the failing scenes lost most
-of their iterations to rejected joint steps: a control step into the collision hinge (blind until
-entered) is rejected with the decision step coupled to it, and lambda grows tenfold each time.
-The block scheme fixes both: the decision step is exact for the decision subproblem's structure
-and is kept even when the control step is rejected. Compliance is >= 99.5% on five seeds of 200
-scenes, and the final objective is lower (median 88 vs 105 on the test batch; 80 since the
-decision step heads for the best vertex for its step size, with compliance 100% on those seeds).
+Why a block scheme rather than Gauss-Newton on the decisions too: Gauss-Newton cannot see the
+binary term's concavity, and a rejected joint step would lose the decision step with it
+(measurements: docs/design-notes.md).
 
 How it iterates is a :class:`lanechange.planner.config.SolverSettings`. Training
 (``SolverSettings.train()``, ``mode="train"``) runs the fixed number of iterations with autograd on

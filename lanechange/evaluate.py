@@ -60,6 +60,7 @@ from lanechange.distributed import add_device_argument, cpu_only_device, resolve
 from lanechange.errors import UserError
 from lanechange.metrics import AGGREGATE_KEYS, CORE_KEYS
 from lanechange.openloop import OPEN_LOOP_KEYS, decision_report_lines, open_loop, plans_on_scene_batch
+from lanechange.prediction_quality import prediction_report_lines
 from lanechange.provenance import command_line, run_provenance
 from lanechange.report import REPORT_DOC_KEYS, SCHEMA_VERSION, choose_reference, format_cell, render_evaluation_report, write_results
 
@@ -489,6 +490,7 @@ def open_loop_main(args: argparse.Namespace, agents: list[str], argv: list[str] 
         lines.append(f"| {name} | " + " | ".join(format_cell(r["aggregate"].get(k)) for k in OPEN_LOOP_KEYS) + " |")
     lines += ["", "Metrics: " + "; ".join(f"`{k}` {v}" for k, v in OPEN_LOOP_KEYS.items()) + "."]
     lines += decision_report_lines(results)
+    lines += prediction_report_lines(results)
     (out / "report.md").write_text("\n".join(lines) + "\n")
     print((out / "report.md").read_text())
     return 0

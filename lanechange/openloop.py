@@ -20,7 +20,9 @@ given) it also scores the decisions, under ``"decision"`` beside ``"aggregate"``
 proposal (its argmax, before optimization) and the optimized decision, each against each label of
 ``DECISION_LABELS`` (lanechange.metrics.decision_scores: confusion matrix, per-class recall and
 precision, balanced accuracy), and the optimized decision against the head's.
-:func:`decision_report_lines` renders them for the report.
+:func:`decision_report_lines` renders them for the report. For agents that predict the neighbours
+(difflane, its variants, dipp) it also scores those predictions against constant velocity, under
+``"prediction"`` (lanechange.prediction_quality).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import torch
 from lanechange.cli import UsageError, progress_bar
 from lanechange.dynamics import DT, WHEELBASE
 from lanechange.metrics import DECISION_CLASSES, confusion_matrix, decision_scores, summary
+from lanechange.prediction_quality import prediction_errors, prediction_results
 from lanechange.scene import Scene
 
 HORIZONS_S = (1.0, 3.0, 5.0)
@@ -157,6 +160,20 @@ def head_decisions(agent, plan) -> torch.Tensor | None:
     return None
 
 
+def planner_predictions(agent, scene: Scene) -> torch.Tensor | None:
+    """(B, N, T, 3) the neighbours' futures that ``agent``'s planner reads for ``scene`` (on the
+    scene's device), or None for an agent without predictions (il): difflane, its variants and dipp
+    give them from their ``predict``."""
+    from agents.difflane import DiffLaneAgent
+
+    if not isinstance(agent, DiffLaneAgent):
+        return None
+    head = agent.head_decision  # predict() replaces it; the decision scores already read it
+    preds, _, _ = agent.predict(scene)
+    agent.head_decision = head
+    return preds.to(scene.ego_history.device)
+
+
 def decision_results(decisions: dict[str, list[int]]) -> dict[str, Any]:
     """The ``"decision"`` entry of an agent's open-loop results from its per-sample decisions
     (``predicted``, ``optimized`` and the labels of DECISION_LABELS it holds)."""
@@ -237,6 +254,7 @@ def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: in
     for name, agent in built.items():
         per_sample: dict[str, list] = {}
         decisions: dict[str, list[int]] = {}
+        predicted: dict[str, list[float]] = {}
         for i, batch in enumerate(progress_bar(iterable=data.batches(batch_size), total=n_batches, desc=f"open loop {name}", unit="batch")):
             if i >= n_batches:
                 break
@@ -251,6 +269,10 @@ def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: in
                     labels["teacher"] = batch.teacher_decision
                 for k, v in {"predicted": head, "optimized": plan.alpha_star, **labels}.items():
                     decisions.setdefault(k, []).extend(torch.as_tensor(v).reshape(-1).tolist())
+            preds = planner_predictions(agent, batch.scene)
+            if preds is not None:
+                for k, v in prediction_errors(preds, batch.scene).items():
+                    predicted.setdefault(k, []).extend(v.tolist())
         agg = {}
         for key in OPEN_LOOP_KEYS:
             vals = per_sample.get(_OPEN_LOOP_SOURCE.get(key, key))
@@ -259,4 +281,6 @@ def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: in
         results[name] = {"aggregate": agg}
         if decisions:
             results[name]["decision"] = decision_results(decisions)
+        if predicted:
+            results[name]["prediction"] = prediction_results(predicted)
     return results

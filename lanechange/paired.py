@@ -117,6 +117,15 @@ def format_difference(result: dict[str, Any], digits: int = 2, max_digits: int =
     return f"{result['diff']:+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}]"
 
 
+def difference_cell(result: dict[str, Any] | None) -> str:
+    """A report table's cell of a paired difference: :func:`format_difference`, **bold** with † where
+    its interval excludes 0; 'n/a' for none."""
+    if not result:
+        return "n/a"
+    cell = format_difference(result)
+    return f"**{cell}** †" if result["real"] else cell
+
+
 def compare_sides(a: dict[int, dict], b: dict[int, dict], metrics: tuple[str, ...]) -> dict[str, Any]:
     """Per metric, the paired difference over the seeds both sides have (metrics one side lacks are skipped);
     ``identical``: every key both sides' records have is equal on every shared seed; ``only_a`` /

@@ -18,7 +18,7 @@ import numpy as np
 
 from lanechange.errors import UsageError
 from lanechange.metrics import AGGREGATE_KEYS, aggregate, decision_section
-from lanechange.paired import format_difference, paired_differences
+from lanechange.paired import difference_cell, paired_differences
 
 SCHEMA_VERSION = 1  # of an evaluation's results.json (lanechange.evaluate's docstring)
 REPORT_KEYS = list(AGGREGATE_KEYS)
@@ -147,9 +147,7 @@ def paired_section(
     for name, row in rows.items():
         cells = []
         for key, _, _ in columns:
-            r = row["metrics"].get(key)
-            cell = format_difference(r) if r else "n/a"
-            cells.append(f"**{cell}** †" if r and r["real"] else cell)
+            cells.append(difference_cell(row["metrics"].get(key)))
         seeds = f"{row['seeds']}{' (identical)' if row['identical'] else ''}"
         lines.append(f"| {name} | {seeds} | " + " | ".join(cells) + " |")
     lines += [

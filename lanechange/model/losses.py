@@ -144,6 +144,20 @@ def inverse_frequency_weights(alpha: torch.Tensor | list[int]) -> torch.Tensor:
     return torch.where(counts > 0, a.numel() / (present * counts.clamp(min=1)), torch.zeros_like(counts))
 
 
+def agent_ade(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Each agent's mean displacement error over its valid steps: ``err`` and ``mask`` (..., T) ->
+    (...,); 0 for an agent with none."""
+    return (err * mask).sum(-1) / mask.sum(-1).clamp(min=1.0)
+
+
+def agent_fde(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Each agent's displacement error at its last valid step: (..., T) -> (...,); the first step's
+    for an agent with none."""
+    steps = torch.arange(mask.shape[-1], device=mask.device).expand_as(mask)
+    last = torch.where(mask > 0, steps, torch.zeros_like(steps)).amax(dim=-1, keepdim=True)
+    return torch.gather(err, -1, last).squeeze(-1)
+
+
 @torch.no_grad()
 def ade_fde(output: PredictorOutput, scene: Scene) -> dict[str, float]:
     """Validation metrics of the most likely future, plus the ego's minimum ADE over the K futures.
@@ -158,14 +172,6 @@ def ade_fde(output: PredictorOutput, scene: Scene) -> dict[str, float]:
     batch = torch.arange(ego_err.shape[0], device=ego_err.device)
     best = output.scores.argmax(dim=-1)
 
-    def ade(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:  # per agent, (...,)
-        return (err * mask).sum(-1) / mask.sum(-1).clamp(min=1.0)
-
-    def fde(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        steps = torch.arange(mask.shape[-1], device=mask.device).expand_as(mask)
-        last = torch.where(mask > 0, steps, torch.zeros_like(steps)).amax(dim=-1, keepdim=True)
-        return torch.gather(err, -1, last).squeeze(-1)
-
     ego_has = ego_mask.sum(-1) > 0  # (B,)
     nb_has = nb_mask.sum(-1) > 0  # (B, N)
     e_err, n_err = ego_err[batch, best], nb_err[batch, best]
@@ -173,12 +179,12 @@ def ade_fde(output: PredictorOutput, scene: Scene) -> dict[str, float]:
     def mean(values: torch.Tensor, valid: torch.Tensor) -> float:
         return float((values * valid).sum() / valid.sum().clamp(min=1))
 
-    min_ade = ade(ego_err, ego_mask[:, None]).amin(dim=-1)
+    min_ade = agent_ade(ego_err, ego_mask[:, None]).amin(dim=-1)
     return {
-        "ego_ade": mean(ade(e_err, ego_mask), ego_has),
-        "ego_fde": mean(fde(e_err, ego_mask), ego_has),
-        "neighbor_ade": mean(ade(n_err, nb_mask), nb_has),
-        "neighbor_fde": mean(fde(n_err, nb_mask), nb_has),
+        "ego_ade": mean(agent_ade(e_err, ego_mask), ego_has),
+        "ego_fde": mean(agent_fde(e_err, ego_mask), ego_has),
+        "neighbor_ade": mean(agent_ade(n_err, nb_mask), nb_has),
+        "neighbor_fde": mean(agent_fde(n_err, nb_mask), nb_has),
         "min_ego_ade": mean(min_ade, ego_has),
         "ego_count": float(ego_has.sum()),
         "neighbor_count": float(nb_has.sum()),

@@ -157,7 +157,8 @@ class PlannerContext:
     lv_vel          (B, 3, T)    its longitudinal velocity (finite differences)
     lv_mask         (B, 3)       bool, the lane has a leading vehicle within reach (:func:`leader_within_reach`)
     lv_length       (B, 3)       m
-    nv_pos, nv_vel, nv_mask, nv_length: the same for the vehicle approaching from behind
+    lv_index        (B, 3)       long, which neighbour it is (meaningless where lv_mask is False)
+    nv_pos, nv_vel, nv_mask, nv_length, nv_index: the same for the vehicle approaching from behind
                                  (slot 1 is always masked: only adjacent lanes have one)
     obs_pos         (B, N, T, 2) every neighbour's predicted position (collision hinge)
     obs_size        (B, N, 2)    length, width
@@ -179,10 +180,12 @@ class PlannerContext:
     lv_vel: torch.Tensor
     lv_mask: torch.Tensor
     lv_length: torch.Tensor
+    lv_index: torch.Tensor
     nv_pos: torch.Tensor
     nv_vel: torch.Tensor
     nv_mask: torch.Tensor
     nv_length: torch.Tensor
+    nv_index: torch.Tensor
     obs_pos: torch.Tensor
     obs_size: torch.Tensor
     obs_mask: torch.Tensor
@@ -289,10 +292,12 @@ class PlannerContext:
             lv_vel=lv_vel,
             lv_mask=lv_mask,
             lv_length=lv_len,
+            lv_index=lv_idx,
             nv_pos=nv_pos,
             nv_vel=nv_vel,
             nv_mask=nv_mask,
             nv_length=nv_len,
+            nv_index=nv_idx,
             obs_pos=predictions[..., :2],
             obs_size=scene.neighbor_size,
             obs_mask=present,

@@ -1,0 +1,140 @@
+"""How close the neighbours' futures that a planner reads are to what the neighbours did.
+
+Per sample of a dataset with ground-truth futures, the displacement errors (ADE: the mean over a
+neighbour's valid future steps; FDE: at its last valid step; each averaged over the sample's
+neighbours) of two predictions of the same neighbours:
+
+* ``predicted``: the futures the agent hands its planner (difflane: the predictor's most likely
+  future, anchored; the constant-velocity variant: constant velocity);
+* ``cv``: constant velocity from the neighbours' current states (lanechange.scene), the
+  ``difflane-cv-prediction`` ablation's;
+
+and the paired difference ``predicted - cv``, sample by sample. Two groups of neighbours:
+
+* ``all``: every present neighbour with a ground-truth future;
+* ``lane``: the vehicles the planner's lane terms read (lanechange.planner.context): each lane's
+  leading vehicle within reach and the vehicle approaching from behind in each adjacent lane.
+
+A sample without a neighbour of a group has no value for that group (NaN, left out of the means).
+:func:`prediction_results` aggregates them with bootstrap intervals; :func:`prediction_report_lines`
+renders the table of lanechange.evaluate --open-loop.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from lanechange.metrics import summary
+from lanechange.model.losses import agent_ade, agent_fde
+from lanechange.paired import difference_cell, paired_difference
+from lanechange.planner.context import PlannerContext
+from lanechange.report import format_cell
+from lanechange.scene import Scene, constant_velocity_prediction
+
+GROUPS = {
+    "all": "every present neighbour with a ground-truth future",
+    "lane": "the planner's lane vehicles: each lane's leader within reach, the vehicle approaching from behind in each adjacent lane",
+}
+ERRORS = ("ade", "fde")
+
+
+def lane_vehicles(ctx: PlannerContext, neighbours: int) -> torch.Tensor:
+    """(B, N) bool: the neighbours the context picked as a lane's leader (within reach) or as the
+    vehicle approaching from behind in an adjacent lane."""
+    picked = torch.zeros(ctx.batch_size, neighbours, dtype=torch.bool, device=ctx.x0.device)
+    for index, mask in ((ctx.lv_index, ctx.lv_mask), (ctx.nv_index, ctx.nv_mask)):
+        hit = torch.nn.functional.one_hot(index, neighbours).bool() & mask[..., None]  # (B, 3, N)
+        picked |= hit.any(dim=1)
+    return picked
+
+
+def sample_errors(predictions: torch.Tensor, scene: Scene, select: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per sample (B,): ``ade`` and ``fde`` of ``predictions`` (B, N, T, >=2) against the scene's
+    neighbour futures, averaged over the neighbours in ``select`` (B, N) that have a valid future
+    step within T; NaN where there is none."""
+    steps = min(predictions.shape[2], scene.neighbor_future.shape[2])
+    truth = scene.neighbor_future[:, :, :steps, :2].to(predictions.dtype)
+    valid = scene.neighbor_future_mask[:, :, :steps] & scene.neighbor_mask[..., None]
+    err = torch.linalg.vector_norm(predictions[:, :, :steps, :2] - truth, dim=-1)  # (B, N, T)
+    mask = valid.to(err.dtype)
+    counted = (select & valid.any(-1)).to(err.dtype)  # (B, N)
+    n = counted.sum(-1)
+    out = {}
+    for name, per_agent in (("ade", agent_ade(err, mask)), ("fde", agent_fde(err, mask))):
+        total = (per_agent * counted).sum(-1)
+        out[name] = torch.where(n > 0, total / n.clamp(min=1.0), torch.full_like(total, float("nan")))
+    return out
+
+
+@torch.no_grad()
+def prediction_errors(predictions: torch.Tensor, scene: Scene) -> dict[str, torch.Tensor]:
+    """Per sample (B,), under ``{predicted,cv}_{group}_{error}`` (GROUPS x ERRORS): the errors of
+    ``predictions`` (B, N, T, 3) and of constant velocity over the same steps."""
+    if not scene.has_future:
+        raise ValueError("prediction errors need a Scene with ground-truth futures")
+    predictions = predictions.to(scene.ego_history.device, scene.ego_history.dtype)
+    ctx = PlannerContext.from_scene(scene, predictions[..., :3])
+    everyone = scene.neighbor_mask
+    groups = {"all": everyone, "lane": lane_vehicles(ctx, everyone.shape[1]) & everyone}
+    cv = constant_velocity_prediction(scene, steps=predictions.shape[2])
+    out: dict[str, torch.Tensor] = {}
+    for group, select in groups.items():
+        mine, theirs = sample_errors(predictions, scene, select), sample_errors(cv, scene, select)
+        for error in ERRORS:
+            out[f"predicted_{group}_{error}"] = mine[error]
+            out[f"cv_{group}_{error}"] = theirs[error]
+    return out
+
+
+def prediction_results(per_sample: dict[str, list[float]]) -> dict[str, Any]:
+    """The ``"prediction"`` entry of an agent's open-loop results from the per-sample values of
+    :func:`prediction_errors`: per group and error, ``predicted`` and ``cv`` (mean, 95% bootstrap
+    interval, n over the samples that have a value) and ``difference`` (lanechange.paired's paired
+    difference, predicted minus constant velocity, over the same samples)."""
+    out: dict[str, Any] = {}
+    for group in GROUPS:
+        for error in ERRORS:
+            mine = np.asarray(per_sample[f"predicted_{group}_{error}"], dtype=np.float64)
+            theirs = np.asarray(per_sample[f"cv_{group}_{error}"], dtype=np.float64)
+            both = np.isfinite(mine) & np.isfinite(theirs)
+            if not both.any():
+                out[f"{group}_{error}"] = None
+                continue
+            out[f"{group}_{error}"] = {
+                "predicted": summary(mine[both]),
+                "cv": summary(theirs[both]),
+                "difference": paired_difference(theirs[both].tolist(), mine[both].tolist()),
+            }
+    return out
+
+
+def prediction_report_lines(results: dict[str, Any]) -> list[str]:
+    """Markdown lines of the open-loop prediction section, one row per agent with a ``"prediction"``
+    entry and group; none when no agent has one."""
+    agents = {name: r["prediction"] for name, r in results.items() if r.get("prediction")}
+    if not agents:
+        return []
+    lines = [
+        "",
+        "## Predictions against constant velocity",
+        "",
+        "Displacement errors (m) of the neighbours' futures the agent's planner reads, against the ground truth, "
+        "and of constant velocity from the same current states; the difference (the agent's minus constant "
+        "velocity's; negative: the agent's are closer) is paired sample by sample, **bold** with † where its 95% "
+        "interval excludes 0. Neighbours: " + "; ".join(f"`{k}` {v}" for k, v in GROUPS.items()) + ".",
+        "",
+        "| agent | neighbours | samples | ADE | constant-velocity ADE | ADE difference | FDE | constant-velocity FDE | FDE difference |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, p in agents.items():
+        for group in GROUPS:
+            cells = []
+            for error in ERRORS:
+                r = p.get(f"{group}_{error}")
+                cells += [format_cell(r and r["predicted"]), format_cell(r and r["cv"]), difference_cell(r and r["difference"])]
+            ade = p.get(f"{group}_ade")
+            lines.append(f"| {name} | {group} | {ade['predicted']['n'] if ade else 0} | " + " | ".join(cells) + " |")
+    return lines

@@ -56,6 +56,10 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "cv-prediction": {"cv_prediction": True},
 }
 
+# the collision margin's time headway of the -headway variants (PlannerGeometry.headway_s; not in the
+# paper), chosen on tuning seeds (docs/experiments.md)
+HEADWAY_S = 0.25
+
 # the variants of models/difflane-small-teacher.pt (the shipped model, its decision head retrained on
 # the privileged teacher's lane labels): name -> the DiffLaneAgent arguments it changes
 TEACHER_VARIANTS: dict[str, dict[str, Any]] = {
@@ -66,6 +70,14 @@ TEACHER_VARIANTS: dict[str, dict[str, Any]] = {
     # the single start that holds a lane change under way as its next start (DiffLaneSettings.hold)
     "difflane-teacher-single-start-hold": {"starts": "predicted", "hold": True},
     "difflane-teacher-single-start-hold-no-decision-init": {"starts": "predicted", "hold": True, "decision_init": False},
+    # ... with a collision margin that grows with the ego's speed (HEADWAY_S)
+    "difflane-teacher-single-start-hold-headway": {"starts": "predicted", "hold": True, "headway_s": HEADWAY_S},
+    "difflane-teacher-single-start-hold-headway-no-decision-init": {
+        "starts": "predicted",
+        "hold": True,
+        "headway_s": HEADWAY_S,
+        "decision_init": False,
+    },
 }
 
 AGENTS: dict[str, Callable[..., Agent]] = {
@@ -88,6 +100,8 @@ AGENTS: dict[str, Callable[..., Agent]] = {
     "difflane-wbi10-weq100": _difflane(constraint_weights={"binary": 10.0, "equality": 100.0}, name="difflane-wbi10-weq100"),
     # not in the paper: pure pursuit of the planned path instead of the first control
     "difflane-track": _difflane(execute="track", name="difflane-track"),
+    # not in the paper: the collision margin grows with the ego's speed (HEADWAY_S)
+    "difflane-headway": _difflane(headway_s=HEADWAY_S, name="difflane-headway"),
     # not in the paper (its future work): collision, red light and road edge as hard constraints (augmented Lagrangian)
     "difflane-al": _difflane(constraints="augmented-lagrangian", name="difflane-al"),
     "il": _il,

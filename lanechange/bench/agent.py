@@ -5,12 +5,13 @@ mapping) on real testbed states, one torch thread, and reports the median as ``a
 with the predictor and planner parts measured on the same scenes. ``--device`` (default cpu) is
 where the predictor and the solver run; the parts are timed on a scene already on that device, up
 to the device's finishing its queued work (``torch.cuda.synchronize`` on CUDA), and the step
-includes the scene's move there and the action's move back.
+includes the scene's move there and the action's move back. ``--agent`` times a variant of difflane
+instead (e.g. ``difflane-headway``).
 
 ``--shadow AGENT`` (a variant of difflane, e.g. ``difflane-single-start``) acts on the same states
-as difflane, which drives: both are timed at every step, in alternating order, and the report adds
+as the agent, which drives: both are timed at every step, in alternating order, and the report adds
 the shadow's step and planner times, the median of the per-step planner-time ratios, and how often
-the shadow's executed decision equals difflane's at the steps where difflane's is a lane change.
+the shadow's executed decision equals the agent's at the steps where the agent's is a lane change.
 """
 
 from __future__ import annotations
@@ -69,6 +70,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="difflane's model file, PATH or difflane=PATH (default: the shipped one in models/)",
     )
+    p.add_argument(
+        "--agent",
+        type=driver_agent,
+        default="difflane",
+        help="the agent that drives and is timed: difflane, a variant of it (e.g. difflane-headway) or a MODULE:CLASS{JSON kwargs} spec",
+    )
     p.add_argument("--steps", type=positive_int, default=100, help="closed-loop steps timed")
     p.add_argument("--scenario", type=scenario_name, default="mixed", help="scenario name or gymnasium id")
     p.add_argument("--seed", type=seed_value, default=0, help="first episode seed")
@@ -79,19 +86,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="AGENT",
         help="a difflane variant (e.g. difflane-single-start, same model file) or a MODULE:CLASS{JSON kwargs} "
-        "spec of one, timed on the same states and compared with difflane's decision at every step (default: none)",
+        "spec of one, timed on the same states and compared with the driving agent's decision at every step (default: none)",
     )
     add_device_argument(p, "the agent's predictor and solver", default="cpu")
 
 
-def shadow_agent(text: str) -> str:
-    """argparse type for ``--shadow``: a built-in variant of difflane (``difflane-*``, which loads the
-    same model file) or a third-party spec ``MODULE:CLASS{JSON kwargs}`` (checked to resolve here; that
-    it builds a difflane agent is checked when it is built)."""
+def difflane_variant(text: str, option: str, own: bool = False) -> str:
+    """A built-in variant of difflane (``difflane-*``, which loads the same model file; ``own``: or
+    difflane itself) or a third-party spec ``MODULE:CLASS{JSON kwargs}`` (checked to resolve here; that
+    it builds a difflane agent is checked when it is built); else an argparse error naming ``option``."""
     from agents import AGENTS, check_agent_name
 
     name = text.strip()
-    variants = sorted(n for n in AGENTS if n.startswith("difflane-"))  # difflane's variants: the same model file
+    variants = (["difflane"] if own else []) + sorted(n for n in AGENTS if n.startswith("difflane-"))
     if name in variants:
         return name
     if ":" in name and name not in AGENTS:
@@ -101,7 +108,18 @@ def shadow_agent(text: str) -> str:
             raise argparse.ArgumentTypeError(str(exc)) from None
         return name
     choices = ", ".join(variants)
-    raise argparse.ArgumentTypeError(f"--shadow takes a variant of difflane ({choices}) or MODULE:CLASS{{JSON kwargs}}, got {text!r}")
+    which = "difflane or a variant of it" if own else "a variant of difflane"
+    raise argparse.ArgumentTypeError(f"{option} takes {which} ({choices}) or MODULE:CLASS{{JSON kwargs}}, got {text!r}")
+
+
+def driver_agent(text: str) -> str:
+    """argparse type for ``--agent``: difflane or a variant of it (see :func:`difflane_variant`)."""
+    return difflane_variant(text, "--agent", own=True)
+
+
+def shadow_agent(text: str) -> str:
+    """argparse type for ``--shadow``: a variant of difflane (see :func:`difflane_variant`)."""
+    return difflane_variant(text, "--shadow")
 
 
 def decision_agreement_at_lane_changes(driver: list[int], shadow: list[int]) -> dict[str, float | int | None]:
@@ -130,7 +148,10 @@ def run(args: argparse.Namespace) -> dict:
 
     device = resolve_device(args.device)
     torch.set_num_threads(args.threads)
-    agent, env = make_agent_env("difflane", args.scenario, checkpoint=args.checkpoint, device=device)
+    driver = getattr(args, "agent", "difflane")
+    agent, env = make_agent_env(driver, args.scenario, checkpoint=args.checkpoint, device=device)
+    if not isinstance(agent, DiffLaneAgent):
+        raise ConfigError(f"--agent {driver!r} builds {type(agent).__name__}, not a difflane agent (agents.difflane.DiffLaneAgent)")
     shadow = make_agent(args.shadow, checkpoint=args.checkpoint, device=device) if getattr(args, "shadow", None) else None
     if shadow is not None and not isinstance(shadow, DiffLaneAgent):
         raise ConfigError(f"--shadow {args.shadow!r} builds {type(shadow).__name__}, not a difflane agent (agents.difflane.DiffLaneAgent)")
@@ -179,6 +200,7 @@ def run(args: argparse.Namespace) -> dict:
             for who, _ in timed:
                 who.reset(env)
     out = {
+        "agent": driver,
         "agent_step_ms": round(statistics.median(times["step"]), 2),
         "predictor_ms": round(statistics.median(times["predictor"]), 2),
         "planner_ms": round(statistics.median(times["planner"]), 2),

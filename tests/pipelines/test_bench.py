@@ -77,7 +77,8 @@ def test_every_typed_argument_has_its_bad_values_here(which):
     _module(which).add_arguments(parser)
     typed = {a.option_strings[0]: a.type for a in parser._actions if a.type is not None}
     assert all(t not in (int, float) for t in typed.values()), typed  # plain int/float would take 0 and -1
-    numeric = {opt for opt, t in typed.items() if t.__name__ not in ("difflane_model", "scenario_name", "checkout_root", "shadow_agent")}
+    named = ("difflane_model", "scenario_name", "checkout_root", "shadow_agent", "driver_agent")
+    numeric = {opt for opt, t in typed.items() if t.__name__ not in named}
     assert numeric == set(BAD_NUMBERS[which])
 
 
@@ -124,6 +125,19 @@ def test_shadow_takes_a_variant_of_difflane_only():
             assert line.startswith("error: argument --shadow:") and "difflane-single-start" in line and repr(bad) in line, line
         line = refusal(bench_main, ["agent", "--shadow", "nomodule_here:Agent"])
         assert line.startswith("error: argument --shadow:") and "cannot import module 'nomodule_here'" in line, line
+
+
+def test_the_driving_agent_is_difflane_or_a_variant_of_it():
+    with _no_run("agent"):
+        for bad in ("ppo", "il-opt", "nope"):
+            line = refusal(bench_main, ["agent", "--agent", bad])
+            assert line.startswith("error: argument --agent:") and "difflane or a variant" in line and repr(bad) in line, line
+    parser = ArgumentParser(prog="x")
+    module = _module("agent")
+    module.add_arguments(parser)
+    assert parser.parse_args([]).agent == "difflane"
+    with pytest.raises(ConfigError, match="--agent 'agents.idm:IDMAgent' builds IDMAgent, not a difflane agent"):
+        module.run(parser.parse_args(["--steps", "1", "--agent", "agents.idm:IDMAgent"]))
 
 
 def test_a_shadow_spec_that_builds_no_difflane_agent_is_refused_in_one_line():
@@ -215,8 +229,19 @@ def test_a_shadow_acts_on_the_drivers_states_and_is_timed_beside_it():
     module.add_arguments(parser)
     args = parser.parse_args(["--steps", "3", "--seed", "5000", "--shadow", "difflane-track"])
     out = module.run(args)
+    assert out["agent"] == "difflane"
     # difflane-track plans as difflane does (only the execution differs), so on difflane's states it decides the same
     assert out["shadow"] == "difflane-track" and out["steps"] == 3
     assert out["shadow_only_lane_change_steps"] == 0
     assert out["shadow_agreement_at_lane_changes"] in (None, 1.0)
     assert out["shadow_planner_ms"] > 0 and out["shadow_planner_ratio"] > 0
+
+
+def test_a_variant_drives_when_named():
+    parser = ArgumentParser(prog="x")
+    module = _module("agent")
+    module.add_arguments(parser)
+    twin = 'agents.difflane:DiffLaneAgent{"headway_s":0.25,"execute":"track"}'  # plans as difflane-headway does
+    out = module.run(parser.parse_args(["--steps", "3", "--seed", "5000", "--agent", "difflane-headway", "--shadow", twin]))
+    assert out["agent"] == "difflane-headway" and out["shadow"] == twin
+    assert out["shadow_only_lane_change_steps"] == 0 and out["shadow_agreement_at_lane_changes"] in (None, 1.0)

@@ -61,6 +61,7 @@ from lanechange.cli import (
 from lanechange.evaluate import read_results, run_closed_loop, write_report
 from lanechange.metrics import AGGREGATE_KEYS, OPTIMIZER_KEYS
 from lanechange.openloop import OPEN_LOOP_KEYS, open_loop, plans_on_scene_batch
+from lanechange.prediction_quality import prediction_report_lines
 from lanechange.provenance import command_line
 from lanechange.recipes import RECIPES
 from lanechange.report import (
@@ -235,6 +236,7 @@ def render_report(doc: dict[str, Any], reference: str | None = None) -> str:
         for name, err in ol.get("errors", {}).items():
             lines += ["", f"Open loop failed for {name}: {err}"]
         lines += ["", "dipp plans along the lane the expert drove (its reference lane); the others choose their lane."]
+        lines += prediction_report_lines(ol["results"])
 
     lines += ["", "## Table III: closed loop", ""]
     lines += render_table(closed, TABLE_III)

@@ -129,6 +129,9 @@ def test_tables_contain_every_row_and_bold_marks_the_best_cell(report):
     assert [r[0] for r in table2] == ["dipp", "difflane", "il", "il-opt"]  # the rows that plan on a Scene batch
     assert "Not in Table II (no plan on a Scene batch): idm" in md
     assert set(doc["open_loop"]["results"]["difflane"]["aggregate"]) >= {"plan_err_1s", "plan_err_5s", "collision_rate"}
+    predictions = [r for r in _table(md, "Predictions against constant velocity") if r[0] != "agent"]
+    assert sorted({r[0] for r in predictions}) == ["difflane", "dipp", "il-opt"]  # il's own plan reads no predictions
+    assert {r[1] for r in predictions} == {"all", "lane"}
     table4 = _table(md, "Table IV")
     assert {r[0] for r in table4} == {"dipp", "difflane", "il-opt"}
     table5 = _table(md, "Table V")  # the w_eq row, equal to difflane by construction, is not run but shown with the reason

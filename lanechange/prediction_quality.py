@@ -1,8 +1,10 @@
 """How close the neighbours' futures that a planner reads are to what the neighbours did.
 
-Per sample of a dataset with ground-truth futures, the displacement errors (ADE: the mean over a
-neighbour's valid future steps; FDE: at its last valid step; each averaged over the sample's
-neighbours) of two predictions of the same neighbours:
+Per sample of a dataset with ground-truth futures, the errors of two predictions of the same
+neighbours, each averaged over the sample's neighbours: ADE (the mean displacement over a
+neighbour's valid future steps), FDE (the displacement at its last valid step) and x bias (the
+signed longitudinal error at that step, predicted minus true in the ego frame: negative where the
+prediction ends behind the vehicle, i.e. too slow). The two predictions:
 
 * ``predicted``: the futures the agent hands its planner (difflane: the predictor's most likely
   future, anchored; the constant-velocity variant: constant velocity);
@@ -38,7 +40,7 @@ GROUPS = {
     "all": "every present neighbour with a ground-truth future",
     "lane": "the planner's lane vehicles: each lane's leader within reach, the vehicle approaching from behind in each adjacent lane",
 }
-ERRORS = ("ade", "fde")
+ERRORS = ("ade", "fde", "x_bias")
 
 
 def lane_vehicles(ctx: PlannerContext, neighbours: int) -> torch.Tensor:
@@ -52,18 +54,20 @@ def lane_vehicles(ctx: PlannerContext, neighbours: int) -> torch.Tensor:
 
 
 def sample_errors(predictions: torch.Tensor, scene: Scene, select: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Per sample (B,): ``ade`` and ``fde`` of ``predictions`` (B, N, T, >=2) against the scene's
+    """Per sample (B,): ``ade``, ``fde`` and ``x_bias`` of ``predictions`` (B, N, T, >=2) against the scene's
     neighbour futures, averaged over the neighbours in ``select`` (B, N) that have a valid future
     step within T; NaN where there is none."""
     steps = min(predictions.shape[2], scene.neighbor_future.shape[2])
     truth = scene.neighbor_future[:, :, :steps, :2].to(predictions.dtype)
     valid = scene.neighbor_future_mask[:, :, :steps] & scene.neighbor_mask[..., None]
-    err = torch.linalg.vector_norm(predictions[:, :, :steps, :2] - truth, dim=-1)  # (B, N, T)
+    diff = predictions[:, :, :steps, :2] - truth
+    err = torch.linalg.vector_norm(diff, dim=-1)  # (B, N, T)
     mask = valid.to(err.dtype)
     counted = (select & valid.any(-1)).to(err.dtype)  # (B, N)
     n = counted.sum(-1)
     out = {}
-    for name, per_agent in (("ade", agent_ade(err, mask)), ("fde", agent_fde(err, mask))):
+    per_agent_errors = {"ade": agent_ade(err, mask), "fde": agent_fde(err, mask), "x_bias": agent_fde(diff[..., 0], mask)}
+    for name, per_agent in per_agent_errors.items():
         total = (per_agent * counted).sum(-1)
         out[name] = torch.where(n > 0, total / n.clamp(min=1.0), torch.full_like(total, float("nan")))
     return out
@@ -124,10 +128,12 @@ def prediction_report_lines(results: dict[str, Any]) -> list[str]:
         "Displacement errors (m) of the neighbours' futures the agent's planner reads, against the ground truth, "
         "and of constant velocity from the same current states; the difference (the agent's minus constant "
         "velocity's; negative: the agent's are closer) is paired sample by sample, **bold** with † where its 95% "
-        "interval excludes 0. Neighbours: " + "; ".join(f"`{k}` {v}" for k, v in GROUPS.items()) + ".",
+        "interval excludes 0. x bias: the signed longitudinal error at the last valid step (predicted minus true; "
+        "negative: the prediction ends behind the vehicle). Neighbours: " + "; ".join(f"`{k}` {v}" for k, v in GROUPS.items()) + ".",
         "",
-        "| agent | neighbours | samples | ADE | constant-velocity ADE | ADE difference | FDE | constant-velocity FDE | FDE difference |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| agent | neighbours | samples | ADE | constant-velocity ADE | ADE difference | FDE | constant-velocity FDE | FDE difference "
+        "| x bias | constant-velocity x bias | x bias difference |",
+        "|---" * 12 + "|",
     ]
     for name, p in agents.items():
         for group in GROUPS:

@@ -50,6 +50,18 @@ def test_errors_are_the_mean_displacement_and_the_lane_group_is_the_planners_lea
     assert math.isclose(float(e["cv_lane_fde"]), 1.5, rel_tol=1e-6)
 
 
+def test_x_bias_is_signed_negative_where_the_prediction_falls_behind():
+    scene = scene_with_futures([(25.0, 0.0, 15.0), (-12.0, 4.0, 24.0)])
+    cv = constant_velocity_prediction(scene, steps=50)
+    slow = cv.clone()
+    slow[0, 0, :, 0] -= torch.linspace(0.1, 5.0, 50)  # the leader predicted 5 m short at the last step
+    slow[0, 1, :, 0] += 1.0  # the follower 1 m ahead at every step
+    e = prediction_errors(slow, scene)
+    assert math.isclose(float(e["predicted_lane_x_bias"]), (-5.0 + 1.0) / 2, rel_tol=1e-5)
+    assert math.isclose(float(e["predicted_lane_fde"]), (5.0 + 1.0) / 2, rel_tol=1e-5)
+    assert float(e["cv_lane_x_bias"]) == 0.0
+
+
 def test_a_sample_without_lane_vehicles_has_no_lane_value_and_is_left_out():
     alone = scene_with_futures([(-10.0, 0.0, 20.0)], truth_shift=(1.0,))  # only a vehicle behind in the ego's lane
     e = prediction_errors(constant_velocity_prediction(alone, steps=50), alone)
@@ -60,7 +72,7 @@ def test_a_sample_without_lane_vehicles_has_no_lane_value_and_is_left_out():
 
 
 def test_paired_difference_is_predicted_minus_constant_velocity_over_the_same_samples():
-    per_sample = {f"{s}_{g}_{m}": [] for s in ("predicted", "cv") for g in ("all", "lane") for m in ("ade", "fde")}
+    per_sample = {f"{s}_{g}_{m}": [] for s in ("predicted", "cv") for g in ("all", "lane") for m in ("ade", "fde", "x_bias")}
     for k in per_sample:
         per_sample[k] = [1.0, 2.0, 3.0, float("nan")] if k.startswith("predicted") else [2.0, 2.5, 4.0, 1.0]
     out = prediction_results(per_sample)["all_ade"]

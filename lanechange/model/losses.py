@@ -151,8 +151,8 @@ def agent_ade(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def agent_fde(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Each agent's displacement error at its last valid step: (..., T) -> (...,); the first step's
-    for an agent with none."""
+    """Each agent's ``err`` (a displacement, or any per-step error) at its last valid step: (..., T)
+    -> (...,); the first step's for an agent with none."""
     steps = torch.arange(mask.shape[-1], device=mask.device).expand_as(mask)
     last = torch.where(mask > 0, steps, torch.zeros_like(steps)).amax(dim=-1, keepdim=True)
     return torch.gather(err, -1, last).squeeze(-1)

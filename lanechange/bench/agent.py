@@ -11,7 +11,8 @@ instead (e.g. ``difflane-headway``).
 ``--shadow AGENT`` (a variant of difflane, e.g. ``difflane-single-start``) acts on the same states
 as the agent, which drives: both are timed at every step, in alternating order, and the report adds
 the shadow's step and planner times, the median of the per-step planner-time ratios, and how often
-the shadow's executed decision equals the agent's at the steps where the agent's is a lane change.
+the shadow's executed decision equals the agent's at the steps where the agent's is a lane change,
+at that step and within 1 s of it.
 """
 
 from __future__ import annotations
@@ -138,6 +139,19 @@ def decision_agreement_at_lane_changes(driver: list[int], shadow: list[int]) -> 
     }
 
 
+def agreement_within(driver: list[int], shadow: list[int], episodes: list[int], window: int) -> float | None:
+    """The share of the driver's lane-change steps (alpha != 0) at which the shadow decides the same
+    change at some step of the same episode at most ``window`` steps before or after; None without
+    a lane-change step."""
+    hits = []
+    for i, alpha in enumerate(driver):
+        if alpha == 0:
+            continue
+        near = range(max(0, i - window), min(len(driver), i + window + 1))
+        hits.append(any(shadow[j] == alpha and episodes[j] == episodes[i] for j in near))
+    return round(sum(hits) / len(hits), 4) if hits else None
+
+
 def run(args: argparse.Namespace) -> dict:
     import torch
 
@@ -158,10 +172,11 @@ def run(args: argparse.Namespace) -> dict:
     timed = [(agent, ""), (shadow, "shadow_")] if shadow is not None else [(agent, "")]  # (agent, key prefix)
     sync = torch.cuda.synchronize if device.type == "cuda" else lambda: None
     obs, _ = env.reset(seed=args.seed)
+    per_second = int(env.unwrapped.config["policy_frequency"])  # policy steps in 1 s
     for who, _ in timed:
         who.reset(env)
     times: dict[str, list[float]] = {key: [] for key in ("step", "predictor", "planner", "shadow_step", "shadow_planner")}
-    iterations, decisions, shadow_decisions = [], [], []
+    iterations, decisions, shadow_decisions, episode_of_step = [], [], [], []
     episode = 0
     for i in range(args.steps):
         order = timed if i % 2 == 0 else timed[::-1]
@@ -193,6 +208,7 @@ def run(args: argparse.Namespace) -> dict:
         if shadow is not None:
             decisions.append(agent.solves[-1].alpha)
             shadow_decisions.append(shadow.solves[-1].alpha)
+            episode_of_step.append(episode)
         obs, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             episode += 1
@@ -220,6 +236,7 @@ def run(args: argparse.Namespace) -> dict:
                 "shadow_planner_ratio": round(statistics.median(ratios), 3),
                 "episodes": episode + 1,
                 **decision_agreement_at_lane_changes(decisions, shadow_decisions),
+                "shadow_agreement_within_1s": agreement_within(decisions, shadow_decisions, episode_of_step, per_second),
             }
         )
     return out

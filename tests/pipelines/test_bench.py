@@ -149,6 +149,20 @@ def test_a_shadow_spec_that_builds_no_difflane_agent_is_refused_in_one_line():
         module.run(args)
 
 
+def test_agreement_within_a_window_counts_the_same_change_nearby_in_the_same_episode():
+    from lanechange.bench.agent import agreement_within
+
+    driver = [0, -1, -1, 0, 0, 1, 0, 1]
+    shadow = [0, 0, 0, -1, 0, 0, 1, 0]
+    episodes = [0, 0, 0, 0, 0, 0, 1, 1]
+    # steps 1, 2: the shadow's left at step 3 is within 2 steps of both; step 5: its right at 6 is in the next episode;
+    # step 7: the right at 6 is one step away in its episode
+    assert agreement_within(driver, shadow, episodes, window=2) == 0.75
+    assert agreement_within(driver, shadow, episodes, window=1) == 0.5  # step 1 is 2 steps from 3
+    assert agreement_within(driver, shadow, episodes, window=0) == 0.0
+    assert agreement_within([0, 0], [1, 1], [0, 0], window=5) is None
+
+
 def test_shadow_agreement_counts_the_drivers_lane_change_steps():
     from lanechange.bench.agent import decision_agreement_at_lane_changes
 
@@ -235,6 +249,7 @@ def test_a_shadow_acts_on_the_drivers_states_and_is_timed_beside_it():
     assert out["shadow_only_lane_change_steps"] == 0
     assert out["shadow_agreement_at_lane_changes"] in (None, 1.0)
     assert out["shadow_planner_ms"] > 0 and out["shadow_planner_ratio"] > 0
+    assert out["shadow_agreement_within_1s"] in (None, 1.0)
 
 
 def test_a_variant_drives_when_named():

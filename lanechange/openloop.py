@@ -21,7 +21,7 @@ proposal (its argmax, before optimization) and the optimized decision, each agai
 ``DECISION_LABELS`` (lanechange.metrics.decision_scores: confusion matrix, per-class recall and
 precision, balanced accuracy), and the optimized decision against the head's.
 :func:`decision_report_lines` renders them for the report. For agents that predict the neighbours
-(difflane, its variants, dipp) it also scores those predictions against constant velocity, under
+(difflane, its variants, dipp, il-opt) it also scores those predictions against constant velocity, under
 ``"prediction"`` (lanechange.prediction_quality).
 """
 
@@ -162,8 +162,8 @@ def head_decisions(agent, plan) -> torch.Tensor | None:
 
 def planner_predictions(agent, scene: Scene) -> torch.Tensor | None:
     """(B, N, T, 3) the neighbours' futures that ``agent``'s planner reads for ``scene`` (on the
-    scene's device), or None for an agent without predictions (il): difflane, its variants and dipp
-    give them from their ``predict``."""
+    scene's device), or None for an agent without predictions (il): difflane, its variants, dipp
+    and il-opt give them from their ``predict``."""
     from agents.difflane import DiffLaneAgent
 
     if not isinstance(agent, DiffLaneAgent):

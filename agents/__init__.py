@@ -57,7 +57,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 }
 
 # the collision margin's time headway of the -headway variants (PlannerGeometry.headway_s; not in the
-# paper), chosen on tuning seeds (docs/experiments.md)
+# paper; why this value: docs/experiments.md)
 HEADWAY_S = 0.25
 
 # the variants of models/difflane-small-teacher.pt (the shipped model, its decision head retrained on

@@ -333,8 +333,12 @@ class DiffLaneAgent:
 
     def plan_batch(self, batch: Batch) -> PlanResult:
         """The plan (a PlanResult) for a data Batch, open loop."""
-        result, _, _ = self.plan(batch.scene)
-        return result
+        return self.plan_batch_with_predictions(batch)[0]
+
+    def plan_batch_with_predictions(self, batch: Batch) -> tuple[PlanResult, torch.Tensor]:
+        """The plan for a data Batch, open loop, and the neighbours' predictions (B, N, T, 3) it read."""
+        result, preds, _ = self.plan(batch.scene)
+        return result, preds
 
     def act(self, env, obs) -> np.ndarray:
         from envs.scene_extraction import scene_from_env

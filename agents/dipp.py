@@ -43,7 +43,7 @@ class DIPPAgent(DiffLaneAgent):
         result, preds, d0 = self.plan_on_lane(scene, torch.tensor([reference], device=scene.lane_mask.device))
         return StepPlan(result, preds, d0, alpha_init=reference, alpha=reference)
 
-    def plan_batch(self, batch: Batch) -> PlanResult:
-        """The plan along the lane the data's expert drove."""
-        result, _, _ = self.plan_on_lane(batch.scene, batch.expert_alpha)
-        return result
+    def plan_batch_with_predictions(self, batch: Batch) -> tuple[PlanResult, torch.Tensor]:
+        """The plan along the lane the data's expert drove, and the predictions it read."""
+        result, preds, _ = self.plan_on_lane(batch.scene, batch.expert_alpha)
+        return result, preds

@@ -160,20 +160,6 @@ def head_decisions(agent, plan) -> torch.Tensor | None:
     return None
 
 
-def planner_predictions(agent, scene: Scene) -> torch.Tensor | None:
-    """(B, N, T, 3) the neighbours' futures that ``agent``'s planner reads for ``scene`` (on the
-    scene's device), or None for an agent without predictions (il): difflane, its variants, dipp
-    and il-opt give them from their ``predict``."""
-    from agents.difflane import DiffLaneAgent
-
-    if not isinstance(agent, DiffLaneAgent):
-        return None
-    head = agent.head_decision  # predict() replaces it; the decision scores already read it
-    preds, _, _ = agent.predict(scene)
-    agent.head_decision = head
-    return preds.to(scene.ego_history.device)
-
-
 def decision_results(decisions: dict[str, list[int]]) -> dict[str, Any]:
     """The ``"decision"`` entry of an agent's open-loop results from its per-sample decisions
     (``predicted``, ``optimized`` and the labels of DECISION_LABELS it holds)."""
@@ -229,14 +215,19 @@ def plans_on_scene_batch(agent) -> bool:
     return hasattr(agent, "plan")
 
 
-def plan_batch(agent, batch):
-    """The agent's plan for a data Batch: its own ``plan_batch`` where it has one (difflane and its
-    variants; dipp plans along the lane the expert drove), else its plan of the batch's scene (il)."""
+def plan_batch(agent, batch) -> tuple[Any, torch.Tensor | None]:
+    """The agent's plan for a data Batch and the neighbours' predictions (B, N, T, 3) its planner read:
+    from its own ``plan_batch_with_predictions`` where it has one (difflane and its variants, il-opt;
+    dipp plans along the lane the expert drove), else its ``plan_batch`` or its plan of the batch's
+    scene (il), with no predictions (None)."""
+    with_predictions = getattr(agent, "plan_batch_with_predictions", None)
+    if with_predictions is not None:
+        return with_predictions(batch)
     own = getattr(agent, "plan_batch", None)
     if own is not None:
-        return own(batch)
+        return own(batch), None
     plan, _, _ = agent.plan(batch.scene)
-    return plan
+    return plan, None
 
 
 def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: int | None = None) -> dict[str, Any]:
@@ -258,7 +249,7 @@ def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: in
         for i, batch in enumerate(progress_bar(iterable=data.batches(batch_size), total=n_batches, desc=f"open loop {name}", unit="batch")):
             if i >= n_batches:
                 break
-            plan = plan_batch(agent, batch)
+            plan, preds = plan_batch(agent, batch)
             m = open_loop_metrics(plan.trajectory, plan.controls, plan.alpha_star, batch.scene, batch.expert_alpha)
             for k, v in m.items():
                 per_sample.setdefault(k, []).extend(v.tolist())
@@ -269,7 +260,6 @@ def open_loop(built: dict[str, Any], data, batch_size: int = 32, max_batches: in
                     labels["teacher"] = batch.teacher_decision
                 for k, v in {"predicted": head, "optimized": plan.alpha_star, **labels}.items():
                     decisions.setdefault(k, []).extend(torch.as_tensor(v).reshape(-1).tolist())
-            preds = planner_predictions(agent, batch.scene)
             if preds is not None:
                 for k, v in prediction_errors(preds, batch.scene).items():
                     predicted.setdefault(k, []).extend(v.tolist())

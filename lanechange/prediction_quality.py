@@ -15,7 +15,8 @@ and the paired difference ``predicted - cv``, sample by sample. Two groups of ne
 
 * ``all``: every present neighbour with a ground-truth future;
 * ``lane``: the vehicles the planner's lane terms read (lanechange.planner.context): each lane's
-  leading vehicle within reach and the vehicle approaching from behind in each adjacent lane.
+  leading vehicle within reach and the vehicle approaching from behind in each adjacent lane,
+  picked on the sample's scene (dipp's plan sees the expert's lane only; its group is the same).
 
 A sample without a neighbour of a group has no value for that group (NaN, left out of the means).
 :func:`prediction_results` aggregates them with bootstrap intervals; :func:`prediction_report_lines`

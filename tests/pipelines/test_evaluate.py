@@ -253,7 +253,7 @@ def test_open_loop_aggregates_are_the_plain_per_sample_summary(monkeypatch):
             return iter(batches)
 
     plan = SimpleNamespace(trajectory=None, controls=None, alpha_star=None)
-    monkeypatch.setattr(ol, "plan_batch", lambda agent, batch: plan)
+    monkeypatch.setattr(ol, "plan_batch", lambda agent, batch: (plan, None))  # no predictions
     monkeypatch.setattr(ol, "open_loop_metrics", lambda *a: {"plan_err_1s": a[-1], "collision": (a[-1] > 1.5).float()})
     agg = ol.open_loop({"a": object()}, Data(), batch_size=2)["a"]["aggregate"]
     assert agg["plan_err_1s"] == summary([1.0, 2.0, 6.0]) and agg["plan_err_1s"]["mean"] == 3.0

@@ -50,10 +50,12 @@ models: setup
 		--seed 0 --threads 1 --decision-label teacher --train-only decision-head --init-from models/difflane-small.pt \
 		--export models/difflane-small-teacher.pt
 
-# The baselines' models: Vanilla IL (il, il-opt) on the same data, and PPO.
+# The baselines' models: Vanilla IL (il, il-opt) and DIPP (dipp) on the same data, and PPO.
 models-baselines: setup
 	$(PY) -m lanechange.train --config small --data data/synth --out runs/il-small --epochs 5 --imitation-only \
 		--seed 0 --threads 1 --export models/il-small.pt
+	$(PY) -m lanechange.train --config small --data data/synth --out runs/dipp-small --epochs $(EPOCHS) --pretrain-epochs $(PRETRAIN_EPOCHS) \
+		--seed 0 --threads 1 --planner dipp --export models/dipp-small.pt
 	$(PY) -m lanechange.train_ppo --scenario mixed --timesteps 400000 --out runs/ppo --envs 2 --seed 0 --export models/ppo.zip
 
 clean:

@@ -48,6 +48,12 @@ def _dipp(checkpoint: str | Path | None = None, device: Device = "cpu") -> Agent
     return DIPPAgent(checkpoint, device=device)
 
 
+def _reference_lane(checkpoint: str | Path | None = None, device: Device = "cpu") -> Agent:
+    from agents.dipp import ReferenceLaneAgent
+
+    return ReferenceLaneAgent(checkpoint, device=device)
+
+
 # the paper's ablations: variant suffix -> the DiffLaneAgent arguments it changes
 ABLATIONS: dict[str, dict[str, Any]] = {
     "no-decision-init": {"decision_init": False},
@@ -95,7 +101,8 @@ AGENTS: dict[str, Callable[..., Agent]] = {
     # the model whose decision head learned the teacher's labels: one start per lane, and one start
     # from the predicted decision with difflane's beta 1; each also from lane keeping
     **{name: _difflane(teacher=True, name=name, **change) for name, change in TEACHER_VARIANTS.items()},
-    "dipp": _dipp,  # one reference lane
+    "dipp": _dipp,  # DIPP's objective and its own model, along the expert's lane
+    "difflane-reference-lane": _reference_lane,  # difflane's model and objective along the expert's lane
     "difflane-wbi1-weq1000": _difflane(constraint_weights={"binary": 1.0, "equality": 1000.0}, name="difflane-wbi1-weq1000"),
     "difflane-wbi10-weq100": _difflane(constraint_weights={"binary": 10.0, "equality": 100.0}, name="difflane-wbi10-weq100"),
     # not in the paper: pure pursuit of the planned path instead of the first control

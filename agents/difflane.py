@@ -11,7 +11,8 @@ docs/design-notes.md, section agents/difflane.py):
                          step's acceptance test keep each step from raising the cost.
 Both are fields of :class:`DiffLaneSettings`, whose defaults are the registered ``difflane``.
 ``difflane-single-start`` is the paper's own setting (one start, beta 0.5), for comparison.
-The DIPP baseline (one reference lane, no decision variables) is the subclass agents.dipp.DIPPAgent.
+The DIPP baseline (DIPP's objective and model, one reference lane, no decision variables) and
+difflane along that reference lane are the subclasses of agents.dipp.
 
 Variants (the paper's ablations and baselines share this loop):
     decision_init=False  the optimizer starts from lane keeping instead of the predicted decision
@@ -238,11 +239,12 @@ class DiffLaneAgent:
         if not path.exists():
             raise FileNotFoundError(f"no difflane checkpoint at {path}; {recipes.how_to_make(recipes.model_recipe(path))}")
         self.model, self.weights = model_from_checkpoint(load_checkpoint(path), source=path)
+        objective = self.weights.objective
         if fixed_weights:
-            self.weights = PlannerWeights(learnable=False)
+            self.weights = PlannerWeights(learnable=False, objective=objective)
         if constraint_weights:
             learned = {k: float(v.detach()) for k, v in self.weights.values().items() if k in self.weights.soft_names}
-            self.weights = PlannerWeights(soft=learned, hard=constraint_weights, learnable=False)
+            self.weights = PlannerWeights(soft=learned, hard=constraint_weights, learnable=False, objective=objective)
         if not (isinstance(headway_s, (int, float)) and 0.0 <= headway_s < float("inf")):
             raise ValueError(f"headway_s must be a finite number of seconds >= 0, got {headway_s!r}")
         if headway_s:

@@ -95,6 +95,17 @@ RECIPES: dict[str, Recipe] = {
             needs=("data",),
         ),
         Recipe(
+            "dipp-small",
+            "lanechange.train",
+            _args(
+                f"--config small --data data/synth --out runs/dipp-small --epochs {EPOCHS} --pretrain-epochs {PRETRAIN_EPOCHS} "
+                "--seed 0 --threads 1 --planner dipp --export models/dipp-small.pt"
+            ),
+            makes="models/dipp-small.pt",
+            target="models-baselines",
+            needs=("data",),
+        ),
+        Recipe(
             "ppo",
             "lanechange.train_ppo",
             _args("--scenario mixed --timesteps 400000 --out runs/ppo --envs 2 --seed 0 --export models/ppo.zip"),

@@ -53,6 +53,11 @@ model for fine-tuning on WOMD: its model and cost weights only (its config must 
 with a new optimizer state and schedule; the provenance records the parent checkpoint and its data
 hash beside this run's data. With ``--resume`` the run's own checkpoint is loaded instead.
 
+``--planner dipp`` trains the DIPP baseline as DIPP trains it: the same predictor, jointly with
+DIPP's objective (lanechange.planner.terms.dipp) planning along the lane the expert drove, the
+imitation loss on (x, y, heading) plus the last step's (DIPP's), and no decision loss; the
+checkpoint records the planner (``planner``), so its cost weights load as DIPP's.
+
 ``--train-only decision-head`` (with ``--init-from``) retrains the decision head alone: every other
 parameter of the model and the cost weights are frozen (and the frozen layers run without dropout),
 each epoch minimises the decision loss of the most likely future's logits (the one the agent
@@ -103,16 +108,19 @@ from lanechange.model.checkpoint import (
     load_cost_weights,
     load_into,
     model_from_checkpoint,
+    planner_of,
     save_checkpoint,
 )
 from lanechange.model.losses import ade_fde, decision_loss, inverse_frequency_weights, prediction_loss, score_loss
 from lanechange.openloop import HORIZONS_S
-from lanechange.planner import PlannerContext, PlannerWeights, decision_from_b, objective_residuals, solve
+from lanechange.planner import OBJECTIVES, PlannerContext, PlannerWeights, decision_from_b, solve
 from lanechange.provenance import run_provenance
+from lanechange.scene import Scene, only_lane
 from lanechange.training_config import (
     CLASS_WEIGHTINGS,
     DECISION_LABELS,
     DEFAULTS,
+    PLANNERS,
     TRAINED_PARTS,
     LossWeights,
     TrainSettings,
@@ -185,8 +193,22 @@ def planning_loss(plan, scene, predictions, weights: PlannerWeights) -> torch.Te
     predictions) toward plans of low cost, while the weights learn from the imitation loss.
     """
     fixed = {k: v.detach() for k, v in weights.values().items()}
-    r = objective_residuals(plan.controls, plan.decisions, PlannerContext.from_scene(scene, predictions), fixed)
+    context = PlannerContext.from_scene(scene, predictions)
+    r = weights.objective.objective_residuals(plan.controls, plan.decisions, context, fixed)
     return (r**2).sum(-1).mean() / r.shape[-1]
+
+
+def planning_scene(batch: Batch, planner: str) -> Scene:
+    """The scene the optimizer plans on: the batch's (difflane: it chooses among the lanes), or with
+    the lane the expert drove as its only lane (dipp: DIPP's route, given)."""
+    return batch.scene if planner == "difflane" else only_lane(batch.scene, batch.expert_alpha)
+
+
+def route_imitation_loss(trajectory: torch.Tensor, expert: torch.Tensor) -> torch.Tensor:
+    """DIPP's imitation loss: smooth L1 of the plan's (x, y, heading) to the expert's, plus the same
+    at the last step."""
+    plan, target = trajectory[..., :3], expert[..., :3]
+    return F.smooth_l1_loss(plan, target) + F.smooth_l1_loss(plan[:, -1], target[:, -1])
 
 
 def joint_step(
@@ -197,10 +219,13 @@ def joint_step(
     imitation_only: bool = False,
     loss_weights: LossWeights = DEFAULTS.loss_weights,
     decision: DecisionTarget | None = None,
+    planner: str = "difflane",
 ) -> tuple[StepLosses, dict]:
     """Losses of one batch, summed with ``loss_weights``; in joint mode also the plan (for metrics).
     ``imitation_only`` is the Vanilla-IL baseline: prediction + score + the decision's cross-entropy
-    to the expert's. ``decision`` sets the decision loss's target and weighting (default: :class:`DecisionTarget`())."""
+    to the expert's. ``decision`` sets the decision loss's target and weighting (default: :class:`DecisionTarget`()).
+    ``planner="dipp"`` (``weights`` of DIPP's objective) plans along the expert's lane
+    (:func:`planning_scene`), with DIPP's imitation loss (:func:`route_imitation_loss`) and no decision loss."""
     decision = decision if decision is not None else DecisionTarget()
     scene = batch.scene
     out = model(scene)
@@ -213,10 +238,14 @@ def joint_step(
     elif not pretrain:
         ml = out.most_likely()
         preds = ml.neighbor_futures
-        plan = solve(scene, preds, ml.ego_controls, ml.decision_probs, weights, mode="train")
-        parts["decision"] = decision.loss(ml.decision_logits, batch, plan.alpha_star.detach())
-        parts["imitation"] = F.smooth_l1_loss(plan.trajectory[..., :2], scene.ego_future[..., :2])
-        parts["planning"] = planning_loss(plan, scene, preds, weights)
+        plan_scene = planning_scene(batch, planner)
+        plan = solve(plan_scene, preds, ml.ego_controls, ml.decision_probs, weights, mode="train")
+        if planner == "difflane":
+            parts["decision"] = decision.loss(ml.decision_logits, batch, plan.alpha_star.detach())
+            parts["imitation"] = F.smooth_l1_loss(plan.trajectory[..., :2], scene.ego_future[..., :2])
+        else:
+            parts["imitation"] = route_imitation_loss(plan.trajectory, scene.ego_future)
+        parts["planning"] = planning_loss(plan, plan_scene, preds, weights)
         info["plan"] = plan
     lambdas = loss_weights.as_dict()
     total = sum(lambdas[k] * v for k, v in parts.items())
@@ -259,11 +288,12 @@ def validate(
     max_batches: int | None = None,
     device: torch.device | None = None,
     label: str = "expert",
+    planner: str = "difflane",
 ) -> dict[str, float]:
     """ADE/FDE of the most likely future, planning error at 1/3/5 s of the optimized plan
     (inference mode), decision accuracy of alpha* against the expert (and, for another ``label``,
-    of alpha* and the initial decision against it), convergence; the batches moved to ``device``
-    where one is given."""
+    of alpha* and the initial decision against it; not for ``planner="dipp"``, whose lane is the
+    expert's), convergence; the batches moved to ``device`` where one is given."""
     model.eval()
     sums: dict[str, float] = {}
     n = 0
@@ -277,18 +307,19 @@ def validate(
         metrics = {k: v for k, v in ade_fde(out, scene).items() if not k.endswith("_count")}
         ml = out.most_likely()
         d0 = ml.decision_probs
-        plan = solve(scene, ml.neighbor_futures, ml.ego_controls, d0, weights, mode="infer")
+        plan = solve(planning_scene(batch, planner), ml.neighbor_futures, ml.ego_controls, d0, weights, mode="infer")
         err = torch.linalg.vector_norm(plan.trajectory[..., :2] - scene.ego_future[..., :2], dim=-1)
         b = len(batch.expert_alpha)
         for h in HORIZONS_S:
             metrics[f"plan_err_{h:g}s"] = float(err[:, int(round(h / 0.1)) - 1].mean())
-        metrics["decision_acc"] = float((plan.alpha_star == batch.expert_alpha).float().mean())
-        metrics["init_decision_acc"] = float((decision_from_b(d0) == batch.expert_alpha).float().mean())
-        if label != "expert":
-            target = batch.decision(label)
-            metrics[f"decision_acc_{label}"] = float((plan.alpha_star == target).float().mean())
-            metrics[f"init_decision_acc_{label}"] = float((decision_from_b(d0) == target).float().mean())
         metrics["convergence"] = float(plan.converged.float().mean())
+        if planner == "difflane":
+            metrics["decision_acc"] = float((plan.alpha_star == batch.expert_alpha).float().mean())
+            metrics["init_decision_acc"] = float((decision_from_b(d0) == batch.expert_alpha).float().mean())
+            if label != "expert":
+                target = batch.decision(label)
+                metrics[f"decision_acc_{label}"] = float((plan.alpha_star == target).float().mean())
+                metrics[f"init_decision_acc_{label}"] = float((decision_from_b(d0) == target).float().mean())
         for k, v in metrics.items():
             sums[k] = sums.get(k, 0.0) + float(v) * b
         n += b
@@ -426,6 +457,7 @@ def build_parser() -> ArgumentParser:
     add_setting(p, "decision_class_weights", choices=list(CLASS_WEIGHTINGS))
     add_setting(p, "decision_focal_gamma", type=focal_gamma)
     add_setting(p, "train_only", choices=list(TRAINED_PARTS))
+    add_setting(p, "planner", choices=list(PLANNERS))
     p.add_argument("--init-from", default=None, help="start from this checkpoint's model and cost weights (fine-tuning; new optimizer)")
     p.add_argument("--export", default=None, help="at the end, copy the checkpoint here with a provenance .json beside it")
     return p
@@ -439,6 +471,20 @@ def check_trained_part(settings: TrainSettings, args: argparse.Namespace) -> Non
         raise UsageError(f"--train-only {settings.train_only} and --imitation-only exclude each other (the baseline trains every part)")
     if not args.init_from and not args.resume:
         raise UsageError(f"--train-only {settings.train_only} needs --init-from CHECKPOINT: the model whose decision head it retrains")
+
+
+def check_planner(settings: TrainSettings, parent: dict | None, source: str | None) -> None:
+    """Refuse ``--planner dipp`` where no optimizer is trained, and a parent model of another planner."""
+    if settings.planner == DEFAULTS.planner and parent is None:
+        return
+    if settings.planner != DEFAULTS.planner and (settings.imitation_only or settings.train_only != "all"):
+        other = "--imitation-only" if settings.imitation_only else f"--train-only {settings.train_only}"
+        raise UsageError(f"--planner {settings.planner} and {other} exclude each other: {other} trains no optimizer")
+    if parent is not None and planner_of(parent) != settings.planner:
+        raise UsageError(
+            f"--init-from {source} holds cost weights of the {planner_of(parent)} planner, not of --planner {settings.planner}; "
+            f"pass --planner {planner_of(parent)} or start from a {settings.planner} model"
+        )
 
 
 def check_stream_settings(settings: TrainSettings) -> None:
@@ -582,10 +628,11 @@ def train(args: argparse.Namespace, argv: list[str] | None, world: World, device
     ckpt_path = out / "checkpoint.pt"
     config = CONFIGS[args.config]
     parent = load_checkpoint(args.init_from) if args.init_from else None
+    check_planner(settings, parent, args.init_from)
 
     torch.manual_seed(settings.seed)
     model = Predictor(config)
-    weights = PlannerWeights()
+    weights = PlannerWeights(objective=OBJECTIVES[settings.planner])
     if parent is not None and not args.resume:
         init_model, init_weights = model_from_checkpoint(parent, expect=config, source=args.init_from)
         model.load_state_dict(init_model.state_dict())
@@ -653,7 +700,9 @@ def train(args: argparse.Namespace, argv: list[str] | None, world: World, device
                 break
             batch = batch.to(device)
             if settings.train_only == "all":
-                losses, _ = joint_step(model, weights, batch, pretrain, settings.imitation_only, settings.loss_weights, decision)
+                losses, _ = joint_step(
+                    model, weights, batch, pretrain, settings.imitation_only, settings.loss_weights, decision, settings.planner
+                )
             else:
                 losses = decision_head_step(model, batch, decision, settings.loss_weights)
             reported = mean_losses(losses, world)
@@ -684,7 +733,9 @@ def train(args: argparse.Namespace, argv: list[str] | None, world: World, device
             continue
         train_metrics = {f"train/{k}": v / max(n_batches, 1) for k, v in sums.items()}
         val_device = None if device.type == "cpu" else device
-        val = validate(model, weights, val_data, settings.batch_size, settings.max_val_batches, val_device, settings.decision_label)
+        val = validate(
+            model, weights, val_data, settings.batch_size, settings.max_val_batches, val_device, settings.decision_label, settings.planner
+        )
         val_metrics = {f"val/{k}": v for k, v in val.items()}
         w = {f"weights/{k}": float(v.detach()) for k, v in weights.values().items() if k in weights.soft_names}
         record = {
@@ -716,6 +767,7 @@ def train(args: argparse.Namespace, argv: list[str] | None, world: World, device
             "settings": {**settings.resume_identity(), "epochs": settings.epochs},
             "history": history,
             "meta": meta,
+            "planner": settings.planner,
         }
         save_checkpoint(ckpt_path, state if device.type == "cpu" else on_cpu(state))
         (out / "history.json").write_text(json.dumps({"meta": meta, "history": history}, indent=1))

@@ -20,6 +20,7 @@ DEFAULTED = "defaulted"  # a field's ``resume``: compared on --resume, stored on
 DECISION_LABELS = ("expert", "teacher", "first_change")  # lanechange.data.DECISION_LABELS
 CLASS_WEIGHTINGS = ("none", "balanced")
 TRAINED_PARTS = ("all", "decision-head")
+PLANNERS = ("difflane", "dipp")  # lanechange.planner.OBJECTIVES
 
 
 def _doc(text: str, cli: str | None = None, resume: bool | str = False, label: str | None = None) -> dict[str, Any]:
@@ -119,6 +120,15 @@ class TrainSettings:
             DEFAULTED,
         ),
     )
+    planner: str = field(
+        default="difflane",
+        metadata=_doc(
+            "the optimizer trained with the predictor: difflane (the paper's objective, its lane decision) or dipp "
+            "(DIPP's objective along the expert's lane, no decision loss; lanechange.planner.terms.dipp)",
+            "--planner",
+            DEFAULTED,
+        ),
+    )
     lr_floor: float = field(default=0.1, metadata=_doc("the cosine schedule's last learning rate, as a fraction of lr"))
     grad_clip: float = field(default=5.0, metadata=_doc("the gradients' total norm is clipped to this"))
     max_skipped_steps: int = field(default=20, metadata=_doc("steps with non-finite gradients an epoch may skip before the run stops"))
@@ -126,8 +136,12 @@ class TrainSettings:
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> TrainSettings:
-        """The settings of parsed lanechange.train arguments (the fields without a flag keep their defaults)."""
-        return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if f.metadata["cli"]})
+        """The settings of parsed lanechange.train arguments (the fields without a flag keep their
+        defaults; ``--planner dipp`` takes DIPP's loss weights, :data:`DIPP_LOSS_WEIGHTS`)."""
+        given = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if f.metadata["cli"]}
+        if given.get("planner") == "dipp":
+            given["loss_weights"] = DIPP_LOSS_WEIGHTS
+        return cls(**given)
 
     def resume_identity(self) -> dict[str, Any]:
         """What ``--resume`` compares with the checkpoint's ``settings``, in the order differences are listed:
@@ -148,6 +162,9 @@ class TrainSettings:
 
 
 DEFAULTS = TrainSettings()
+DIPP_LOSS_WEIGHTS = LossWeights(decision=0.0, planning=1e-3)
+"""DIPP's loss weights: 0.5 prediction + score (its multi-future loss), the plan's imitation, 1e-3 times
+the objective's value per residual; no decision loss (its lane is given)."""
 
 
 def defaulted_fields() -> tuple[str, ...]:

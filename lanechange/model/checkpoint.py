@@ -1,7 +1,8 @@
 """Checkpoint files of the predictor and its cost weights: reading, checking, rebuilding, writing.
 
 A checkpoint is a dict saved with ``torch.save``: the model's and the cost weights' state dicts, the
-predictor config, the epoch, the data hash, the metric history and provenance (``CHECKPOINT_KEYS``);
+predictor config, the epoch, the data hash, the metric history and provenance (``CHECKPOINT_KEYS``),
+and the name of the planner objective the cost weights are of (``planner``; absent: the paper's);
 a run's own checkpoint adds the optimizer state, the torch RNG state and the run's settings
 (``RESUME_KEYS``), which an export drops. Files are read with the weights-only loader
 (:func:`lanechange.tensor_file.load_tensor_file`) and every key, type and tensor is checked before
@@ -20,7 +21,7 @@ import torch
 from lanechange.errors import ModelFileError, UsageError
 from lanechange.model.config import PredictorConfig
 from lanechange.model.predictor import Predictor
-from lanechange.planner import PlannerWeights
+from lanechange.planner import OBJECTIVES, PlannerWeights
 from lanechange.recipes import how_to_make, model_recipe
 from lanechange.tensor_file import first_nonfinite, load_tensor_file
 
@@ -38,6 +39,10 @@ CHECKPOINT_KEYS: dict[str, type] = {
 }
 # keys of a run's own checkpoint only (an export drops the first two); what --resume needs
 RESUME_KEYS: dict[str, type] = {"optimizer": dict, "torch_rng": torch.Tensor, "settings": dict}
+# optional keys: "planner" names the objective the cost weights are of (lanechange.planner.OBJECTIVES);
+# checkpoints without it are of the paper's ("difflane")
+OPTIONAL_KEYS: dict[str, type] = {"planner": str}
+DEFAULT_PLANNER = "difflane"
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
@@ -69,9 +74,11 @@ def check_checkpoint(state: object, source: str | Path) -> dict:
         raise ModelFileError(f"checkpoint {source}: key 'format' is {state['format']!r}; this version reads format {CHECKPOINT_FORMAT}")
     for key, kind in CHECKPOINT_KEYS.items():
         _check_key(state, key, kind, source)
-    for key, kind in RESUME_KEYS.items():
+    for key, kind in {**RESUME_KEYS, **OPTIONAL_KEYS}.items():
         if key in state:
             _check_key(state, key, kind, source)
+    if state.get("planner", DEFAULT_PLANNER) not in OBJECTIVES:
+        raise ModelFileError(f"checkpoint {source}: key 'planner' is {state['planner']!r}; known: {', '.join(OBJECTIVES)}")
     if state["epoch"] < 1 or len(state["history"]) != state["epoch"] or not all(isinstance(h, dict) for h in state["history"]):
         raise ModelFileError(f"checkpoint {source}: key 'history' must hold one record (a dict) per epoch, {state['epoch']} epochs")
     for key in ("model", "weights"):
@@ -124,6 +131,18 @@ def load_into(module: torch.nn.Module, values: dict, key: str, source: str | Pat
         ) from None
 
 
+def planner_of(state: dict) -> str:
+    """The name of the objective a checkpoint's cost weights are of ("difflane" where it names none)."""
+    return state.get("planner", DEFAULT_PLANNER)
+
+
+def cost_weights_of(state: dict, source: str | Path, learnable: bool = True) -> PlannerWeights:
+    """The checkpoint's cost weights, for the objective it names (:func:`planner_of`)."""
+    weights = PlannerWeights(objective=OBJECTIVES[planner_of(state)], learnable=learnable)
+    load_cost_weights(weights, state, source)
+    return weights
+
+
 def load_cost_weights(weights: PlannerWeights, state: dict, source: str | Path) -> None:
     """Load the checkpoint's cost weights into ``weights``; each must come out finite and positive."""
     load_into(weights, state["weights"], "weights", source)
@@ -143,9 +162,8 @@ def model_from_checkpoint(
     if expect is not None and config != expect:
         raise UsageError(f"checkpoint {source} config does not match: " + "; ".join(config.differences(expect)))
     model = Predictor(config)
-    weights = PlannerWeights()
     load_into(model, state["model"], "model", source)
-    load_cost_weights(weights, state, source)
+    weights = cost_weights_of(state, source)
     model.eval()
     return model, weights
 

@@ -11,13 +11,16 @@ Public API::
     ok = within_bounds(plan.controls, ControlBounds())           # (B,) every control inside the bounds
     plan = solve_lane_starts(scene, predictions, u_init, b_init, weights)   # one start per lane, best kept
     alpha = decision_from_b(plan.decisions)                      # (B,) in {-1, 0, 1}
+    weights = PlannerWeights(objective=DIPP_OBJECTIVE)           # DIPP's objective, for only_lane scenes
 """
 
 from .bounds import bound_violation, within_bounds
 from .config import ControlBounds, PlannerGeometry, SolverSettings
 from .context import PlannerContext, PlannerInputError
 from .objective import (
+    DIPP_OBJECTIVE,
     OBJECTIVE,
+    OBJECTIVES,
     RESIDUALS_PER_STEP,
     TERM_NAMES,
     TERM_SLICES,
@@ -26,6 +29,7 @@ from .objective import (
     cost_terms_from_residuals,
     objective_residuals,
     objective_terms,
+    objective_name,
     residuals_from_root,
 )
 from .solver import (
@@ -40,7 +44,9 @@ from .solver import (
 
 __all__ = [
     "ControlBounds",
+    "DIPP_OBJECTIVE",
     "OBJECTIVE",
+    "OBJECTIVES",
     "RESIDUALS_PER_STEP",
     "TERM_NAMES",
     "TERM_SLICES",
@@ -55,6 +61,7 @@ __all__ = [
     "cost_terms_from_residuals",
     "decision_from_b",
     "dense_jacobian",
+    "objective_name",
     "objective_residuals",
     "objective_terms",
     "residuals_from_root",

@@ -122,13 +122,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lanechange.dynamics import rollout
+from lanechange.dynamics import DT, rollout
 
 from .compiled import compile_enabled, compiled
 from .config import PlannerGeometry
 from .context import PlannerContext, PlannerInputError, check_tensor
 from .terms import ALL_LANES, DEFAULT_TERMS, Shared, StepGeometry, Term, Weight
 from .terms.base import SegmentConstants
+from .terms.dipp import DIPP_TERMS
 
 
 # ---------------------------------------------------------------------- layout
@@ -162,12 +163,13 @@ class Objective:
 
     def __init__(self, terms: Iterable[Term]):
         self.terms = tuple(terms)
-        by_kind = {k: [t for t in self.terms if t.kind == k] for k in ("lane", "state", "control", "decision")}
-        if len(by_kind["lane"]) + len(by_kind["state"]) + len(by_kind["control"]) + len(by_kind["decision"]) != len(self.terms):
-            raise ValueError("every term must be a LaneTerm, StateTerm, ControlTerm or DecisionTerm")
+        by_kind = {k: [t for t in self.terms if t.kind == k] for k in ("lane", "state", "control", "rate", "decision")}
+        if sum(len(v) for v in by_kind.values()) != len(self.terms):
+            raise ValueError("every term must be a LaneTerm, StateTerm, ControlTerm, ControlRateTerm or DecisionTerm")
         self.lane_terms = tuple(by_kind["lane"])
         self.state_terms = tuple(by_kind["state"])
         self.control_terms = tuple(by_kind["control"])
+        self.rate_terms = tuple(by_kind["rate"])
         self.decision_terms = tuple(by_kind["decision"])
         weights: list[Weight] = [w for t in self.terms for w in t.weights]
         names = [w.name for w in weights]
@@ -210,7 +212,7 @@ class Objective:
                 else:
                     blocks.append(Block("state", start, n, rows=rows))
             else:
-                group = self.control_terms if t.kind == "control" else self.decision_terms
+                group = {"control": self.control_terms, "rate": self.rate_terms, "decision": self.decision_terms}[t.kind]
                 blocks.append(Block(t.kind, start, n, term=group.index(t)))
             labels += [(r, None) for r in t.rows]
             start += n
@@ -238,7 +240,14 @@ class Objective:
         lane_c = tuple(t.constants(ctx, shared, geometry) for t in self.lane_terms)
         state_c = tuple(t.constants(ctx, shared, geometry) for t in self.state_terms)
         control_c = tuple(t.constants(ctx, shared, geometry) for t in self.control_terms)
+        rate_c = tuple(t.constants(ctx, shared, geometry) for t in self.rate_terms)
         decision_c = tuple(t.constants(ctx, shared, geometry) for t in self.decision_terms)
+        control_diag = torch.diag_embed(self._control_weights2(control_c, dtype, dev).repeat(T))
+        w_rate2 = rate_hessian = None
+        if rate_c:
+            w_rate2 = functools.reduce(torch.add, (w * w for w in rate_c)) / (DT * DT)
+            rate_hessian = torch.kron(_difference_gram(T, dtype, dev), torch.diag(w_rate2))
+            control_diag = control_diag + rate_hessian
         return StepConstants(
             objective=self,
             sw=sw,
@@ -253,8 +262,11 @@ class Objective:
             control=control_c,
             decision=decision_c,
             w_control2=self._control_weights2(control_c, dtype, dev),
-            control_diag=torch.diag_embed(self._control_weights2(control_c, dtype, dev).repeat(T)),
+            control_diag=control_diag,
             state_ones=torch.ones(B, T, self.state_rows, dtype=dtype, device=dev),
+            rate=rate_c,
+            w_rate2=w_rate2,
+            rate_hessian=rate_hessian,
         )
 
     @staticmethod
@@ -342,6 +354,8 @@ class Objective:
                 parts.append(Q if blk.size == self.state_rows else Q[..., blk.rows[0] : blk.rows[-1] + 1])
             elif blk.kind == "control":
                 parts.append(u * self.control_terms[blk.term].weight_vector(sc.sw))
+            elif blk.kind == "rate":
+                parts.append(control_rate(u) * self.rate_terms[blk.term].weight_vector(sc.sw))
             else:
                 parts.append(self.decision_terms[blk.term].residual(s, sc.decision[blk.term]))
         return torch.cat(parts, -1)
@@ -358,7 +372,8 @@ class Objective:
         R, dR = st.R, st.dR
         Jx = torch.zeros(B, T, m, 4, dtype=dtype, device=dev)
         Js = torch.zeros(B, T, m, 3, dtype=dtype, device=dev)
-        Ju = torch.zeros(m, 2, dtype=dtype, device=dev)
+        Ju = torch.zeros(T, m, T, 2, dtype=dtype, device=dev)
+        steps = torch.arange(T, device=dev)
         for blk in self.blocks:
             i, n = blk.start, blk.size
             if blk.kind == "lane":
@@ -373,18 +388,29 @@ class Objective:
                 Jx[:, :, i : i + n] = st.dQ[:, :, blk.rows[0] : blk.rows[-1] + 1]
             elif blk.kind == "control":
                 w = sc.control[blk.term]
-                Ju[i, 0] = w[0]
-                Ju[i + 1, 1] = w[1]
+                Ju[steps, i, steps, 0] = w[0]
+                Ju[steps, i + 1, steps, 1] = w[1]
+            elif blk.kind == "rate":
+                w = sc.rate[blk.term] / DT
+                for c in (0, 1):
+                    Ju[steps[1:], i + c, steps[1:], c] = w[c]
+                    Ju[steps[1:], i + c, steps[:-1], c] = -w[c]
             else:
                 Js[:, :, i : i + n] = self.decision_terms[blk.term].jacobian(s, sc.decision[blk.term])
         return Local(r, Jx, Js, Ju)
 
     def control_cost(self, u: torch.Tensor, sc: StepConstants) -> torch.Tensor:
-        """The control terms' cost (B,)."""
-        return (u * u * sc.w_control2).sum((1, 2))
+        """The control and control-rate terms' cost (B,)."""
+        cost = (u * u * sc.w_control2).sum((1, 2))
+        if sc.w_rate2 is not None:
+            du = torch.diff(u, dim=1)
+            cost = cost + (du * du * sc.w_rate2).sum((1, 2))
+        return cost
 
     def decision_cost(self, b: torch.Tensor, sc: StepConstants) -> torch.Tensor:
-        """The decision terms' cost (B,) as a function of b."""
+        """The decision terms' cost (B,) as a function of b (0 for an objective without decision terms)."""
+        if not self.decision_terms:
+            return torch.zeros(b.shape[0], dtype=b.dtype, device=b.device)
         return functools.reduce(torch.add, (t.cost(b, c) for t, c in zip(self.decision_terms, sc.decision, strict=True)))
 
     # ------------------------------------------------------------------ public pure functions
@@ -406,6 +432,19 @@ class Objective:
         r = r.reshape(r.shape[0], -1, self.residuals_per_step)
         sq = r * r
         return {name: sq[..., idx].sum((1, 2)) for name, idx in self.term_slices.items()}
+
+
+def control_rate(u: torch.Tensor) -> torch.Tensor:
+    """(u(t) - u(t-1)) / dt (B, T, 2), 0 at t = 0: what a control-rate term's rows weight."""
+    return F.pad(torch.diff(u, dim=1), (0, 0, 1, 0)) / DT
+
+
+@functools.lru_cache(maxsize=16)
+def _difference_gram(T: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """D^T D (T, T) of the first difference D ((T - 1) x T): ``|D u|^2 = u^T D^T D u``."""
+    with torch.inference_mode(False):
+        D = torch.diff(torch.eye(T, dtype=dtype, device=device), dim=0)
+        return D.mT @ D
 
 
 def _step_rows(objective: Objective, states: torch.Tensor, sc: StepConstants, jac: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -433,8 +472,11 @@ class StepConstants(NamedTuple):
     control: tuple[torch.Tensor, ...]  # each (2,): w per control
     decision: tuple[Any, ...]
     w_control2: torch.Tensor  # (2,) sum of the control terms' w^2
-    control_diag: torch.Tensor  # (2T, 2T) the control rows' J_u^T J_u
+    control_diag: torch.Tensor  # (2T, 2T) the control and control-rate rows' J_u^T J_u
     state_ones: torch.Tensor  # (B, T, state rows) ones: the weight of the state rows in the normal equations
+    rate: tuple[torch.Tensor, ...] = ()  # each (2,): w per control of a control-rate term
+    w_rate2: torch.Tensor | None = None  # (2,) sum of the control-rate terms' (w / dt)^2; None: no such term
+    rate_hessian: torch.Tensor | None = None  # (2T, 2T) the control-rate rows' J_u^T J_u (in control_diag too)
 
 
 class StepTerms:
@@ -509,8 +551,9 @@ class Local(NamedTuple):
     """Residuals of every step and their analytic derivatives with respect to that step's state
     x(t+1) = (x, y, heading, v) and decision root s(t) = sqrt(b(t)).
 
-    r (B, T, m); Jx (B, T, m, 4); Js (B, T, m, 3); Ju (m, 2) the derivative with respect to u(t),
-    the same for every step (only the control rows depend on u directly).
+    r (B, T, m); Jx (B, T, m, 4); Js (B, T, m, 3); Ju (T, m, T, 2) the derivative of step t's rows with
+    respect to u(j), the same for every batch element (only the control and control-rate rows depend on
+    u directly: on u(t), and the rate rows also on u(t-1)).
     """
 
     r: torch.Tensor
@@ -521,6 +564,18 @@ class Local(NamedTuple):
 
 OBJECTIVE = Objective(DEFAULT_TERMS)
 """The paper's objective (the terms of ``lanechange.planner.terms.DEFAULT_TERMS``)."""
+DIPP_OBJECTIVE = Objective(DIPP_TERMS)
+"""DIPP's objective (:mod:`lanechange.planner.terms.dipp`): one route, no decision variables."""
+OBJECTIVES: dict[str, Objective] = {"difflane": OBJECTIVE, "dipp": DIPP_OBJECTIVE}
+"""The objectives by the name a checkpoint records (``planner``)."""
+
+
+def objective_name(objective: Objective) -> str:
+    """The name :data:`OBJECTIVES` gives ``objective``; ValueError for an unregistered one."""
+    for name, known in OBJECTIVES.items():
+        if known is objective:
+            return name
+    raise ValueError("an objective that is not in OBJECTIVES has no name")
 TERM_NAMES = OBJECTIVE.term_names
 TERM_SLICES = OBJECTIVE.term_slices
 RESIDUALS_PER_STEP = OBJECTIVE.residuals_per_step

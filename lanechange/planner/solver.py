@@ -217,11 +217,11 @@ def normal_equations(factors: tuple[torch.Tensor, torch.Tensor], st: StepTerms, 
     U, V = factors
     T = U.shape[1]
     masks = _upper_ones(T, U.dtype, U.device), *_block_masks(T, U.dtype, U.device)
-    args = (U, V, st.J, st.r, b, u, sc.state_ones, sc.control_diag, sc.w_control2, masks, st.lane_rows)
+    args = (U, V, st.J, st.r, b, u, sc.state_ones, sc.control_diag, sc.w_control2, masks, st.lane_rows, sc.rate_hessian)
     return (compiled(_normal_equations) if compile_enabled() else _normal_equations)(*args)
 
 
-def _normal_equations(U, V, J, r, b, u, state_ones, control_diag, w_control2, masks, lane_rows: int):
+def _normal_equations(U, V, J, r, b, u, state_ones, control_diag, w_control2, masks, lane_rows: int, rate_hessian=None):
     """:func:`normal_equations` from tensors (J (B,T,27,4) the step terms' state Jacobian, r their residuals)."""
     B, T = U.shape[:2]
     upper_ones, upper, strict = masks
@@ -236,6 +236,8 @@ def _normal_equations(U, V, J, r, b, u, state_ones, control_diag, w_control2, ma
     X = Vf.mT @ P.transpose(1, 2).reshape(B, 4, 2 * T)  # block (j, k): V(j)^T C(k) V(k), right for j <= k
     A = X * upper + (X * strict).mT + control_diag  # A is symmetric
     g = (V.mT @ Cc[..., 4:]).reshape(B, 2 * T) + (u * w_control2).reshape(B, 2 * T)
+    if rate_hessian is not None:
+        g = g + u.reshape(B, 2 * T) @ rate_hessian
     return A, g
 
 
@@ -676,7 +678,7 @@ def _solve(ctx: PlannerContext, u: torch.Tensor, b_init: torch.Tensor, weights, 
     objective = objective_of(weights)
     sw = sqrt_weights(weights, ctx.dtype, objective, ctx.x0.device)
     sc = step_constants(ctx, sw, geometry_of(weights).braking_within(settings.bounds), objective)
-    w_bi = sw["binary"] ** 2  # the decision step is exact for the binary term's form
+    w_bi = sw["binary"] ** 2 if "binary" in sw else 0.0  # the decision step is exact for the binary term's form
     al = AugmentedLagrangian.start(sc, settings) if settings.constraints == "augmented-lagrangian" else None
     if al is not None:  # hard constraints: rounds of Gauss-Newton iterations, the multipliers updated after each
         sc = al.constants(sc)
@@ -734,6 +736,6 @@ def dense_jacobian(u: torch.Tensor, s: torch.Tensor, ctx: PlannerContext, weight
     m = objective.residuals_per_step
     Jxu = torch.einsum("btmi,btiju->btmju", loc.Jx, G).reshape(B, T * m, T * 2)
     eyeT = torch.eye(T, dtype=u.dtype, device=u.device)
-    Jdu = (eyeT[:, None, :, None] * loc.Ju[None, :, None, :]).reshape(T * m, T * 2)
+    Jdu = loc.Ju.reshape(T * m, T * 2)
     Jsf = (loc.Js[:, :, :, None, :] * eyeT[None, :, None, :, None]).reshape(B, T * m, T * 3)
     return loc.r.reshape(B, T * m), torch.cat((Jxu + Jdu, Jsf), -1)

@@ -4,7 +4,7 @@ The order fixes the residual layouts (:class:`lanechange.planner.objective.Objec
 them): adding a term is its module plus its entry here. :mod:`.base` says what a term declares.
 """
 
-from .base import ALL_LANES, ControlTerm, DecisionTerm, LaneTerm, Row, Shared, StateTerm, StepGeometry, Term, Weight
+from .base import ALL_LANES, ControlRateTerm, ControlTerm, DecisionTerm, LaneTerm, Row, Shared, StateTerm, StepGeometry, Term, Weight
 from .binary import Binary
 from .collision import Collision
 from .comfort import Comfort
@@ -33,6 +33,7 @@ __all__ = [
     "Binary",
     "Collision",
     "Comfort",
+    "ControlRateTerm",
     "ControlTerm",
     "DecisionTerm",
     "Efficiency",

@@ -3,7 +3,7 @@
 A term is one unit of computation of the objective (:class:`lanechange.planner.objective.Objective`
 composes an ordered list of them). It declares its residual rows per step (:class:`Row`), its
 weights (:class:`Weight`, with the paper's defaults), prepares once per solve the constants it reads
-(``constants``), and computes its residuals and their analytic derivatives. Four kinds:
+(``constants``), and computes its residuals and their analytic derivatives. Five kinds:
 
 * :class:`LaneTerm`: rows per candidate lane k, weighted by ``sqrt(b_k)`` in the objective; each row
   is a function of the position (derivative with respect to (x, y)) or of the ego's speed along the
@@ -11,6 +11,8 @@ weights (:class:`Weight`, with the paper's defaults), prepares once per solve th
 * :class:`StateTerm`: rows of the step's state x(t+1) that no decision weights (hard hinges),
   derivative with respect to the whole state (x, y, heading, v);
 * :class:`ControlTerm`: ``w * u(t)`` per control (a diagonal linear function of the controls);
+* :class:`ControlRateTerm`: ``w * (u(t) - u(t-1)) / dt`` per control for t >= 1, 0 at t = 0 (the
+  rate of change of the controls within the plan);
 * :class:`DecisionTerm`: rows of the decision roots ``s = sqrt(b)`` only; the solver also reads
   their cost as a function of b.
 
@@ -61,7 +63,7 @@ class Row:
     """The cost term the row's cost is reported under (``TERM_SLICES``, ``cost_terms``)."""
     name: str
     """What the row is, within its term."""
-    depends: Literal["position", "speed", "state", "control", "decision"] = "state"
+    depends: Literal["position", "speed", "state", "control", "rate", "decision"] = "state"
     """What the row is a function of: lane rows are ``position`` or ``speed`` (v_x) rows."""
     lanes: tuple[int, ...] = ALL_LANES
     """Lane rows: the lanes whose rows appear in the documented residual layout. The term must make its
@@ -208,6 +210,19 @@ class ControlTerm(Term):
 
     def weight_vector(self, sw: dict[str, torch.Tensor]) -> torch.Tensor:
         """w (2,) from the sqrt of the weights (the documented residuals build it again from ``sw``)."""
+        raise NotImplementedError
+
+    def constants(self, ctx, shared, geometry) -> torch.Tensor:
+        return self.weight_vector(shared.sw)
+
+
+class ControlRateTerm(Term):
+    """Rows ``w * (u(t) - u(t-1)) / dt`` (0 at t = 0), w (2,) per control from the weights alone."""
+
+    kind = "rate"
+
+    def weight_vector(self, sw: dict[str, torch.Tensor]) -> torch.Tensor:
+        """w (2,) from the sqrt of the weights (without the 1 / dt)."""
         raise NotImplementedError
 
     def constants(self, ctx, shared, geometry) -> torch.Tensor:

@@ -74,8 +74,8 @@ class DIPPAgent(ReferenceLaneAgent):
         super().__init__(checkpoint or DIPP_CHECKPOINT, device=device, **variant)
         if self.weights.objective is not dipp_objective():
             raise ValueError(
-                f"dipp needs a model trained with `python -m lanechange.train --planner dipp` (`make models-baselines` makes "
-                f"{DIPP_CHECKPOINT.relative_to(DIPP_CHECKPOINT.parent.parent)}); {checkpoint} holds the cost weights of the difflane planner"
+                "dipp needs a model trained with `python -m lanechange.train --planner dipp` (`make models-baselines` makes "
+                f"models/{DIPP_CHECKPOINT.name}); {checkpoint} holds the cost weights of the difflane planner"
             )
 
 

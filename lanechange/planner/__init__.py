@@ -27,9 +27,9 @@ from .objective import (
     Objective,
     PlannerWeights,
     cost_terms_from_residuals,
+    objective_name,
     objective_residuals,
     objective_terms,
-    objective_name,
     residuals_from_root,
 )
 from .solver import (

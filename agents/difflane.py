@@ -237,7 +237,7 @@ class DiffLaneAgent:
             raise ValueError(f"starts must be one of {START_MODES}, got {starts!r}")
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not path.exists():
-            raise FileNotFoundError(f"no difflane checkpoint at {path}; {recipes.how_to_make(recipes.model_recipe(path))}")
+            raise FileNotFoundError(f"no {self.name} checkpoint at {path}; {recipes.how_to_make(recipes.model_recipe(path))}")
         self.model, self.weights = model_from_checkpoint(load_checkpoint(path), source=path)
         objective = self.weights.objective
         if fixed_weights:

@@ -53,10 +53,12 @@ model for fine-tuning on WOMD: its model and cost weights only (its config must 
 with a new optimizer state and schedule; the provenance records the parent checkpoint and its data
 hash beside this run's data. With ``--resume`` the run's own checkpoint is loaded instead.
 
-``--planner dipp`` trains the DIPP baseline as DIPP trains it: the same predictor, jointly with
-DIPP's objective (lanechange.planner.terms.dipp) planning along the lane the expert drove, the
-imitation loss on (x, y, heading) plus the last step's (DIPP's), and no decision loss; the
-checkpoint records the planner (``planner``), so its cost weights load as DIPP's.
+``--planner dipp`` trains the DIPP baseline as DIPP trains it: the same predictor, with DIPP's
+prediction loss (every agent's smooth L1 on (x, y, heading) plus its last step's, summed over the
+agents), jointly with DIPP's objective (lanechange.planner.terms.dipp) and its cost-function
+learner (lanechange.planner.learned_weights) planning along the lane the expert drove, the
+imitation loss on (x, y, heading) plus the last step's, and no decision loss; the checkpoint
+records the planner (``planner``), so its cost weights load as DIPP's.
 
 ``--train-only decision-head`` (with ``--init-from``) retrains the decision head alone: every other
 parameter of the model and the cost weights are frozen (and the frozen layers run without dropout),
@@ -111,9 +113,10 @@ from lanechange.model.checkpoint import (
     planner_of,
     save_checkpoint,
 )
-from lanechange.model.losses import ade_fde, decision_loss, inverse_frequency_weights, prediction_loss, score_loss
+from lanechange.model.losses import ade_fde, decision_loss, inverse_frequency_weights, multi_agent_loss, prediction_loss, score_loss
 from lanechange.openloop import HORIZONS_S
-from lanechange.planner import OBJECTIVES, PlannerContext, PlannerWeights, decision_from_b, solve
+from lanechange.planner import PlannerContext, PlannerWeights, decision_from_b, solve
+from lanechange.planner.learned_weights import planner_weights
 from lanechange.provenance import run_provenance
 from lanechange.scene import Scene, only_lane
 from lanechange.training_config import (
@@ -224,12 +227,13 @@ def joint_step(
     """Losses of one batch, summed with ``loss_weights``; in joint mode also the plan (for metrics).
     ``imitation_only`` is the Vanilla-IL baseline: prediction + score + the decision's cross-entropy
     to the expert's. ``decision`` sets the decision loss's target and weighting (default: :class:`DecisionTarget`()).
-    ``planner="dipp"`` (``weights`` of DIPP's objective) plans along the expert's lane
+    ``planner="dipp"`` (``weights`` of DIPP's objective) takes DIPP's prediction loss
+    (:func:`lanechange.model.losses.multi_agent_loss`), plans along the expert's lane
     (:func:`planning_scene`), with DIPP's imitation loss (:func:`route_imitation_loss`) and no decision loss."""
     decision = decision if decision is not None else DecisionTarget()
     scene = batch.scene
     out = model(scene)
-    l_pred, best_k = prediction_loss(out, scene)
+    l_pred, best_k = (prediction_loss if planner == "difflane" else multi_agent_loss)(out, scene)
     l_score = score_loss(out, best_k)
     parts = {"prediction": l_pred, "score": l_score}
     info: dict = {}
@@ -632,7 +636,7 @@ def train(args: argparse.Namespace, argv: list[str] | None, world: World, device
 
     torch.manual_seed(settings.seed)
     model = Predictor(config)
-    weights = PlannerWeights(objective=OBJECTIVES[settings.planner])
+    weights = planner_weights(settings.planner)
     if parent is not None and not args.resume:
         init_model, init_weights = model_from_checkpoint(parent, expect=config, source=args.init_from)
         model.load_state_dict(init_model.state_dict())

@@ -22,6 +22,7 @@ from lanechange.errors import ModelFileError, UsageError
 from lanechange.model.config import PredictorConfig
 from lanechange.model.predictor import Predictor
 from lanechange.planner import OBJECTIVES, PlannerWeights
+from lanechange.planner.learned_weights import planner_weights
 from lanechange.recipes import how_to_make, model_recipe
 from lanechange.tensor_file import first_nonfinite, load_tensor_file
 
@@ -138,7 +139,7 @@ def planner_of(state: dict) -> str:
 
 def cost_weights_of(state: dict, source: str | Path, learnable: bool = True) -> PlannerWeights:
     """The checkpoint's cost weights, for the objective it names (:func:`planner_of`)."""
-    weights = PlannerWeights(objective=OBJECTIVES[planner_of(state)], learnable=learnable)
+    weights = planner_weights(planner_of(state), learnable=learnable)
     load_cost_weights(weights, state, source)
     return weights
 

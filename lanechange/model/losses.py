@@ -66,6 +66,30 @@ def prediction_loss(output: PredictorOutput, scene: Scene) -> tuple[torch.Tensor
     return ego_loss + nb_loss, best_k
 
 
+def multi_agent_loss(output: PredictorOutput, scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
+    """DIPP's prediction loss (its ``MFMA_loss`` less the score term). Returns (loss, best_k (B,) long).
+
+    The best future k̂ as :func:`prediction_loss`'s; then, for the ego and each neighbour slot, the
+    smooth L1 of that future's (x, y, heading) to the ground truth averaged over the batch and the
+    steps, plus the same at the last step, summed over the slots. Steps without ground truth are 0
+    on both sides (they count in the averages, as in DIPP).
+    """
+    ego_future, _, nb_future, _ = _require_futures(scene, "multi_agent_loss")
+    _check_horizon(output, ego_future)
+    ego_mask, nb_mask = _masks(output, scene)
+    ego_err, nb_err = displacement_errors(output, scene)
+    total = (ego_err * ego_mask[:, None]).sum(-1) + (nb_err * nb_mask[:, None]).sum((-2, -1))  # (B, K)
+    best_k = total.detach().argmin(dim=-1)
+    batch = torch.arange(best_k.shape[0], device=best_k.device)
+    pred = torch.cat((output.ego_futures[batch, best_k, None, :, :3], output.neighbor_futures[batch, best_k, ..., :3]), 1)
+    truth = torch.cat((ego_future[:, None, :, :3], nb_future[..., :3]), 1)  # (B, 1 + N, T, 3)
+    mask = torch.cat((ego_mask[:, None], nb_mask), 1)[..., None]
+    pred, truth = pred * mask, truth * mask
+    per_step = F.smooth_l1_loss(pred, truth, reduction="none").mean((0, 2, 3))  # (1 + N,)
+    last = F.smooth_l1_loss(pred[:, :, -1], truth[:, :, -1], reduction="none").mean((0, 2))
+    return (per_step + last).sum(), best_k
+
+
 def score_loss(output: PredictorOutput, best_k: torch.Tensor) -> torch.Tensor:
     """Cross-entropy of the score logits (B, K) to the best future's index."""
     return F.cross_entropy(output.score_logits, best_k)

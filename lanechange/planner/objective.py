@@ -622,9 +622,13 @@ class PlannerWeights(nn.Module):
         self.register_buffer("hard", torch.tensor([hard_v[k] for k in self.hard_names]))
         self.geometry = geometry or PlannerGeometry()
 
+    def soft_values(self) -> torch.Tensor:
+        """The soft weights (S,), positive, in ``soft_names`` order (carrying the gradient)."""
+        return self.log_soft.exp()
+
     def values(self) -> dict[str, torch.Tensor]:
         """Every weight by name, as 0-dim tensors (soft ones carry the gradient)."""
-        soft = self.log_soft.exp()
+        soft = self.soft_values()
         out = {k: soft[i] for i, k in enumerate(self.soft_names)}
         out.update({k: self.hard[i] for i, k in enumerate(self.hard_names)})
         return out
@@ -655,7 +659,7 @@ def sqrt_weights(
     if isinstance(weights, PlannerWeights):
         if (weights.soft_names, weights.hard_names) != (tuple(objective.soft_weights), tuple(objective.hard_weights)):
             raise PlannerInputError("weights: a PlannerWeights made for another objective (its weight names differ)")
-        soft = weights.log_soft.exp().to(dtype=dtype, device=device).sqrt()
+        soft = weights.soft_values().to(dtype=dtype, device=device).sqrt()
         hard = weights.hard.to(dtype=dtype, device=device).sqrt()
         return dict(zip(weights.soft_names + weights.hard_names, soft.unbind() + hard.unbind(), strict=True))
     if weights is None or isinstance(weights, Mapping):

@@ -476,3 +476,62 @@ def test_a_bad_numeric_argument_is_refused_in_one_line_naming_it(tmp_path_factor
 def test_more_pretraining_epochs_than_epochs_is_refused(tmp_path):
     line = refusal(train.main, ["--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"), "--epochs", "2", "--pretrain-epochs", "3"])
     assert "--pretrain-epochs 3" in line and "--epochs 2" in line and not (tmp_path / "o").exists()
+
+
+def test_dipp_trains_jointly_with_its_own_objective_along_the_experts_lane(run, data, tmp_path, monkeypatch):
+    from agents.dipp import DIPPAgent
+    from lanechange.planner import DIPP_OBJECTIVE
+    from lanechange.training_config import DIPP_LOSS_WEIGHTS
+
+    import lanechange.train as t
+
+    seen = []
+    real_solve = t.solve
+    monkeypatch.setattr(t, "solve", lambda scene, *a, **k: seen.append((k.get("mode"), scene.lane_mask.clone())) or real_solve(scene, *a, **k))
+    out = tmp_path / "dipp"
+    assert train.main([*QUICK, *_run_args(data, out), "--planner", "dipp"]) == 0
+    # every solve, in training and in validation, plans on the expert's lane alone
+    assert {mode for mode, _ in seen} == {"train", "infer"}
+    assert all(bool((mask == torch.tensor([False, True, False])).all()) for _, mask in seen)
+    state = load_checkpoint(out / "export.pt")
+    assert state["planner"] == "dipp" and state["settings"]["planner"] == "dipp"
+    joint = state["history"][1]
+    assert "train/decision" not in joint and "val/decision_acc" not in joint and "weights/lane_theta" in joint
+    _, weights = model_from_checkpoint(state)
+    assert weights.objective is DIPP_OBJECTIVE
+    learned = {k: float(v) for k, v in weights.values().items()}
+    assert learned["lane_theta"] != pytest.approx(DIPP_OBJECTIVE.soft_weights["lane_theta"], rel=1e-6)  # trained through the solver
+    assert learned["safety"] == DIPP_OBJECTIVE.hard_weights["safety"]
+    provenance = json.loads((out / "export.json").read_text())
+    assert provenance["train_settings"]["loss_weights"] == dataclasses.asdict(DIPP_LOSS_WEIGHTS)
+    agent, env = make_agent_env("dipp", "slow-leader", {"duration": 0.5}, checkpoint=str(out / "export.pt"))
+    record, _ = run_episode(agent, env, seed=1)
+    assert record["steps"] == 5 and "olc_rate" not in record
+    with pytest.raises(ValueError, match="--planner dipp"):
+        DIPPAgent(run / "export.pt")  # a difflane model
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--imitation-only"], "--planner dipp and --imitation-only exclude each other"),
+        (["--init-from", "RUN"], "holds cost weights of the difflane planner, not of --planner dipp"),
+    ],
+)
+def test_dipp_training_refuses_what_trains_no_dipp_optimizer(run, data, tmp_path, extra, message):
+    extra = [str(run / "export.pt") if a == "RUN" else a for a in extra]
+    with pytest.raises(UsageError, match=message):
+        train.main([*QUICK, *_run_args(data, tmp_path / "x"), "--planner", "dipp", *extra])
+
+
+def test_a_checkpoint_names_its_planner_and_an_unknown_one_is_refused(run, tmp_path):
+    state = torch.load(run / "export.pt", weights_only=True)
+    assert state["planner"] == "difflane"
+    del state["planner"]  # checkpoints from before the key: the paper's objective
+    path = tmp_path / "old.pt"
+    torch.save(state, path)
+    assert model_from_checkpoint(load_checkpoint(path))[1].objective.term_names[0] == "tracking"
+    state["planner"] = "rrt"
+    torch.save(state, path)
+    with pytest.raises(ModelFileError, match="key 'planner' is 'rrt'; known: difflane, dipp"):
+        load_checkpoint(path)

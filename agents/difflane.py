@@ -208,6 +208,8 @@ class DiffLaneAgent:
     action_type = "continuous"
     decides_lane = True
     """Whether the optimizer decides the lane (else ``olc_rate`` is not defined and not recorded)."""
+    recipe = "difflane-small"
+    """The recipe (lanechange.recipes) named where a model file of another name is missing."""
 
     def __init__(
         self,
@@ -237,7 +239,7 @@ class DiffLaneAgent:
             raise ValueError(f"starts must be one of {START_MODES}, got {starts!r}")
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not path.exists():
-            raise FileNotFoundError(f"no {self.name} checkpoint at {path}; {recipes.how_to_make(recipes.model_recipe(path))}")
+            raise FileNotFoundError(f"no {self.name} checkpoint at {path}; {recipes.how_to_make(recipes.model_recipe(path, self.recipe))}")
         self.model, self.weights = model_from_checkpoint(load_checkpoint(path), source=path)
         objective = self.weights.objective
         if fixed_weights:

@@ -68,6 +68,7 @@ class DIPPAgent(ReferenceLaneAgent):
     """DIPP: a model trained with DIPP's objective (``--planner dipp``), planning along the expert's lane."""
 
     name = "dipp"
+    recipe = "dipp-small"
 
     def __init__(self, checkpoint: str | Path | None = None, device: str | torch.device = "cpu", **variant) -> None:
         variant = {"iterations": DIPP_ITERATIONS, "beta": DIPP_STEP, "starts": "predicted", **variant}

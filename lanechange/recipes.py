@@ -116,11 +116,11 @@ RECIPES: dict[str, Recipe] = {
 }
 
 
-def model_recipe(path: str | Path) -> str:
+def model_recipe(path: str | Path, default: str = "difflane-small") -> str:
     """The recipe whose artefact has this file name (``models/difflane-small-teacher.pt`` ->
-    ``difflane-small-teacher``); ``difflane-small`` for any other name."""
+    ``difflane-small-teacher``); ``default`` for any other name."""
     name = Path(path).name
-    return next((r.name for r in RECIPES.values() if r.module == "lanechange.train" and Path(r.makes).name == name), "difflane-small")
+    return next((r.name for r in RECIPES.values() if r.module == "lanechange.train" and Path(r.makes).name == name), default)
 
 
 def how_to_make(name: str) -> str:

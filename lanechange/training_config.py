@@ -124,7 +124,7 @@ class TrainSettings:
         default="difflane",
         metadata=_doc(
             "the optimizer trained with the predictor: difflane (the paper's objective, its lane decision) or dipp "
-            "(DIPP's objective along the expert's lane, no decision loss; lanechange.planner.terms.dipp)",
+            "(DIPP's objective, cost-function learner and losses, along the expert's lane; docs/baselines.md)",
             "--planner",
             DEFAULTED,
         ),

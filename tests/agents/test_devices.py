@@ -153,7 +153,7 @@ def test_with_cuda_the_agents_move_their_predictor_and_cost_weights_there(cuda_p
     agent = make_agent(name, device=CUDA0)
     assert agent.device == CUDA0
     moved = {cls for cls, device in module_moves if device == CUDA0}
-    assert "Predictor" in moved and (name == "il" or "PlannerWeights" in moved), module_moves
+    assert "Predictor" in moved and (name == "il" or {"PlannerWeights", "DIPPCostWeights"} & moved), module_moves
     assert all(device == CUDA0 for _, device in module_moves), module_moves
 
 

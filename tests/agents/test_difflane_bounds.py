@@ -73,14 +73,19 @@ def test_plan_bound_violation_rate_counts_the_solves_outside_the_bounds():
     assert "plan_bound_violation_rate" in AGGREGATE_KEYS and "plan_bound_violation_rate" in OPTIMIZER_KEYS
 
 
-@pytest.mark.parametrize("name, checkpoint", [("dipp", SHIPPED), ("il-opt", None)])
-def test_dipp_and_il_opt_plan_within_their_envs_ranges_too(monkeypatch, name, checkpoint):
-    top = 0.2  # m/s^2: below what both plan in this episode, so the bound binds
-    _, record, seen, plans = _episode(monkeypatch, name, {"acceleration_range": [-2.0, top]}, seed=7, checkpoint=checkpoint)
+@pytest.mark.parametrize(
+    "name, checkpoint, low, top, binds",
+    # each range binds in this episode (slow-leader 7): il-opt and difflane along the reference lane
+    # plan above 0.2 m/s^2, dipp brakes harder than 0.5 m/s^2 behind the slow leader
+    [("dipp", None, -0.5, 4.0, -0.5), ("difflane-reference-lane", SHIPPED, -2.0, 0.2, 0.2), ("il-opt", None, -2.0, 0.2, 0.2)],
+)
+def test_dipp_and_il_opt_plan_within_their_envs_ranges_too(monkeypatch, name, checkpoint, low, top, binds):
+    _, record, seen, plans = _episode(monkeypatch, name, {"acceleration_range": [low, top]}, seed=7, checkpoint=checkpoint)
     assert record["plan_bound_violation_rate"] == 0.0
-    assert all(-2.0 - 1e-6 <= a <= top + 1e-6 for a, *_ in seen)
-    assert all(bool(((u[..., 0] >= -2.0 - 1e-6) & (u[..., 0] <= top + 1e-6)).all()) for u in plans)
-    assert torch.cat(plans)[..., 0].max().item() == pytest.approx(top)
+    assert all(low - 1e-6 <= a <= top + 1e-6 for a, *_ in seen)
+    assert all(bool(((u[..., 0] >= low - 1e-6) & (u[..., 0] <= top + 1e-6)).all()) for u in plans)
+    planned = torch.cat(plans)[..., 0]
+    assert (planned.max() if binds == top else planned.min()).item() == pytest.approx(binds)
 
 
 def test_the_steering_in_effect_bounds_the_first_planned_one_in_closed_loop():

@@ -24,6 +24,7 @@ PROVENANCE = {
     "teacher-data": "models/difflane-small-teacher.data-manifest.json",
     "difflane-small-teacher": "models/difflane-small-teacher.json",
     "il-small": "models/il-small.json",
+    "dipp-small": "models/dipp-small.json",
     "ppo": "models/ppo.json",
 }
 
@@ -41,7 +42,7 @@ def test_each_recipe_is_the_command_recorded_with_what_it_made(name):
 
 def test_the_shipped_models_were_trained_on_what_the_data_recipe_makes():
     manifest = json.loads((ROOT / PROVENANCE["data"]).read_text())
-    for name in ("difflane-small", "il-small"):
+    for name in ("difflane-small", "il-small", "dipp-small"):
         made = json.loads((ROOT / PROVENANCE[name]).read_text())
         recipe = RECIPES[name]
         assert made["data_hash"] == manifest["content_hash"] and made["data"] == RECIPES["data"].makes, name
@@ -166,7 +167,7 @@ def _missing(build) -> str:
 
 @pytest.mark.parametrize(
     "what, recipe",
-    [("loader", "difflane-small"), ("difflane", "difflane-small"), ("dipp", "difflane-small"), ("il", "il-small"), ("il-opt", "il-small")]
+    [("loader", "difflane-small"), ("difflane", "difflane-small"), ("dipp", "dipp-small"), ("difflane-reference-lane", "difflane-small"), ("il", "il-small"), ("il-opt", "il-small")]
     + [("ppo", "ppo"), ("difflane-teacher-single-start", "difflane-small-teacher"), ("loader", "difflane-small-teacher")],
 )
 def test_a_missing_model_names_the_recipe_that_makes_it(tmp_path, what, recipe):

@@ -25,11 +25,15 @@ CRASH = ("il", SEED + 1)
 def models(tmp_path_factory, tiny_dataset):
     root = tmp_path_factory.mktemp("cmp")
     data = tiny_dataset
-    dl, il = root / "difflane.pt", root / "il.pt"
+    dl, il, dp = root / "difflane.pt", root / "il.pt", root / "dipp.pt"
     base = [*QUICK, "--data", str(data)]
     assert train.main([*base, "--out", str(root / "dl"), "--epochs", "1", "--pretrain-epochs", "0", "--export", str(dl)]) == 0
     assert train.main([*base, "--out", str(root / "il"), "--epochs", "1", "--imitation-only", "--export", str(il)]) == 0
-    return {"data": data, "difflane": dl, "il": il}
+    assert (
+        train.main([*base, "--out", str(root / "dp"), "--epochs", "1", "--pretrain-epochs", "0", "--planner", "dipp", "--export", str(dp)])
+        == 0
+    )
+    return {"data": data, "difflane": dl, "il": il, "dipp": dp}
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +48,7 @@ def report(models, tmp_path_factory):
 
     mp = pytest.MonkeyPatch()
     mp.setattr(harness, "run_episode", crashing)
-    dl, il = models["difflane"], models["il"]
+    dl, il, dp = models["difflane"], models["il"], models["dipp"]
     try:
         code = compare.main(
             [
@@ -63,7 +67,7 @@ def report(models, tmp_path_factory):
                 "--out",
                 str(out),
                 "--checkpoint",
-                f"difflane={dl},dipp={dl},il={il},il-opt={il}",
+                f"difflane={dl},dipp={dp},il={il},il-opt={il}",
                 "--data",
                 str(models["data"] / "val"),
                 "--max-open-loop-batches",
@@ -166,9 +170,9 @@ def test_plots_and_video_are_written(report):
 
 def test_interrupted_compare_resumes_from_the_journal(report, models, capsys):
     out, _, doc = report
-    dl = models["difflane"]
+    dl, dp = models["difflane"], models["dipp"]
     args = ["--preset", "quick", "--episodes", "2", "--seed", str(SEED), "--scenario", "slow-leader", "--scenario-config", SHORT]
-    args += ["--out", str(out / "r"), "--checkpoint", f"difflane={dl},dipp={dl}", "--data", str(out / "nowhere")]
+    args += ["--out", str(out / "r"), "--checkpoint", f"difflane={dl},dipp={dp}", "--data", str(out / "nowhere")]
     assert compare.main(args) == 0
     journal = out / "r" / "episodes.jsonl"
     lines = journal.read_text().splitlines()
@@ -200,7 +204,7 @@ def test_every_missing_model_is_named_with_its_command_before_anything_runs(tmp_
     msg = str(err.value)
     assert "4 row(s) cannot be built; nothing was run" in msg
     rows = {line.split(": ", 1)[0].strip(): line for line in msg.splitlines() if line.startswith("  ")}
-    made_by = {"ppo": "ppo", "il": "il-small", "dipp": "difflane-small", "difflane": "difflane-small"}
+    made_by = {"ppo": "ppo", "il": "il-small", "dipp": "dipp-small", "difflane": "difflane-small"}
     assert set(rows) == set(made_by)
     for agent, recipe in made_by.items():
         assert f"{nowhere}/{agent}.pt" in rows[agent] and f"`{RECIPES[recipe].command}`" in rows[agent], rows[agent]

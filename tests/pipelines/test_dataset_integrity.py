@@ -286,6 +286,6 @@ def test_compare_refuses_tampered_data_before_running_any_episode(forged_run, tm
 
     root, out = forged_run
     monkeypatch.setattr(compare, "run_closed_loop", lambda *a, **k: pytest.fail("the closed loop ran before --data was verified"))
-    argv = ["--preset", "quick", "--episodes", "1", "--data", str(root / "val"), "--out", str(tmp_path / "cmp")]
-    line = refusal(compare.main, [*argv, "--checkpoint", f"difflane={out / 'model.pt'},dipp={out / 'model.pt'}"])
+    argv = ["--agents", "idm,difflane", "--episodes", "1", "--data", str(root / "val"), "--out", str(tmp_path / "cmp")]
+    line = refusal(compare.main, [*argv, "--checkpoint", f"difflane={out / 'model.pt'}"])
     assert "content_hash ffffffffffff... does not match" in line and not (tmp_path / "cmp").exists()

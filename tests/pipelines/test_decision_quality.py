@@ -200,7 +200,7 @@ def test_open_loop_decision_scores_are_those_of_the_head_the_plan_and_both_label
     built = {
         "difflane": DiffLaneAgent(SHIPPED),
         "il": ILAgent(IL_SHIPPED),
-        "dipp": DIPPAgent(SHIPPED),
+        "dipp": DIPPAgent(),
     }
     results = openloop.open_loop(built, data, batch_size=6, max_batches=1)
     batch = next(data.batches(6))

@@ -88,7 +88,7 @@ def test_open_loop_scores_the_predictions_each_agent_hands_its_planner(tiny_data
         "difflane": DiffLaneAgent(SHIPPED),
         "cv": DiffLaneAgent(SHIPPED, cv_prediction=True),
         "il": ILAgent(ROOT / "models" / "il-small.pt"),
-        "dipp": DIPPAgent(SHIPPED),
+        "dipp": DIPPAgent(),
     }
     results = openloop.open_loop(built, data, batch_size=6, max_batches=1)
     batch = next(data.batches(6))
@@ -98,7 +98,7 @@ def test_open_loop_scores_the_predictions_each_agent_hands_its_planner(tiny_data
     finite = direct["predicted_all_ade"][torch.isfinite(direct["predicted_all_ade"])]
     assert math.isclose(mine["predicted"]["mean"], float(finite.mean()), rel_tol=1e-6)
     assert mine["difference"]["diff"] != 0.0
-    _, dipp_preds, _ = DIPPAgent(SHIPPED).plan_on_lane(batch.scene, batch.expert_alpha)  # what its planner read
+    _, dipp_preds, _ = DIPPAgent().plan_on_lane(batch.scene, batch.expert_alpha)  # what its planner read
     dipp = prediction_errors(dipp_preds, batch.scene)["predicted_all_ade"]
     dipp_mean = results["dipp"]["prediction"]["all_ade"]["predicted"]["mean"]
     assert math.isclose(dipp_mean, float(dipp[torch.isfinite(dipp)].mean()), rel_tol=1e-6)

@@ -162,9 +162,9 @@ def test_olc_rate_counts_changes_whose_optimized_decision_differs_from_the_initi
     agent.solves = [SolveRecord(lane, a0, a, converged=True, compliant=True, failed=False) for lane, a0, a in steps]
     solver_keys = {"convergence_rate": 1.0, "compliance_rate": 1.0, "solver_failures": 0.0, "olc_rate": 0.5}
     assert {k: v for k, v in agent.episode_metrics().items() if not k.startswith("plan_")} == solver_keys
-    from agents.dipp import DIPPAgent
+    from agents.dipp import ReferenceLaneAgent
 
-    dipp = DIPPAgent(run / "export.pt")  # its lane is given: no OLC (the report's n/a)
+    dipp = ReferenceLaneAgent(run / "export.pt")  # its lane is given: no OLC (the report's n/a)
     dipp.solves = agent.solves
     assert "olc_rate" not in dipp.episode_metrics() and dipp.episode_metrics()["convergence_rate"] == 1.0
 
@@ -479,15 +479,16 @@ def test_more_pretraining_epochs_than_epochs_is_refused(tmp_path):
 
 
 def test_dipp_trains_jointly_with_its_own_objective_along_the_experts_lane(run, data, tmp_path, monkeypatch):
+    import lanechange.train as t
     from agents.dipp import DIPPAgent
     from lanechange.planner import DIPP_OBJECTIVE
     from lanechange.training_config import DIPP_LOSS_WEIGHTS
 
-    import lanechange.train as t
-
     seen = []
     real_solve = t.solve
-    monkeypatch.setattr(t, "solve", lambda scene, *a, **k: seen.append((k.get("mode"), scene.lane_mask.clone())) or real_solve(scene, *a, **k))
+    monkeypatch.setattr(
+        t, "solve", lambda scene, *a, **k: seen.append((k.get("mode"), scene.lane_mask.clone())) or real_solve(scene, *a, **k)
+    )
     out = tmp_path / "dipp"
     assert train.main([*QUICK, *_run_args(data, out), "--planner", "dipp"]) == 0
     # every solve, in training and in validation, plans on the expert's lane alone

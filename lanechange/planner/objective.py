@@ -157,8 +157,10 @@ class Objective:
     terms' position rows, then their speed rows, each in term order (``lane_rows`` per lane); then
     the state terms' rows. Documented layout (:func:`objective_residuals`, ``term_slices``): the
     rows of the lane terms that appear on every lane, lane-major; then, per set of fewer lanes (in
-    order of first appearance), the rows on those lanes, lane-major; then the control, state and
-    decision terms' rows in term order (consecutive state terms as one run).
+    order of first appearance), the rows on those lanes, lane-major; then the control, control-rate,
+    state and decision terms' rows in term order (consecutive state terms as one run). The paper's
+    objective is :data:`OBJECTIVE`, DIPP's :data:`DIPP_OBJECTIVE` (state, control and control-rate
+    terms only: no lane to choose).
     """
 
     def __init__(self, terms: Iterable[Term]):

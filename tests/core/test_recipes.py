@@ -167,7 +167,14 @@ def _missing(build) -> str:
 
 @pytest.mark.parametrize(
     "what, recipe",
-    [("loader", "difflane-small"), ("difflane", "difflane-small"), ("dipp", "dipp-small"), ("difflane-reference-lane", "difflane-small"), ("il", "il-small"), ("il-opt", "il-small")]
+    [
+        ("loader", "difflane-small"),
+        ("difflane", "difflane-small"),
+        ("dipp", "dipp-small"),
+        ("difflane-reference-lane", "difflane-small"),
+        ("il", "il-small"),
+        ("il-opt", "il-small"),
+    ]
     + [("ppo", "ppo"), ("difflane-teacher-single-start", "difflane-small-teacher"), ("loader", "difflane-small-teacher")],
 )
 def test_a_missing_model_names_the_recipe_that_makes_it(tmp_path, what, recipe):

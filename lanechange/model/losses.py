@@ -6,6 +6,8 @@ and raises a ValueError when the scene carries no futures.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 
@@ -43,51 +45,61 @@ def displacement_errors(output: PredictorOutput, scene: Scene) -> tuple[torch.Te
     return ego_err, nb_err
 
 
-def prediction_loss(output: PredictorOutput, scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
-    """Winner-takes-all prediction loss. Returns (loss, best_k (B,) long).
+class BestFuture(NamedTuple):
+    """The future closest to the ground truth, with what the losses read of it."""
 
-    The best future k̂ minimises the summed displacement error over the ego and all valid
-    neighbour steps; the loss is the smooth L1 of that future's positions (ego from its rolled-out
-    trajectory), a masked mean for the ego plus a masked mean for the neighbours.
-    """
-    ego_future, _, nb_future, _ = _require_futures(scene, "prediction_loss")
+    best_k: torch.Tensor  # (B,) long: the future with the least summed displacement error
+    batch: torch.Tensor  # (B,) arange, to index the futures with best_k
+    ego_future: torch.Tensor  # (B, T, 5) the ground truth
+    nb_future: torch.Tensor  # (B, N, T, 5)
+    ego_mask: torch.Tensor  # (B, T) float
+    nb_mask: torch.Tensor  # (B, N, T) float
+
+
+def best_future(output: PredictorOutput, scene: Scene, what: str) -> BestFuture:
+    """The future k̂ that minimises the summed displacement error over the ego and all valid
+    neighbour steps (``what`` names the caller in the missing-futures error)."""
+    ego_future, _, nb_future, _ = _require_futures(scene, what)
     _check_horizon(output, ego_future)
     ego_mask, nb_mask = _masks(output, scene)
     ego_err, nb_err = displacement_errors(output, scene)
     total = (ego_err * ego_mask[:, None]).sum(-1) + (nb_err * nb_mask[:, None]).sum((-2, -1))  # (B, K)
     best_k = total.detach().argmin(dim=-1)
-    batch = torch.arange(best_k.shape[0], device=best_k.device)
-    ego_pred = output.ego_futures[batch, best_k, :, :2]
-    nb_pred = output.neighbor_futures[batch, best_k, ..., :2]
-    ego_l1 = F.smooth_l1_loss(ego_pred, ego_future[..., :2], reduction="none").sum(-1)
-    nb_l1 = F.smooth_l1_loss(nb_pred, nb_future[..., :2], reduction="none").sum(-1)
-    ego_loss = (ego_l1 * ego_mask).sum() / ego_mask.sum().clamp(min=1.0)
-    nb_loss = (nb_l1 * nb_mask).sum() / nb_mask.sum().clamp(min=1.0)
-    return ego_loss + nb_loss, best_k
+    return BestFuture(best_k, torch.arange(best_k.shape[0], device=best_k.device), ego_future, nb_future, ego_mask, nb_mask)
+
+
+def prediction_loss(output: PredictorOutput, scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
+    """Winner-takes-all prediction loss. Returns (loss, best_k (B,) long).
+
+    The best future k̂ (:func:`best_future`); the loss is the smooth L1 of that future's positions
+    (ego from its rolled-out trajectory), a masked mean for the ego plus a masked mean for the neighbours.
+    """
+    f = best_future(output, scene, "prediction_loss")
+    ego_pred = output.ego_futures[f.batch, f.best_k, :, :2]
+    nb_pred = output.neighbor_futures[f.batch, f.best_k, ..., :2]
+    ego_l1 = F.smooth_l1_loss(ego_pred, f.ego_future[..., :2], reduction="none").sum(-1)
+    nb_l1 = F.smooth_l1_loss(nb_pred, f.nb_future[..., :2], reduction="none").sum(-1)
+    ego_loss = (ego_l1 * f.ego_mask).sum() / f.ego_mask.sum().clamp(min=1.0)
+    nb_loss = (nb_l1 * f.nb_mask).sum() / f.nb_mask.sum().clamp(min=1.0)
+    return ego_loss + nb_loss, f.best_k
 
 
 def multi_agent_loss(output: PredictorOutput, scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
     """DIPP's prediction loss (its ``MFMA_loss`` less the score term). Returns (loss, best_k (B,) long).
 
-    The best future k̂ as :func:`prediction_loss`'s; then, for the ego and each neighbour slot, the
+    The best future k̂ (:func:`best_future`); then, for the ego and each neighbour slot, the
     smooth L1 of that future's (x, y, heading) to the ground truth averaged over the batch and the
     steps, plus the same at the last step, summed over the slots. Steps without ground truth are 0
     on both sides (they count in the averages, as in DIPP).
     """
-    ego_future, _, nb_future, _ = _require_futures(scene, "multi_agent_loss")
-    _check_horizon(output, ego_future)
-    ego_mask, nb_mask = _masks(output, scene)
-    ego_err, nb_err = displacement_errors(output, scene)
-    total = (ego_err * ego_mask[:, None]).sum(-1) + (nb_err * nb_mask[:, None]).sum((-2, -1))  # (B, K)
-    best_k = total.detach().argmin(dim=-1)
-    batch = torch.arange(best_k.shape[0], device=best_k.device)
-    pred = torch.cat((output.ego_futures[batch, best_k, None, :, :3], output.neighbor_futures[batch, best_k, ..., :3]), 1)
-    truth = torch.cat((ego_future[:, None, :, :3], nb_future[..., :3]), 1)  # (B, 1 + N, T, 3)
-    mask = torch.cat((ego_mask[:, None], nb_mask), 1)[..., None]
+    f = best_future(output, scene, "multi_agent_loss")
+    pred = torch.cat((output.ego_futures[f.batch, f.best_k, None, :, :3], output.neighbor_futures[f.batch, f.best_k, ..., :3]), 1)
+    truth = torch.cat((f.ego_future[:, None, :, :3], f.nb_future[..., :3]), 1)  # (B, 1 + N, T, 3)
+    mask = torch.cat((f.ego_mask[:, None], f.nb_mask), 1)[..., None]
     pred, truth = pred * mask, truth * mask
     per_step = F.smooth_l1_loss(pred, truth, reduction="none").mean((0, 2, 3))  # (1 + N,)
     last = F.smooth_l1_loss(pred[:, :, -1], truth[:, :, -1], reduction="none").mean((0, 2))
-    return (per_step + last).sum(), best_k
+    return (per_step + last).sum(), f.best_k
 
 
 def score_loss(output: PredictorOutput, best_k: torch.Tensor) -> torch.Tensor:

@@ -142,3 +142,26 @@ def test_the_papers_objective_has_no_control_rate_rows():
     _, _, ctx = _route_problem([])
     sc = step_constants(ctx, sqrt_weights(None, torch.float64), geometry_of(None))
     assert sc.w_rate2 is None and sc.rate_hessian is None
+
+
+def test_dipps_cost_learner_gives_a_softmax_times_its_scale_and_learns_through_the_solve():
+    from lanechange.planner.learned_weights import DIPP_SCALE, DIPPCostWeights, planner_weights
+
+    torch.manual_seed(0)
+    weights = planner_weights("dipp")
+    assert isinstance(weights, DIPPCostWeights) and weights.objective is DIPP_OBJECTIVE
+    values = weights.values()
+    shares = torch.stack([values[k] / DIPP_SCALE[k] for k in weights.soft_names])
+    assert torch.allclose(shares.sum(), torch.tensor(1.0)) and bool((shares > 0).all())
+    assert float(values["red_light"]) == float(values["safety"]) == 10.0
+    assert [n for n, _ in weights.named_parameters()] == ["learner.0.weight", "learner.0.bias", "learner.2.weight", "learner.2.bias"]
+    scene, pred, _ = _route_problem([(14, 0, 10)])
+    u0 = torch.zeros(1, T, 2, dtype=torch.float64)
+    u0[:, :20, 0] = -4.0
+    plan = solve(scene, pred, u0, KEEP, weights.to(torch.float64), iterations=2, mode="train")
+    plan.trajectory[..., 0].sum().backward()
+    assert all(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in weights.parameters())
+    fixed = planner_weights("dipp", learnable=False)
+    assert not list(fixed.parameters()) and fixed.values()["lane_theta"] == pytest.approx(100 / 7)
+    with pytest.raises(ValueError, match="unknown planner 'rrt'; known: difflane, dipp"):
+        planner_weights("rrt")

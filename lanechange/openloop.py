@@ -148,14 +148,14 @@ DECISION_LABELS = {
 def head_decisions(agent, plan) -> torch.Tensor | None:
     """(B,) the decision head's proposal for the batch just planned (``plan``: its plan), or None for
     an agent without a decision head: difflane and its variants keep it from their last prediction
-    (DiffLaneAgent.head_decision), il executes it (its plan's alpha*), dipp's lane is given."""
+    (DiffLaneAgent.head_decision), il executes it (its plan's alpha*); an agent whose lane is given
+    (``decides_lane`` False: dipp, difflane-reference-lane) has none."""
     from agents.difflane import DiffLaneAgent
-    from agents.dipp import DIPPAgent
     from agents.imitation import ILAgent
 
     if isinstance(agent, ILAgent):
         return plan.alpha_star
-    if isinstance(agent, DiffLaneAgent) and not isinstance(agent, DIPPAgent):
+    if isinstance(agent, DiffLaneAgent) and agent.decides_lane:
         return agent.head_decision
     return None
 

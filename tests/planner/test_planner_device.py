@@ -63,6 +63,27 @@ def test_training_forward_and_backward_make_nothing_off_the_inputs_device():
     assert all(torch.equal(a, b) for a, b in zip(*grads, strict=True))
 
 
+def test_dipps_objective_and_cost_learner_make_nothing_off_the_inputs_device():
+    from lanechange.planner.learned_weights import planner_weights
+    from lanechange.scene import only_lane
+
+    scene, pred, u, b = _problem(2, seed=5)
+    scene = only_lane(scene, torch.zeros(2, dtype=torch.long))
+    torch.manual_seed(0)
+    weights = planner_weights("dipp")
+    grads = []
+    for device in ("cpu", "meta"):
+        p = pred.clone().requires_grad_()
+        weights.zero_grad(set_to_none=True)
+        with default_device(device):
+            res = solve(scene, p, u, b, weights, mode="train")
+            res.trajectory[..., :2].square().sum().backward()
+            infer = solve(scene, pred, u, b, weights)
+        grads.append((res.controls, infer.controls, p.grad, *(q.grad for q in weights.parameters())))
+    assert all(g.device.type == "cpu" for g in grads[1])
+    assert all(torch.equal(a, b) for a, b in zip(*grads, strict=True))
+
+
 @pytest.mark.slow
 def test_the_opt_in_compiled_stages_give_the_eager_solve(monkeypatch):
     # slow: the first compiled solve compiles the stages (tens of seconds on the 2-core machine)

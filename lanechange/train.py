@@ -468,7 +468,11 @@ def build_parser() -> ArgumentParser:
 
 
 def check_trained_part(settings: TrainSettings, args: argparse.Namespace) -> None:
-    """Refuse a decision-head run without a model to start from, or as the Vanilla-IL baseline."""
+    """Refuse a decision-head run without a model to start from, or as the Vanilla-IL baseline, and
+    ``--planner dipp`` on a run that trains no optimizer."""
+    if settings.planner != DEFAULTS.planner and (settings.imitation_only or settings.train_only != "all"):
+        other = "--imitation-only" if settings.imitation_only else f"--train-only {settings.train_only}"
+        raise UsageError(f"--planner {settings.planner} and {other} exclude each other: {other} trains no optimizer")
     if settings.train_only == "all":
         return
     if args.imitation_only:
@@ -478,12 +482,7 @@ def check_trained_part(settings: TrainSettings, args: argparse.Namespace) -> Non
 
 
 def check_planner(settings: TrainSettings, parent: dict | None, source: str | None) -> None:
-    """Refuse ``--planner dipp`` where no optimizer is trained, and a parent model of another planner."""
-    if settings.planner == DEFAULTS.planner and parent is None:
-        return
-    if settings.planner != DEFAULTS.planner and (settings.imitation_only or settings.train_only != "all"):
-        other = "--imitation-only" if settings.imitation_only else f"--train-only {settings.train_only}"
-        raise UsageError(f"--planner {settings.planner} and {other} exclude each other: {other} trains no optimizer")
+    """Refuse a parent model (``--init-from``) of another planner than ``--planner``."""
     if parent is not None and planner_of(parent) != settings.planner:
         raise UsageError(
             f"--init-from {source} holds cost weights of the {planner_of(parent)} planner, not of --planner {settings.planner}; "

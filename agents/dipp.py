@@ -71,17 +71,12 @@ class DIPPAgent(ReferenceLaneAgent):
     recipe = "dipp-small"
 
     def __init__(self, checkpoint: str | Path | None = None, device: str | torch.device = "cpu", **variant) -> None:
+        from lanechange.planner import DIPP_OBJECTIVE
+
         variant = {"iterations": DIPP_ITERATIONS, "beta": DIPP_STEP, "starts": "predicted", **variant}
         super().__init__(checkpoint or DIPP_CHECKPOINT, device=device, **variant)
-        if self.weights.objective is not dipp_objective():
+        if self.weights.objective is not DIPP_OBJECTIVE:
             raise ValueError(
                 "dipp needs a model trained with `python -m lanechange.train --planner dipp` (`make models-baselines` makes "
                 f"models/{DIPP_CHECKPOINT.name}); {checkpoint} holds the cost weights of the difflane planner"
             )
-
-
-def dipp_objective():
-    """DIPP's objective (lanechange.planner.DIPP_OBJECTIVE)."""
-    from lanechange.planner import DIPP_OBJECTIVE
-
-    return DIPP_OBJECTIVE

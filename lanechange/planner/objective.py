@@ -128,7 +128,6 @@ from .compiled import compile_enabled, compiled
 from .config import PlannerGeometry
 from .context import PlannerContext, PlannerInputError, check_tensor
 from .terms import ALL_LANES, DEFAULT_TERMS, Shared, StepGeometry, Term, Weight
-from .terms.base import SegmentConstants
 from .terms.dipp import DIPP_TERMS
 
 
@@ -238,7 +237,7 @@ class Objective:
         dtype, dev = ctx.dtype, ctx.x0.device
         sw = {k: v.to(dev) for k, v in sw.items()}
         shared = Shared(B, T, dtype, dev, sw, ctx.lane_mask.to(dtype), ctx.segments)
-        seg = SegmentConstants.of(shared)
+        seg = shared.segment_constants
         lane_c = tuple(t.constants(ctx, shared, geometry) for t in self.lane_terms)
         state_c = tuple(t.constants(ctx, shared, geometry) for t in self.state_terms)
         control_c = tuple(t.constants(ctx, shared, geometry) for t in self.control_terms)
@@ -570,14 +569,6 @@ DIPP_OBJECTIVE = Objective(DIPP_TERMS)
 """DIPP's objective (:mod:`lanechange.planner.terms.dipp`): one route, no decision variables."""
 OBJECTIVES: dict[str, Objective] = {"difflane": OBJECTIVE, "dipp": DIPP_OBJECTIVE}
 """The objectives by the name a checkpoint records (``planner``)."""
-
-
-def objective_name(objective: Objective) -> str:
-    """The name :data:`OBJECTIVES` gives ``objective``; ValueError for an unregistered one."""
-    for name, known in OBJECTIVES.items():
-        if known is objective:
-            return name
-    raise ValueError("an objective that is not in OBJECTIVES has no name")
 TERM_NAMES = OBJECTIVE.term_names
 TERM_SLICES = OBJECTIVE.term_slices
 RESIDUALS_PER_STEP = OBJECTIVE.residuals_per_step

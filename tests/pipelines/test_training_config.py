@@ -33,6 +33,13 @@ def test_the_shipped_models_learning_rates_follow_the_default_schedule(name):
     assert state["meta"]["seed"] == DEFAULTS.seed
 
 
+def test_the_planners_are_the_objectives_a_checkpoint_can_name():
+    from lanechange.planner import OBJECTIVES
+    from lanechange.training_config import PLANNERS
+
+    assert PLANNERS == tuple(OBJECTIVES)  # training_config keeps its own copy: it imports no torch
+
+
 def test_the_loss_weights_are_the_shipped_models():
     # not recorded in the shipped models' files: pinned here so that a change to them is a decision
     assert DEFAULTS.loss_weights.as_dict() == {"prediction": 0.5, "score": 1.0, "decision": 1.0, "imitation": 1.0, "planning": 0.1}

@@ -83,6 +83,11 @@ class Shared:
     lane_m: torch.Tensor  # (B, 3)
     segments: tuple[torch.Tensor, torch.Tensor]  # (B, 3, S, 2) start points a, directions d
 
+    @functools.cached_property
+    def segment_constants(self) -> SegmentConstants:
+        """:meth:`SegmentConstants.of` these lanes, computed once per solve."""
+        return SegmentConstants.of(self)
+
 
 class SegmentConstants(NamedTuple):
     """The lanes' segments, prepared for :func:`nearest_segment`. S segments per lane."""

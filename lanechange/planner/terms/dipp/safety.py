@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import torch
 
-from ..base import Row, SegmentConstants, StateTerm, Weight, nearest_segment
+from ..base import Row, StateTerm, Weight, nearest_segment
 from .speed import ROUTE
 
 KEY_FRAMES = (0, 2, 5, 9, 14, 19, 24, 29, 39, 49)
@@ -36,8 +36,7 @@ class DIPPSafety(StateTerm):
     def constants(self, ctx, shared, geometry) -> SafetyConstants:
         B, T, N = shared.B, shared.T, ctx.obs_pos.shape[1]
         obs_pos = ctx.obs_pos.transpose(1, 2)  # (B,T,N,2)
-        seg = SegmentConstants.of(shared)
-        seg = seg._replace(one=torch.ones(B, T * N, 1, dtype=shared.dtype, device=shared.device))
+        seg = shared.segment_constants._replace(one=torch.ones(B, T * N, 1, dtype=shared.dtype, device=shared.device))
         off, _ = nearest_segment(obs_pos.reshape(B, T * N, 2), seg)
         key = torch.zeros(1, T, dtype=shared.dtype, device=shared.device)
         key[:, [k for k in KEY_FRAMES if k < T]] = 1.0

@@ -123,7 +123,9 @@ from lanechange.training_config import (
     CLASS_WEIGHTINGS,
     DECISION_LABELS,
     DEFAULTS,
+    PLANNER_PREDICTION_LOSS,
     PLANNERS,
+    PREDICTION_LOSSES,
     TRAINED_PARTS,
     LossWeights,
     TrainSettings,
@@ -207,6 +209,10 @@ def planning_scene(batch: Batch, planner: str) -> Scene:
     return batch.scene if planner == "difflane" else only_lane(batch.scene, batch.expert_alpha)
 
 
+PREDICTION_LOSS_FUNCTIONS = {"winner-takes-all": prediction_loss, "multi-agent": multi_agent_loss}
+"""The prediction losses by their ``--prediction-loss`` name (lanechange.training_config.PREDICTION_LOSSES)."""
+
+
 def route_imitation_loss(trajectory: torch.Tensor, expert: torch.Tensor) -> torch.Tensor:
     """DIPP's imitation loss: smooth L1 of the plan's (x, y, heading) to the expert's, plus the same
     at the last step."""
@@ -223,17 +229,19 @@ def joint_step(
     loss_weights: LossWeights = DEFAULTS.loss_weights,
     decision: DecisionTarget | None = None,
     planner: str = "difflane",
+    prediction: str | None = None,
 ) -> tuple[StepLosses, dict]:
     """Losses of one batch, summed with ``loss_weights``; in joint mode also the plan (for metrics).
     ``imitation_only`` is the Vanilla-IL baseline: prediction + score + the decision's cross-entropy
     to the expert's. ``decision`` sets the decision loss's target and weighting (default: :class:`DecisionTarget`()).
     ``planner="dipp"`` (``weights`` of DIPP's objective) takes DIPP's prediction loss
     (:func:`lanechange.model.losses.multi_agent_loss`), plans along the expert's lane
-    (:func:`planning_scene`), with DIPP's imitation loss (:func:`route_imitation_loss`) and no decision loss."""
+    (:func:`planning_scene`), with DIPP's imitation loss (:func:`route_imitation_loss`) and no decision loss.
+    ``prediction`` names the prediction loss (:data:`PREDICTION_LOSS_FUNCTIONS`); None: the planner's own."""
     decision = decision if decision is not None else DecisionTarget()
     scene = batch.scene
     out = model(scene)
-    l_pred, best_k = (prediction_loss if planner == "difflane" else multi_agent_loss)(out, scene)
+    l_pred, best_k = PREDICTION_LOSS_FUNCTIONS[prediction or PLANNER_PREDICTION_LOSS[planner]](out, scene)
     l_score = score_loss(out, best_k)
     parts = {"prediction": l_pred, "score": l_score}
     info: dict = {}
@@ -462,6 +470,7 @@ def build_parser() -> ArgumentParser:
     add_setting(p, "decision_focal_gamma", type=focal_gamma)
     add_setting(p, "train_only", choices=list(TRAINED_PARTS))
     add_setting(p, "planner", choices=list(PLANNERS))
+    add_setting(p, "prediction_loss", choices=list(PREDICTION_LOSSES))
     p.add_argument("--init-from", default=None, help="start from this checkpoint's model and cost weights (fine-tuning; new optimizer)")
     p.add_argument("--export", default=None, help="at the end, copy the checkpoint here with a provenance .json beside it")
     return p
@@ -704,7 +713,15 @@ def train(args: argparse.Namespace, argv: list[str] | None, world: World, device
             batch = batch.to(device)
             if settings.train_only == "all":
                 losses, _ = joint_step(
-                    model, weights, batch, pretrain, settings.imitation_only, settings.loss_weights, decision, settings.planner
+                    model,
+                    weights,
+                    batch,
+                    pretrain,
+                    settings.imitation_only,
+                    settings.loss_weights,
+                    decision,
+                    settings.planner,
+                    settings.prediction_loss_name(),
                 )
             else:
                 losses = decision_head_step(model, batch, decision, settings.loss_weights)

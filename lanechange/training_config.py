@@ -21,6 +21,8 @@ DECISION_LABELS = ("expert", "teacher", "first_change")  # lanechange.data.DECIS
 CLASS_WEIGHTINGS = ("none", "balanced")
 TRAINED_PARTS = ("all", "decision-head")
 PLANNERS = ("difflane", "dipp")  # lanechange.planner.OBJECTIVES
+PREDICTION_LOSSES = ("winner-takes-all", "multi-agent")  # lanechange.train.PREDICTION_LOSS_FUNCTIONS
+PLANNER_PREDICTION_LOSS = {"difflane": "winner-takes-all", "dipp": "multi-agent"}  # each planner's own
 
 
 def _doc(text: str, cli: str | None = None, resume: bool | str = False, label: str | None = None) -> dict[str, Any]:
@@ -129,6 +131,15 @@ class TrainSettings:
             DEFAULTED,
         ),
     )
+    prediction_loss: str | None = field(
+        default=None,
+        metadata=_doc(
+            "the prediction loss: winner-takes-all (the masked means of the best future's positions, the paper's) or multi-agent "
+            "(DIPP's: each agent's (x, y, heading) errors summed over the agents); none: the planner's own",
+            "--prediction-loss",
+            DEFAULTED,
+        ),
+    )
     lr_floor: float = field(default=0.1, metadata=_doc("the cosine schedule's last learning rate, as a fraction of lr"))
     grad_clip: float = field(default=5.0, metadata=_doc("the gradients' total norm is clipped to this"))
     max_skipped_steps: int = field(default=20, metadata=_doc("steps with non-finite gradients an epoch may skip before the run stops"))
@@ -142,6 +153,10 @@ class TrainSettings:
         if given.get("planner") == "dipp":
             given["loss_weights"] = DIPP_LOSS_WEIGHTS
         return cls(**given)
+
+    def prediction_loss_name(self) -> str:
+        """The prediction loss the run trains with: ``prediction_loss``, or where that is None the planner's own."""
+        return self.prediction_loss or PLANNER_PREDICTION_LOSS[self.planner]
 
     def resume_identity(self) -> dict[str, Any]:
         """What ``--resume`` compares with the checkpoint's ``settings``, in the order differences are listed:

@@ -87,3 +87,33 @@ def test_the_loss_is_the_weighted_sum_of_its_terms(tiny_dataset, pretrain):
     only_score = LossWeights(prediction=0.0, score=3.0, decision=0.0, imitation=0.0, planning=0.0)
     scored, _ = train.joint_step(model, weights, batch, pretrain, False, only_score)
     assert float(scored.total.detach()) == pytest.approx(3.0 * default.parts["score"], rel=1e-5)
+
+
+def test_the_prediction_losses_are_the_ones_train_computes():
+    from lanechange.training_config import PLANNER_PREDICTION_LOSS, PLANNERS, PREDICTION_LOSSES
+
+    assert PREDICTION_LOSSES == tuple(train.PREDICTION_LOSS_FUNCTIONS)
+    assert set(PLANNER_PREDICTION_LOSS) == set(PLANNERS) and set(PLANNER_PREDICTION_LOSS.values()) <= set(PREDICTION_LOSSES)
+    assert TrainSettings().prediction_loss_name() == "winner-takes-all"
+    assert TrainSettings(planner="dipp").prediction_loss_name() == "multi-agent"
+    assert TrainSettings(prediction_loss="multi-agent").prediction_loss_name() == "multi-agent"
+    assert TrainSettings(prediction_loss="multi-agent").resume_identity()["prediction_loss"] == "multi-agent"
+    assert "prediction_loss" not in TrainSettings().resume_identity()  # older checkpoints: the planner's own
+
+
+def test_a_difflane_run_can_take_dipps_prediction_loss(tiny_dataset):
+    """--prediction-loss multi-agent: the prediction term is DIPP's loss, the rest of difflane's step unchanged."""
+    from lanechange.model.losses import multi_agent_loss, prediction_loss
+
+    torch.manual_seed(0)
+    model, weights = Predictor("tiny").eval(), PlannerWeights()
+    batch = next(SceneDataset(tiny_dataset / "train").batches(4))
+    own, _ = train.joint_step(model, weights, batch, True)
+    dipps, _ = train.joint_step(model, weights, batch, True, prediction="multi-agent")
+    out = model(batch.scene)
+    assert own.parts["prediction"] == pytest.approx(float(prediction_loss(out, batch.scene)[0]), rel=1e-6)
+    assert dipps.parts["prediction"] == pytest.approx(float(multi_agent_loss(out, batch.scene)[0]), rel=1e-6)
+    assert dipps.parts["prediction"] != pytest.approx(own.parts["prediction"], rel=1e-3)
+    assert dipps.parts["score"] == pytest.approx(own.parts["score"], rel=1e-6)
+    args = train.build_parser().parse_args(["--out", "o", "--prediction-loss", "multi-agent"])
+    assert TrainSettings.from_args(args).prediction_loss == "multi-agent"

@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 PYTHON ?= python3
 export SDL_AUDIODRIVER ?= dummy
 
-.PHONY: setup play test test-slow lint bench models models-baselines clean
+.PHONY: setup play test test-slow lint bench models models-baselines models-seeds clean
 
 # The shipped difflane model, rebuilt from scratch with the project's own commands (CPU; see README).
 DATA_EPISODES ?= 300
@@ -57,6 +57,19 @@ models-baselines: setup
 	$(PY) -m lanechange.train --config small --data data/synth --out runs/dipp-small --epochs $(EPOCHS) --pretrain-epochs $(PRETRAIN_EPOCHS) \
 		--seed 0 --threads 1 --planner dipp --export models/dipp-small.pt
 	$(PY) -m lanechange.train_ppo --scenario mixed --timesteps 400000 --out runs/ppo --envs 2 --seed 0 --export models/ppo.zip
+
+# The learned baselines' and difflane's models with three training seeds each, into models/seeds/
+# (lanechange.compare --training-seeds aggregates its rows over them; docs/experiments.md).
+models-seeds: setup
+	$(PY) -m lanechange.train --config small --data data/synth --out runs/difflane-small-seed0 --epochs 10 --pretrain-epochs 3 --seed 0 --threads 1 --export models/seeds/difflane-small-seed0.pt
+	$(PY) -m lanechange.train --config small --data data/synth --out runs/difflane-small-seed1 --epochs 10 --pretrain-epochs 3 --seed 1 --threads 1 --export models/seeds/difflane-small-seed1.pt
+	$(PY) -m lanechange.train --config small --data data/synth --out runs/difflane-small-seed2 --epochs 10 --pretrain-epochs 3 --seed 2 --threads 1 --export models/seeds/difflane-small-seed2.pt
+	$(PY) -m lanechange.train --config small --data data/synth --out runs/il-small-seed0 --epochs 5 --imitation-only --seed 0 --threads 1 --export models/seeds/il-small-seed0.pt
+	$(PY) -m lanechange.train --config small --data data/synth --out runs/il-small-seed1 --epochs 5 --imitation-only --seed 1 --threads 1 --export models/seeds/il-small-seed1.pt
+	$(PY) -m lanechange.train --config small --data data/synth --out runs/il-small-seed2 --epochs 5 --imitation-only --seed 2 --threads 1 --export models/seeds/il-small-seed2.pt
+	$(PY) -m lanechange.train --config small --data data/synth --out runs/dipp-small-seed0 --epochs 10 --pretrain-epochs 3 --seed 0 --threads 1 --planner dipp --export models/seeds/dipp-small-seed0.pt
+	$(PY) -m lanechange.train --config small --data data/synth --out runs/dipp-small-seed1 --epochs 10 --pretrain-epochs 3 --seed 1 --threads 1 --planner dipp --export models/seeds/dipp-small-seed1.pt
+	$(PY) -m lanechange.train --config small --data data/synth --out runs/dipp-small-seed2 --epochs 10 --pretrain-epochs 3 --seed 2 --threads 1 --planner dipp --export models/seeds/dipp-small-seed2.pt
 
 clean:
 	rm -rf $(VENV) .pytest_cache

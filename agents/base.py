@@ -3,7 +3,9 @@
 An agent declares the action type it needs (``"continuous"`` or ``"discrete"``); the harness
 builds its env accordingly. ``reset(env)`` is called after each ``env.reset``; ``act(env, obs)``
 returns an action in the env's action space; ``plan_info`` describes the last decision for the
-renderer and the metrics (None where the agent has nothing to show).
+renderer and the metrics (None where the agent has nothing to show). An agent that loads a model
+file names it in ``model_path`` (the built-in learned agents do; lanechange.compare's
+``--training-seeds`` finds each seed's model beside it).
 """
 
 from __future__ import annotations

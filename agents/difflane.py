@@ -240,6 +240,7 @@ class DiffLaneAgent:
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not path.exists():
             raise FileNotFoundError(f"no {self.name} checkpoint at {path}; {recipes.how_to_make(recipes.model_recipe(path, self.recipe))}")
+        self.model_path = path
         self.model, self.weights = model_from_checkpoint(load_checkpoint(path), source=path)
         objective = self.weights.objective
         if fixed_weights:

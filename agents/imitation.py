@@ -44,6 +44,7 @@ class ILAgent:
         from lanechange.model.checkpoint import load_checkpoint, model_from_checkpoint
 
         path = il_checkpoint(checkpoint)
+        self.model_path = path
         self.model, _ = model_from_checkpoint(load_checkpoint(path), source=path)
         self.device = torch.device(device)
         self.model.to(self.device)

@@ -298,7 +298,7 @@ class PPOAgent:
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not path.exists():
             raise FileNotFoundError(f"no ppo model at {path}; {recipes.how_to_make('ppo')}")
-        self.path = path
+        self.model_path = path
         self.policy = build_policy(read_ppo_zip(path))
         self.observation_space = self.policy.observation_space
         self.plan_info: PlanInfo | None = None
@@ -309,7 +309,7 @@ class PPOAgent:
     def act(self, env, obs) -> int:
         if obs.shape != self.observation_space.shape:
             raise ValueError(
-                f"ppo model {self.path} expects observations of shape {self.observation_space.shape}, got {obs.shape} "
+                f"ppo model {self.model_path} expects observations of shape {self.observation_space.shape}, got {obs.shape} "
                 "(was it trained with another observation_vehicles?)"
             )
         action, _ = self.policy.predict(obs, deterministic=True)

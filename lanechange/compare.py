@@ -77,6 +77,7 @@ from lanechange.report import (
     paired_section,
     render_table,
 )
+from lanechange.training_seeds import SINGLE_MODEL_DEFAULT, merge_training_seeds, seed_models, training_seed_list, training_seed_section
 
 PRESETS: dict[str, list[str]] = {
     "paper": [
@@ -241,6 +242,9 @@ def render_report(doc: dict[str, Any], reference: str | None = None) -> str:
     lines += ["", "## Table III: closed loop", ""]
     lines += render_table(closed, TABLE_III)
     lines += ["", "Episodes per row: " + ", ".join(f"{n} {len(r['episodes'])}" for n, r in results.items()) + "."]
+    seed_lines = training_seed_section(doc, TABLE_III)
+    if seed_lines:
+        lines += [""] + seed_lines
     targets = target_lines(closed)
     if targets:
         lines += ["", "Target check (the paper's claim; measured, not tuned for):", ""] + targets
@@ -406,6 +410,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)})")
     p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides, e.g. '{\"duration\": 10.0}'")
     p.add_argument("--checkpoint", default=None, help="model files: PATH for every learned row, or AGENT=PATH[,AGENT=PATH]")
+    p.add_argument(
+        "--training-seeds",
+        type=training_seed_list,
+        default=None,
+        metavar="S,S,...",
+        help="run every row that loads a model once per training seed, with the model in seeds/STEM-seedS.pt beside its "
+        "model file (make models-seeds), and show each such row as the mean over the seeds (default: one model per row)",
+    )
+    p.add_argument(
+        "--single-model",
+        metavar="AGENT,...",
+        default=",".join(SINGLE_MODEL_DEFAULT),
+        help="with --training-seeds: rows that keep their one model",
+    )
     p.add_argument("--no-verify", action="store_true", help="skip the --data content-hash check (every other check stays)")
     p.add_argument("--data", default="data/synth/val", help="held-out split for Table II (skipped when missing)")
     p.add_argument("--batch-size", type=positive_int, default=32, help="open-loop batch size")
@@ -484,6 +502,13 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     built = build_agents(list(dict.fromkeys(rows + video_agents)), checkpoints, what="row")
+    seeded: dict[str, dict[int, str]] = {}
+    if args.training_seeds:
+        seeded = seed_models(rows, built, args.training_seeds, set(agent_list(args.single_model, "--single-model")))
+        if not seeded:
+            raise UsageError("--training-seeds: no row loads a model outside --single-model, so there is nothing to run per seed")
+        for s in args.training_seeds:  # every seed's model loads before anything runs
+            build_agents(list(seeded), {r: m[s] for r, m in seeded.items()}, what=f"training seed {s} row")
     held_out = open_held_out(args)  # verified before the closed loop, so a bad --data costs no episodes
     out = ensure_writable_dir(args.out)
     command = command_line("lanechange.compare", argv)
@@ -491,24 +516,40 @@ def main(argv: list[str] | None = None) -> int:
 
     # closed loop: the evaluate harness, the same seeds for every row, journal and resume
     t = time.perf_counter()
-    doc = run_closed_loop(
-        rows,
-        args.scenario,
-        config,
-        args.seed,
-        args.episodes,
-        out,
-        workers=args.workers,
-        checkpoints={r: checkpoints[r] for r in rows},
-        command=command,
-        checkpoint_spec={r: checkpoints[r] for r in rows},
-        validate=False,
-        progress="closed loop",
-        backend=backend,
-        built={r: built[r] for r in rows},
-    )
+
+    def closed_loop(names: list[str], models: dict[str, str | None], folder: Path, what: str) -> dict[str, Any]:
+        return run_closed_loop(
+            names,
+            args.scenario,
+            config,
+            args.seed,
+            args.episodes,
+            folder,
+            workers=args.workers,
+            checkpoints=models,
+            command=command,
+            checkpoint_spec=models,
+            validate=False,
+            progress=what,
+            backend=backend,
+            built={r: built[r] for r in names},
+        )
+
+    single = [r for r in rows if r not in seeded]
+    seed_docs = {
+        s: closed_loop(list(seeded), {r: m[s] for r, m in seeded.items()}, out / f"training-seed-{s}", f"closed loop, training seed {s}")
+        for s in args.training_seeds or ()
+    }
+    resumed = sum(d.pop("resumed_episodes", 0) for d in seed_docs.values())
+    if single:
+        doc = closed_loop(single, {r: checkpoints[r] for r in single}, out, "closed loop")
+    else:  # every row is seeded: the first seed's document gives the run's metadata
+        doc = {**next(iter(seed_docs.values())), "results": {}, "errors": []}
+    resumed += doc.pop("resumed_episodes", 0)
+    if seed_docs:
+        merge_training_seeds(doc, seed_docs, seeded, rows)
     timing["closed_loop_s"] = time.perf_counter() - t
-    timing["resumed_episodes"] = doc.pop("resumed_episodes", 0)
+    timing["resumed_episodes"] = resumed
     doc["preset"] = preset or ""  # "" where --agents named the rows
     if args.reference is not None:
         doc["reference"] = args.reference

@@ -116,6 +116,34 @@ RECIPES: dict[str, Recipe] = {
 }
 
 
+# the models trained with several seeds (``make models-seeds``), each seed's into SEEDS_FOLDER
+TRAINING_SEEDS = (0, 1, 2)
+SEEDED_MODELS = ("difflane-small", "il-small", "dipp-small")
+SEEDS_FOLDER = "seeds"
+
+
+def seeded_model_path(path: str | Path, seed: int) -> Path:
+    """Where training seed ``seed`` of the model at ``path`` lives: ``DIR/seeds/STEM-seedS.SUFFIX``
+    (``models/difflane-small.pt`` -> ``models/seeds/difflane-small-seed1.pt``)."""
+    path = Path(path)
+    return path.parent / SEEDS_FOLDER / f"{path.stem}-seed{seed}{path.suffix}"
+
+
+def seeded_recipe(name: str, seed: int) -> Recipe:
+    """The recipe ``name`` with ``--seed seed``, its run folder ``runs/NAME-seedS`` and its model in
+    :func:`seeded_model_path`; its target is ``models-seeds``."""
+    base = RECIPES[name]
+    makes = seeded_model_path(base.makes, seed).as_posix()
+    given = {"--seed": str(seed), "--out": f"runs/{name}-seed{seed}", "--export": makes}
+    args = list(base.args)
+    for flag, value in given.items():
+        args[args.index(flag) + 1] = value
+    return Recipe(f"{name}-seed{seed}", base.module, tuple(args), makes=makes, target="models-seeds", needs=base.needs)
+
+
+SEED_RECIPES: dict[str, Recipe] = {r.name: r for r in (seeded_recipe(n, s) for n in SEEDED_MODELS for s in TRAINING_SEEDS)}
+
+
 def model_recipe(path: str | Path, default: str = "difflane-small") -> str:
     """The recipe whose artefact has this file name (``models/difflane-small-teacher.pt`` ->
     ``difflane-small-teacher``); ``default`` for any other name."""

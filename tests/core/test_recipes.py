@@ -15,7 +15,7 @@ from repo import ROOT
 
 from agents import make_agent
 from lanechange.model.checkpoint import load_checkpoint
-from lanechange.recipes import MAKE_VARIABLES, RECIPES, how_to_make
+from lanechange.recipes import MAKE_VARIABLES, RECIPES, SEED_RECIPES, how_to_make
 
 # where the provenance of what each recipe made is recorded
 PROVENANCE = {
@@ -191,3 +191,19 @@ def test_other_copies_of_the_commands_agree():
     from agents.ppo import TRAIN_COMMAND
 
     assert TRAIN_COMMAND == RECIPES["ppo"].command
+
+
+# ---------------------------------------------------------------------- the training seeds (make models-seeds)
+def test_the_seeds_target_runs_each_seed_recipe_in_order():
+    variables, targets = makefile()
+    python = f"{variables['VENV']}/bin/python"
+    assert targets["models-seeds"] == [[python, *r.argv[1:]] for r in SEED_RECIPES.values()]
+
+
+@pytest.mark.parametrize("name", list(SEED_RECIPES))
+def test_each_seed_model_was_made_by_its_recipe(name):
+    recipe = SEED_RECIPES[name]
+    made = json.loads((ROOT / recipe.makes).with_suffix(".json").read_text())
+    assert made["command"] == recipe.command and made["seed"] == int(recipe.args[recipe.args.index("--seed") + 1])
+    base = json.loads((ROOT / PROVENANCE[name.rsplit("-seed", 1)[0]]).read_text())
+    assert made["data_hash"] == base["data_hash"]  # the shipped model's data

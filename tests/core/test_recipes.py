@@ -207,3 +207,15 @@ def test_each_seed_model_was_made_by_its_recipe(name):
     assert made["command"] == recipe.command and made["seed"] == int(recipe.args[recipe.args.index("--seed") + 1])
     base = json.loads((ROOT / PROVENANCE[name.rsplit("-seed", 1)[0]]).read_text())
     assert made["data_hash"] == base["data_hash"]  # the shipped model's data
+
+
+@pytest.mark.parametrize("name", ["il-small", "dipp-small"])
+def test_seed_zero_of_il_and_dipp_is_the_shipped_model_tensor_for_tensor(name):
+    """Their recipes at today's code make the shipped models again (difflane's shipped model is older: its .json)."""
+    import torch
+
+    shipped = torch.load(ROOT / RECIPES[name].makes, weights_only=True)
+    again = torch.load(ROOT / SEED_RECIPES[f"{name}-seed0"].makes, weights_only=True)
+    for part in ("model", "weights"):
+        assert shipped[part].keys() == again[part].keys()
+        assert all(torch.equal(shipped[part][k], again[part][k]) for k in shipped[part]), part

@@ -4,6 +4,7 @@
         [--scenario mixed] [--scenario-config JSON] [--extra-agents A,B] [--data data/synth/val]
         [--checkpoint AGENT=PATH,...] [--video] [--video-agents difflane,dipp] [--backend ray [--address ADDR]]
     python -m lanechange.compare --agents A,B[,...] --episodes N --out results/mine [...]
+    python -m lanechange.compare ... --training-seeds 0,1,2 [--single-model ppo]
     python -m lanechange.compare --report-from DIR [--reference AGENT]
 
 The rows: ``--preset``'s (paper by default), then ``--extra-agents`` not already among them. ``--agents``
@@ -23,6 +24,9 @@ Writes into OUT:
     families.png      collision rate and progress per scenario family
     fig3.png          the paper's Fig. 3: difflane and dipp planned on one testbed scene
     video_seed<S>.mp4 with --video: the chosen agents side by side on seed S
+    training-seed-S/  with --training-seeds: the rows that load a model, run with training seed S's
+                      models (lanechange.training_seeds), each folder its own resumable evaluation;
+                      their rows in results.json hold the per-episode mean over the seeds
 
 Every cell is "mean [lo, hi]" (95% bootstrap interval); the best mean of each column is bold. The
 paired section compares every row with ``--reference`` (difflane when it is a row, else the first row)

@@ -58,7 +58,8 @@ prediction loss (every agent's smooth L1 on (x, y, heading) plus its last step's
 agents), jointly with DIPP's objective (lanechange.planner.terms.dipp) and its cost-function
 learner (lanechange.planner.learned_weights) planning along the lane the expert drove, the
 imitation loss on (x, y, heading) plus the last step's, and no decision loss; the checkpoint
-records the planner (``planner``), so its cost weights load as DIPP's.
+records the planner (``planner``), so its cost weights load as DIPP's. ``--prediction-loss
+winner-takes-all|multi-agent`` gives either planner either prediction loss (default: its own).
 
 ``--train-only decision-head`` (with ``--init-from``) retrains the decision head alone: every other
 parameter of the model and the cost weights are frozen (and the frozen layers run without dropout),

@@ -91,7 +91,8 @@ def merge_training_seeds(
 ) -> None:
     """Put each seeded row of ``seed_docs`` (training seed -> that seed's closed-loop document) into
     ``doc`` (the other rows' document), in the order of ``rows``: its seed-averaged episodes and their
-    aggregate, and under ``per_training_seed`` each seed's aggregate and episode count. A failed episode
+    aggregate, and under ``per_training_seed`` each seed's aggregate and episode count; ``agent_sources``
+    then covers every row. A failed episode
     keeps its training seed under ``errors``; an episode that any seed lost leaves the row's average."""
     results = dict(doc["results"])
     for row in models:
@@ -104,6 +105,8 @@ def merge_training_seeds(
         }
     doc["results"] = {r: results[r] for r in rows}
     doc["agents"] = list(rows)
+    sources = {k: v for d in (*seed_docs.values(), doc) for k, v in d.get("agent_sources", {}).items()}
+    doc["agent_sources"] = {r: sources[r] for r in rows if r in sources}
     doc["errors"] = sorted(
         doc["errors"] + [{**e, "training_seed": s} for s, d in seed_docs.items() for e in d["errors"]],
         key=lambda e: (e["agent"], e["seed"], e.get("training_seed", -1)),

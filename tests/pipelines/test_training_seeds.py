@@ -107,6 +107,7 @@ def test_compare_runs_each_seed_and_shows_the_mean_over_them(tmp_path, seeded_mo
     assert _compare(out, seeded_models, "--training-seeds", "0,1") == 0
     doc = json.loads((out / "results.json").read_text())
     assert list(doc["results"]) == ["idm", "difflane", "difflane-cv-prediction"]
+    assert list(doc["agent_sources"]) == list(doc["results"]) and doc["agent_sources"]["difflane"]["settings"]["starts"] == "lanes"
     assert doc["training_seeds"]["seeds"] == [0, 1] and set(doc["training_seeds"]["models"]) == {"difflane", "difflane-cv-prediction"}
     for row in ("difflane", "difflane-cv-prediction"):
         per_seed = [json.loads((out / f"training-seed-{s}" / "results.json").read_text())["results"][row]["episodes"] for s in (0, 1)]

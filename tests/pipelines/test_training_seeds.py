@@ -77,29 +77,10 @@ def seeded_models(tmp_path_factory, tiny_dataset):
 
 
 def _compare(out, models, *extra):
-    return compare.main(
-        [
-            "--agents",
-            "idm,difflane,difflane-cv-prediction",
-            "--episodes",
-            "2",
-            "--seed",
-            "100",
-            "--scenario",
-            "slow-leader",
-            "--scenario-config",
-            SHORT,
-            "--out",
-            str(out),
-            "--checkpoint",
-            f"difflane={models / 'difflane.pt'},difflane-cv-prediction={models / 'difflane.pt'}",
-            "--data",
-            str(out / "nowhere"),
-            "--fig3-step",
-            "2",
-            *extra,
-        ]
-    )
+    model = models / "difflane.pt"
+    rows = "--agents idm,difflane,difflane-cv-prediction --episodes 2 --seed 100 --scenario slow-leader --fig3-step 2".split()
+    paths = ["--out", str(out), "--data", str(out / "nowhere"), "--checkpoint", f"difflane={model},difflane-cv-prediction={model}"]
+    return compare.main([*rows, "--scenario-config", SHORT, *paths, *extra])
 
 
 def test_compare_runs_each_seed_and_shows_the_mean_over_them(tmp_path, seeded_models):

@@ -129,7 +129,7 @@ def training_seed_section(doc: dict[str, Any], columns: list[tuple[str, str, int
         f"Rows {', '.join(rows)} ran once per training seed, each with its seed's model (`seeds/STEM-seedS.pt` beside its "
         "model file), on the same "
         "episodes; their rows in every table, plot and paired difference hold the per-episode mean over the seeds, so "
-        "the intervals resample episodes of the seed-averaged agent." + (f" Rows {', '.join(others)} have one model." if others else ""),
+        "the intervals resample episodes of the seed-averaged agent." + (f" One model each: {', '.join(others)}." if others else ""),
         "",
         "| row | " + " | ".join(h for _, h, _ in columns) + " |",
         "|---" * (len(columns) + 1) + "|",

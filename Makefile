@@ -59,7 +59,8 @@ models-baselines: setup
 	$(PY) -m lanechange.train_ppo --scenario mixed --timesteps 400000 --out runs/ppo --envs 2 --seed 0 --export models/ppo.zip
 
 # The learned baselines' and difflane's models with three training seeds each, into models/seeds/
-# (lanechange.compare --training-seeds aggregates its rows over them; docs/experiments.md).
+# (lanechange.compare --training-seeds aggregates its rows over them; docs/experiments.md). They read
+# data/synth, which `make models` makes first.
 models-seeds: setup
 	$(PY) -m lanechange.train --config small --data data/synth --out runs/difflane-small-seed0 --epochs 10 --pretrain-epochs 3 --seed 0 --threads 1 --export models/seeds/difflane-small-seed0.pt
 	$(PY) -m lanechange.train --config small --data data/synth --out runs/difflane-small-seed1 --epochs 10 --pretrain-epochs 3 --seed 1 --threads 1 --export models/seeds/difflane-small-seed1.pt

@@ -508,7 +508,7 @@ def main(argv: list[str] | None = None) -> int:
     built = build_agents(list(dict.fromkeys(rows + video_agents)), checkpoints, what="row")
     seeded: dict[str, dict[int, str]] = {}
     if args.training_seeds:
-        seeded = seed_models(rows, built, args.training_seeds, set(agent_list(args.single_model, "--single-model")))
+        seeded = seed_models(rows, built, args.training_seeds, set(_checked_agents(args.single_model, "--single-model")))
         if not seeded:
             raise UsageError("--training-seeds: no row loads a model outside --single-model, so there is nothing to run per seed")
         for s in args.training_seeds:  # every seed's model loads before anything runs

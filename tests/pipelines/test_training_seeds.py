@@ -125,3 +125,8 @@ def test_a_missing_seed_of_a_shipped_model_names_its_recipe(tmp_path):
     assert f"{tmp_path / 'seeds' / 'il-small-seed7.pt'}; train it as {tmp_path / 'il-small.pt'} was, with --seed 7" in msg
     assert "idm" not in msg  # it loads no model
     assert seed_models(["il"], {"il": Loaded()}, (0, 7), single={"il"}) == {}
+
+
+def test_an_unknown_single_model_agent_is_refused(tmp_path):
+    with pytest.raises(UsageError, match="nosuch"):
+        compare.main(["--agents", "idm,il", "--training-seeds", "0,1", "--single-model", "nosuch", "--out", str(tmp_path / "o")])

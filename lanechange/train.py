@@ -124,7 +124,6 @@ from lanechange.training_config import (
     CLASS_WEIGHTINGS,
     DECISION_LABELS,
     DEFAULTS,
-    PLANNER_PREDICTION_LOSS,
     PLANNERS,
     PREDICTION_LOSSES,
     TRAINED_PARTS,
@@ -133,6 +132,7 @@ from lanechange.training_config import (
     defaulted_fields,
     describe,
     flag,
+    prediction_loss_of,
 )
 
 MAX_FOCAL_GAMMA = 10.0
@@ -242,7 +242,7 @@ def joint_step(
     decision = decision if decision is not None else DecisionTarget()
     scene = batch.scene
     out = model(scene)
-    l_pred, best_k = PREDICTION_LOSS_FUNCTIONS[prediction or PLANNER_PREDICTION_LOSS[planner]](out, scene)
+    l_pred, best_k = PREDICTION_LOSS_FUNCTIONS[prediction_loss_of(planner, prediction)](out, scene)
     l_score = score_loss(out, best_k)
     parts = {"prediction": l_pred, "score": l_score}
     info: dict = {}

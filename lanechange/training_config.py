@@ -25,6 +25,11 @@ PREDICTION_LOSSES = ("winner-takes-all", "multi-agent")  # lanechange.train.PRED
 PLANNER_PREDICTION_LOSS = {"difflane": "winner-takes-all", "dipp": "multi-agent"}  # each planner's own
 
 
+def prediction_loss_of(planner: str, prediction_loss: str | None = None) -> str:
+    """The prediction loss a run of ``planner`` trains with: ``prediction_loss``, or where that is None the planner's own."""
+    return prediction_loss or PLANNER_PREDICTION_LOSS[planner]
+
+
 def _doc(text: str, cli: str | None = None, resume: bool | str = False, label: str | None = None) -> dict[str, Any]:
     """A field's metadata: its one-line description, its command-line flag (or, for a setting that
     no flag gives, the ``label`` that names it in messages), whether --resume compares it (True,
@@ -155,8 +160,8 @@ class TrainSettings:
         return cls(**given)
 
     def prediction_loss_name(self) -> str:
-        """The prediction loss the run trains with: ``prediction_loss``, or where that is None the planner's own."""
-        return self.prediction_loss or PLANNER_PREDICTION_LOSS[self.planner]
+        """The prediction loss the run trains with (:func:`prediction_loss_of`)."""
+        return prediction_loss_of(self.planner, self.prediction_loss)
 
     def resume_identity(self) -> dict[str, Any]:
         """What ``--resume`` compares with the checkpoint's ``settings``, in the order differences are listed:

@@ -14,6 +14,7 @@ from typing import Any
 
 from lanechange.errors import UsageError
 from lanechange.metrics import aggregate
+from lanechange.paired import by_seed
 from lanechange.recipes import SEED_RECIPES, seeded_model_path
 from lanechange.report import format_cell
 
@@ -62,11 +63,11 @@ def seed_averaged_episodes(per_seed: dict[int, list[dict[str, Any]]]) -> list[di
     fields are the mean over the training seeds of those that have a finite value (0/1 outcomes become
     the share of seeds), whose other fields are kept where the seeds agree (None where not), with
     ``training_seeds`` the count averaged."""
-    by_seed = {s: {int(ep["seed"]): ep for ep in eps} for s, eps in per_seed.items()}
-    shared = set.intersection(*(set(eps) for eps in by_seed.values()))
+    episodes_by_seed = {s: by_seed(eps) for s, eps in per_seed.items()}
+    shared = set.intersection(*(set(eps) for eps in episodes_by_seed.values()))
     out = []
     for episode in sorted(shared):
-        records = [eps[episode] for eps in by_seed.values()]
+        records = [eps[episode] for eps in episodes_by_seed.values()]
         merged: dict[str, Any] = {}
         for key in dict.fromkeys(k for r in records for k in r):
             values = [r.get(key) for r in records]

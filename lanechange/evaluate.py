@@ -22,7 +22,7 @@ results.json schema (version 1):
                        plus "settings" for agents that plan with settings (difflane's DiffLaneSettings.record())
                        and "device" for agents that run on a chosen device (agents.ON_DEVICE)},
      "device": where --device put those agents ("cpu", "cuda:0"),
-     "command", "git_commit", "lanechange_version", "python_version", "torch_version" (lanechange.provenance),
+     "command", "git_commit", "lanechange_version", "python_version", "torch_version", "cpu" (lanechange.provenance),
      "results": {agent: {"episodes": [{"seed", "family", <metric>: value, ...}],
                          "aggregate": {<key>: {"mean", "ci95": [lo, hi], "n"}}}},
      "errors": [{"agent", "seed", "error"}],

@@ -4,8 +4,10 @@ whether the interval excludes 0.
 
     python -m lanechange.paired results/mixed-100/results.json:ppo results/new/results.json:ppo [--metrics progress_m,collision]
 
-Each side is ``RESULTS_JSON:AGENT`` (an evaluate or compare results.json). Only the seeds both sides
-finished are compared; identical per-episode values are reported as such.
+Each side is ``RESULTS_JSON:AGENT`` (an evaluate or compare results.json) or ``JOURNAL:AGENT`` (a run's
+``episodes.jsonl``, e.g. of a run that was stopped before it wrote its results.json). Only the seeds
+both sides finished are compared; identical per-episode values are reported as such, and each
+metric's largest per-seed |B - A| shows whether the sides differ by rounding or by whole episodes.
 
 The one implementation of a paired difference: :func:`paired_difference` (two matched lists of values)
 and :func:`paired_differences` (two agents' per-episode lists, matched by seed, per metric), used by
@@ -30,16 +32,21 @@ DEFAULT_METRICS = tuple(ep_key for ep_key, _ in AGGREGATE_KEYS.values())
 
 
 def load_side(spec: str) -> tuple[str, dict[int, dict[str, Any]]]:
-    """``RESULTS_JSON:AGENT`` -> (label, the agent's episodes by seed); a one-line UsageError otherwise.
-    The path ends at the first ``.json:``, so an agent spec with colons (``MODULE:CLASS{...}``) is one agent."""
-    path_text, sep, agent = spec.partition(".json:")
-    if sep:
-        path_text += ".json"
+    """``RESULTS_JSON:AGENT`` or ``JOURNAL:AGENT`` (an ``episodes.jsonl``) -> (label, the agent's
+    finished episodes by seed); a one-line UsageError otherwise. The path ends at the first ``.jsonl:``
+    or ``.json:``, so an agent spec with colons (``MODULE:CLASS{...}``) is one agent."""
+    for suffix in (".jsonl", ".json"):
+        path_text, sep, agent = spec.partition(suffix + ":")
+        if sep:
+            path_text += suffix
+            break
     else:
         path_text, sep, agent = spec.rpartition(":")
     if not sep or not path_text or not agent:
         raise UsageError(f"'{spec}' must be RESULTS_JSON:AGENT, e.g. results/mixed-100/results.json:difflane")
     path = Path(path_text)
+    if path.suffix == ".jsonl":
+        return spec, _journal_side(path, agent)
     try:
         doc = json.loads(path.read_text())
         episodes = doc["results"][agent]["episodes"]
@@ -54,15 +61,45 @@ def load_side(spec: str) -> tuple[str, dict[int, dict[str, Any]]]:
     return spec, by_seed
 
 
+def _journal_side(path: Path, agent: str) -> dict[int, dict[str, Any]]:
+    """The finished episodes of ``agent`` in a run's journal (``episodes.jsonl``) by seed; failed
+    episodes (error records) and a last line cut short are skipped."""
+    try:
+        lines = path.read_text().splitlines()
+    except FileNotFoundError:
+        raise UsageError(f"no journal at {path}") from None
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"{path} is not a readable journal ({exc})") from None
+    episodes: dict[int, dict[str, Any]] = {}
+    agents: set[str] = set()
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+            name, seed = rec["agent"], int(rec["seed"])
+        except (ValueError, KeyError, TypeError) as exc:
+            if n == len(lines):  # a run stopped while writing it
+                break
+            raise UsageError(f"{path} line {n} is not a journal record ({exc})") from None
+        agents.add(name)
+        if name == agent and "error" not in rec:
+            episodes[seed] = {k: v for k, v in rec.items() if k != "agent"}
+    if not episodes:
+        raise UsageError(f"{path} has no finished episodes of agent '{agent}' (it has: {', '.join(sorted(agents)) or 'none'})")
+    return episodes
+
+
 def paired_difference(a: list[float], b: list[float], seed: int = BOOTSTRAP_SEED) -> dict[str, Any]:
     """Mean of b - a over the pairs (a[i], b[i]) with its 95% bootstrap interval (scipy.stats.bootstrap,
     BCa; percentile where BCa is undefined), deterministic for ``seed``; ``real`` where the interval
-    excludes 0. Differences that are all equal have that value as their interval; with fewer than two
-    pairs there is no interval (``ci95`` None, not ``real``)."""
+    excludes 0; ``max_abs`` the largest |b - a| of a pair. Differences that are all equal have that
+    value as their interval; with fewer than two pairs there is no interval (``ci95`` None, not ``real``)."""
     if len(a) != len(b):
         raise ValueError(f"paired_difference needs as many values on each side, got {len(a)} and {len(b)}")
     d = np.asarray(b, dtype=np.float64) - np.asarray(a, dtype=np.float64)
-    out: dict[str, Any] = {"a": _mean(a), "b": _mean(b), "diff": _mean(d), "ci95": None, "n": len(d), "real": False}
+    largest = float(np.abs(d).max()) if len(d) else math.nan
+    out: dict[str, Any] = {"a": _mean(a), "b": _mean(b), "diff": _mean(d), "ci95": None, "n": len(d), "real": False, "max_abs": largest}
     if len(d) < 2:
         return out
     lo, hi = bootstrap_ci(d, seed=seed)
@@ -148,8 +185,8 @@ def compare_sides(a: dict[int, dict], b: dict[int, dict], metrics: tuple[str, ..
 
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="python -m lanechange.paired", description="Paired per-seed differences (B - A) between two evaluations.")
-    p.add_argument("a", help="RESULTS_JSON:AGENT, the reference")
-    p.add_argument("b", help="RESULTS_JSON:AGENT, compared with it")
+    p.add_argument("a", help="RESULTS_JSON:AGENT or JOURNAL:AGENT (an episodes.jsonl), the reference")
+    p.add_argument("b", help="RESULTS_JSON:AGENT or JOURNAL:AGENT, compared with it")
     p.add_argument("--metrics", default=",".join(DEFAULT_METRICS), help="comma-separated per-episode keys")
     p.add_argument("--json", action="store_true", help="print one JSON object only")
     return p
@@ -169,9 +206,9 @@ def main(argv: list[str] | None = None) -> int:
     for side in ("a", "b"):
         if result[f"only_{side}"]:
             print(f"(keys only {side.upper()} has, not compared: {', '.join(result[f'only_{side}'])})")
-    print("| metric | A | B | B - A [95% BCa] | excludes 0 |\n|---|---|---|---|---|")
+    print("| metric | A | B | B - A [95% BCa] | excludes 0 | largest per-seed abs(B - A) |\n|---|---|---|---|---|---|")
     for m, r in result["metrics"].items():
-        print(f"| {m} | {r['a']:.3f} | {r['b']:.3f} | {format_difference(r, 3)} | {'yes' if r['real'] else 'no'} |")
+        print(f"| {m} | {r['a']:.3f} | {r['b']:.3f} | {format_difference(r, 3)} | {'yes' if r['real'] else 'no'} | {r['max_abs']:.3g} |")
     return 0
 
 

@@ -30,16 +30,31 @@ def _torch_version() -> str | None:
         return None
 
 
+def cpu_model() -> str:
+    """The processor's model name (Linux's /proc/cpuinfo, else ``platform.processor()``, else the
+    machine type): closed-loop results agree bit for bit on one processor model, and only up to
+    float rounding (which a closed loop can amplify) on another."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
 def run_provenance(module: str, argv: list[str] | None = None, *, command: str | None = None, **fields: Any) -> dict[str, Any]:
     """The keys every run records: ``command`` (``command`` if given, e.g. the command of the tool
     that called this one, else ``command_line(module, argv)``), ``git_commit`` (see
-    lanechange.cli.git_commit, taken now), ``lanechange_version``, ``python_version`` and
-    ``torch_version``; then ``fields``."""
+    lanechange.cli.git_commit, taken now), ``lanechange_version``, ``python_version``,
+    ``torch_version`` and ``cpu`` (:func:`cpu_model`); then ``fields``."""
     return {
         "command": command if command is not None else command_line(module, argv),
         "git_commit": git_commit(),
         "lanechange_version": lanechange.__version__,
         "python_version": platform.python_version(),
         "torch_version": _torch_version(),
+        "cpu": cpu_model(),
         **fields,
     }

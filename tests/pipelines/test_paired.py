@@ -69,3 +69,23 @@ def test_an_agent_spec_with_colons_is_one_agent(tmp_path):
     side = _results(tmp_path / "a.json", spec, [500.0, 600.0], [0, 0])
     assert side == f"{tmp_path / 'a.json'}:{spec}"
     assert sorted(paired.load_side(side)[1]) == [100, 101]
+
+
+def test_a_journal_side_pairs_its_finished_episodes_with_a_results_file(tmp_path):
+    a = _results(tmp_path / "a.json", "x", [500.0, 600.0, 700.0], [0, 0, 0])
+    journal = tmp_path / "episodes.jsonl"
+    lines = [
+        {"agent": "x", "seed": 100, "progress_m": 500.0, "collision": 0},
+        {"agent": "y", "seed": 100, "progress_m": 1.0, "collision": 1},  # another agent
+        {"agent": "x", "seed": 101, "error": "boom"},  # a failed episode
+        {"agent": "x", "seed": 102, "progress_m": 759.0, "collision": 0},
+    ]
+    journal.write_text("\n".join(json.dumps(r) for r in lines) + '\n{"agent": "x", "se')  # the last line cut short
+    side = paired.load_side(f"{journal}:x")[1]
+    assert sorted(side) == [100, 102] and "agent" not in side[100]
+    out = paired.compare_sides(paired.load_side(a)[1], side, ("progress_m",))
+    progress = out["metrics"]["progress_m"]
+    # one seed equal, one a whole different episode: the largest per-seed difference says which
+    assert out["seeds"] == 2 and not out["identical"] and progress["max_abs"] == 59.0 and progress["diff"] == 29.5
+    assert "no finished episodes of agent 'z' (it has: x, y)" in refusal(paired.main, [f"{journal}:z", a])
+    assert "no journal at" in refusal(paired.main, [f"{tmp_path / 'missing.jsonl'}:x", a])

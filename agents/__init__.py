@@ -66,6 +66,9 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 # paper; why this value: docs/experiments.md)
 HEADWAY_S = 0.25
 
+# the policy steps between two solves of the -replan-1s variants (DiffLaneSettings.replan_every): 1 s at 10 Hz
+REPLAN_STEPS = 10
+
 # the variants of models/difflane-small-teacher.pt (the shipped model, its decision head retrained on
 # the privileged teacher's lane labels): name -> the DiffLaneAgent arguments it changes
 TEACHER_VARIANTS: dict[str, dict[str, Any]] = {
@@ -111,6 +114,10 @@ AGENTS: dict[str, Callable[..., Agent]] = {
     "difflane-headway": _difflane(headway_s=HEADWAY_S, name="difflane-headway"),
     # not in the paper (its future work): collision, red light and road edge as hard constraints (augmented Lagrangian)
     "difflane-al": _difflane(constraints="augmented-lagrangian", name="difflane-al"),
+    # not in the paper: a solve every REPLAN_STEPS policy steps (1 s), its planned controls executed in
+    # between, with the predictions and with constant velocity (how much re-planning hides prediction errors)
+    "difflane-replan-1s": _difflane(replan_every=REPLAN_STEPS, name="difflane-replan-1s"),
+    "difflane-cv-prediction-replan-1s": _difflane(replan_every=REPLAN_STEPS, cv_prediction=True, name="difflane-cv-prediction-replan-1s"),
     "il": _il,
     "il-opt": _il_opt,
     "ppo": lambda checkpoint=None: __import__("agents.ppo", fromlist=["PPOAgent"]).PPOAgent(checkpoint),  # lazy: SB3 loads on use

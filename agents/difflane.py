@@ -30,6 +30,9 @@ Variants (the paper's ablations and baselines share this loop):
     constraints="augmented-lagrangian"  not in the paper (its future work): collision, red light and
                          road edge as hard constraints by augmented Lagrangian instead of soft
                          hinges (lanechange.planner.augmented_lagrangian; registered as ``difflane-al``)
+    replan_every=N       not in the paper: a solve every N policy steps, its planned controls executed one
+                         per step in between (1, the default: a solve at every step); a test of how much
+                         the re-planning at 10 Hz hides prediction errors (docs/experiments.md)
     execute="track"      not in the paper: instead of the first planned control, pure pursuit of the
                          planned path 1.5 s ahead and the acceleration that reaches the planned speed
                          0.5 s ahead (registered as ``difflane-track``): it follows the plan's
@@ -127,6 +130,9 @@ class DiffLaneSettings:
     headway_s: float = 0.0
     """s: the collision ellipse's longitudinal margin grows by this headway at the ego's current speed
     (``PlannerGeometry.headway_s``; 0: the paper's fixed margin)."""
+    replan_every: int = 1
+    """Closed loop: solve every this many policy steps and execute the plan's controls in between
+    (1: solve at every step). Only with execute="first-control"."""
 
     def solver(self, bounds: ControlBounds | None = None) -> SolverSettings:
         """The solver's settings: inference, with this agent's beta and iterations where given, and the
@@ -226,6 +232,7 @@ class DiffLaneAgent:
         constraints: str = DEFAULT_SETTINGS.constraints,
         hold: bool = DEFAULT_SETTINGS.hold,
         headway_s: float = DEFAULT_SETTINGS.headway_s,
+        replan_every: int = DEFAULT_SETTINGS.replan_every,
         name: str | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
@@ -250,6 +257,10 @@ class DiffLaneAgent:
             self.weights = PlannerWeights(soft=learned, hard=constraint_weights, learnable=False, objective=objective)
         if not (isinstance(headway_s, (int, float)) and 0.0 <= headway_s < float("inf")):
             raise ValueError(f"headway_s must be a finite number of seconds >= 0, got {headway_s!r}")
+        if isinstance(replan_every, bool) or not isinstance(replan_every, int) or replan_every < 1:
+            raise ValueError(f"replan_every must be a whole number of policy steps >= 1, got {replan_every!r}")
+        if replan_every > 1 and execute != "first-control":
+            raise ValueError(f"replan_every={replan_every} executes planned controls; it needs execute='first-control', got {execute!r}")
         if headway_s:
             self.weights.geometry = dataclasses.replace(self.weights.geometry, headway_s=float(headway_s))
         self.device = torch.device(device)
@@ -257,7 +268,14 @@ class DiffLaneAgent:
         self.weights.to(self.device)
         self.decision_init, self.action_init, self.cv_prediction = decision_init, action_init, cv_prediction
         self.settings = DiffLaneSettings(
-            beta=beta, iterations=iterations, starts=starts, execute=execute, constraints=constraints, hold=hold, headway_s=headway_s
+            beta=beta,
+            iterations=iterations,
+            starts=starts,
+            execute=execute,
+            constraints=constraints,
+            hold=hold,
+            headway_s=headway_s,
+            replan_every=replan_every,
         )
         self.settings.solver().validated()  # an unknown constraints mode is refused here
         self.iterations, self.beta, self.execute, self.starts = iterations, beta, execute, starts
@@ -276,6 +294,7 @@ class DiffLaneAgent:
         self.solves: list[SolveRecord] = []
         self.held: int | None = None  # the lane change this step starts from (settings.hold), else None
         self.last_held: int | None = None  # the one the last act started from
+        self.planned: list[tuple[float, float]] = []  # the last plan's controls not yet executed (settings.replan_every)
         config = getattr(getattr(env, "unwrapped", None), "config", None)
         ranged = isinstance(config, dict) and "acceleration_range" in config and "steering_range" in config
         self.env_bounds = ControlBounds.from_env_config(config) if ranged else ControlBounds()
@@ -346,6 +365,14 @@ class DiffLaneAgent:
         return result, preds
 
     def act(self, env, obs) -> np.ndarray:
+        if self.planned:  # settings.replan_every > 1: the last plan's next control
+            a, delta = self.planned.pop(0)
+            return normalize_continuous(env, a, -delta)
+        return self.solve_and_act(env)
+
+    def solve_and_act(self, env) -> np.ndarray:
+        """A solve at the env's current step; returns its action (the plan's first control, or the
+        fallback braking where it failed), and keeps the next ``replan_every - 1`` controls."""
         from envs.scene_extraction import scene_from_env
         from lanechange.plan_checks import plan_violations
         from lanechange.planner import within_bounds
@@ -399,7 +426,8 @@ class DiffLaneAgent:
         if self.execute == "track":
             a, delta = tracking_control(result.trajectory[0], float(scene.ego_state[0, 3]))
         else:
-            a, delta = result.controls[0, 0].tolist()  # within the env's ranges by construction: not clipped
+            controls = result.controls[0, : self.settings.replan_every].tolist()
+            (a, delta), self.planned = controls[0], [tuple(c) for c in controls[1:]]  # within the env's ranges: not clipped
         # the planner steers in the ego frame (y left); highway-env's positive steering turns right
         return normalize_continuous(env, a, -delta)
 

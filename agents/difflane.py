@@ -62,6 +62,7 @@ so the episode's metrics also count the steps by the decision proposed and by th
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -418,6 +419,7 @@ class DiffLaneAgent:
                 "converged": bool(result.converged[0]),
                 "failed": failed,
                 "cost": float(result.final_cost[0]),
+                **({"starts": lane_start_outcomes(result)} if result.start_costs is not None else {}),
             },
         )
         if failed:  # brake along the current lane
@@ -458,6 +460,18 @@ class DiffLaneAgent:
             if starts:
                 out["lane_change_proposed_rate"] = sum(int(solves[s].proposed == d) for s, d in starts) / len(starts)
         return out
+
+
+def lane_start_outcomes(result: PlanResult) -> dict[int, dict[str, float | int | None]]:
+    """Each lane start of the first element of a :func:`lanechange.planner.solve_lane_starts` result,
+    by its lane (-1 left, 0 keep, +1 right): its final cost (None where it failed) and the decision it
+    ended with; lanes without a start are left out."""
+    costs, alphas = result.start_costs[0].tolist(), result.start_alphas[0].tolist()
+    return {
+        k - 1: {"cost": costs[k] if math.isfinite(costs[k]) else None, "alpha": int(alphas[k])}
+        for k in range(3)
+        if not math.isnan(costs[k])
+    }
 
 
 def held_lane_change(last: SolveRecord | None, lane: int, lane_mask: torch.Tensor) -> int | None:

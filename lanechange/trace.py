@@ -6,7 +6,9 @@ One row per policy step (0.1 s): the ego's lane, speed and gap to its leader (th
 decision head's proposal (its argmax), the decision the solve started from (the proposal, unless a
 variant replaced it: lane keeping, a held lane change) with its probability, and the executed
 decision (-1 left, 0 keep, +1 right), whether the solve converged and in how many iterations, and
-whether the ego crashed. An agent without a plan (idm, ppo) shows '-' for the plan's columns. ``--json`` prints one
+whether the ego crashed; for an agent with one start per lane (difflane), each lane start's final
+cost and the decision it ended with ("starts": "-1: 455.6 > 0" is the left lane's start, which
+ended keeping the lane; the cheapest start wins). An agent without a plan (idm, ppo) shows '-' for the plan's columns. ``--json`` prints one
 JSON object per step instead of the table. For finding out why an episode went wrong: the
 evaluate tools give the episode's totals, this gives the steps that made them.
 """
@@ -20,7 +22,7 @@ from typing import Any
 
 from lanechange.cli import ArgumentParser, UsageError, nonnegative_int, parse_json_object, run_cli, seed_value
 
-COLUMNS = ("step", "lane", "speed", "gap", "proposed", "start", "p", "alpha", "converged", "iterations", "crashed")
+COLUMNS = ("step", "lane", "speed", "gap", "proposed", "start", "p", "alpha", "converged", "iterations", "starts", "crashed")
 
 
 def step_row(step: int, info: dict[str, Any], plan_info, proposed: int | None = None) -> dict[str, Any]:
@@ -45,6 +47,8 @@ def step_row(step: int, info: dict[str, Any], plan_info, proposed: int | None = 
             converged=solver.get("converged"),
             iterations=solver.get("iterations"),
         )
+        if "starts" in solver:
+            row["starts"] = solver["starts"]
     return row
 
 
@@ -55,6 +59,9 @@ def _cell(value: Any) -> str:
         return "yes" if value else "no"
     if isinstance(value, float):
         return f"{value:.2f}"
+    if isinstance(value, dict):  # the lane starts: lane -> {"cost", "alpha"}
+        cells = (f"{lane:+d}: {'failed' if o['cost'] is None else format(o['cost'], '.1f')} > {o['alpha']}" for lane, o in value.items())
+        return "; ".join(cells)
     return str(value)
 
 

@@ -106,6 +106,11 @@ class PlanResult:
                            augmented-Lagrangian rows at the final multipliers)
     failed      (B,)       bool: some step was non-finite (the last good iterate was kept)
     b_init      (B, T, 3)  the initial decision as used (masked, renormalised, floored)
+    start_costs (B, 3)     :func:`solve_lane_starts` only (else None): the final cost of each lane's
+                           start (lanes alpha = -1, 0, +1; inf where it failed, nan where the lane has
+                           no start)
+    start_alphas (B, 3)    :func:`solve_lane_starts` only: the decision alpha* each start ended with
+                           (0 where the lane has no start)
     """
 
     controls: torch.Tensor
@@ -118,6 +123,8 @@ class PlanResult:
     converged: torch.Tensor
     failed: torch.Tensor
     b_init: torch.Tensor
+    start_costs: torch.Tensor | None = None
+    start_alphas: torch.Tensor | None = None
 
 
 # ---------------------------------------------------------------------- rollout Jacobian
@@ -428,11 +435,12 @@ def solve_lane_starts(
     check_tensor("b_init", b_init, (scene.batch_size, 3), scene.ego_history.dtype)
     mask = scene.lane_mask
     first = b_init.argmax(-1)
-    owners, starts = [], []
+    owners, lanes, starts = [], [], []
     for i in range(scene.batch_size):
         for k in range(3):
             if bool(mask[i, k]) or k == int(first[i]):
                 owners.append(i)
+                lanes.append(k)
                 if k == int(first[i]):
                     starts.append(b_init[i])
                 else:
@@ -455,6 +463,11 @@ def solve_lane_starts(
         rows = (idx == i).nonzero().squeeze(-1)
         best.append(int(rows[cost[rows].argmin()]) if bool(torch.isfinite(cost[rows]).any()) else int(rows[0]))
     pick = torch.tensor(best, device=b_init.device)
+    lane = torch.tensor(lanes, device=b_init.device)
+    start_costs = torch.full((scene.batch_size, 3), float("nan"), dtype=cost.dtype, device=cost.device)
+    start_costs[idx, lane] = cost
+    start_alphas = torch.zeros((scene.batch_size, 3), dtype=res.alpha_star.dtype, device=cost.device)
+    start_alphas[idx, lane] = res.alpha_star
     return PlanResult(
         controls=res.controls[pick],
         trajectory=res.trajectory[pick],
@@ -466,6 +479,8 @@ def solve_lane_starts(
         converged=res.converged[pick],
         failed=res.failed[pick],
         b_init=res.b_init[pick],
+        start_costs=start_costs,
+        start_alphas=start_alphas,
     )
 
 

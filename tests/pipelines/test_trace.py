@@ -5,6 +5,7 @@ import json
 from contextlib import redirect_stdout
 
 import numpy as np
+import pytest
 from cli_checks import refusal
 
 from agents.base import PlanInfo
@@ -73,3 +74,21 @@ def test_bad_arguments_are_one_line():
     assert "--to-step 2 is before --from-step 5" in refusal(trace.main, ["--from-step", "5", "--to-step", "2"])
     assert "unknown agent 'nope'" in refusal(trace.main, ["--agent", "nope"])
     assert "unknown scenario 'nope'" in refusal(trace.main, ["--agent", "idm", "--scenario", "nope"])
+
+
+def test_each_lane_starts_outcome_is_shown_where_the_agent_solved_one_per_lane():
+    starts = {-1: {"cost": 455.6, "alpha": 0}, 0: {"cost": 373.6, "alpha": 0}, 1: {"cost": None, "alpha": 0}}
+    plan = PlanInfo(decision_init=np.array([0.0, 1.0, 0.0]), alpha=0, solver={"converged": True, "iterations": 2, "starts": starts})
+    row = trace.step_row(45, {"lane_index": 2}, plan, proposed=0)
+    assert row["starts"] == starts
+    # the left lane's start ended keeping the lane; the right lane's failed
+    assert trace._cell(row["starts"]) == "-1: 455.6 > 0; +0: 373.6 > 0; +1: failed > 0"
+
+
+def test_a_difflane_step_records_its_lane_starts_with_the_winner_among_them():
+    agent, env = make_agent_env("difflane", "mixed")
+    for _ in zip(range(3), drive(agent, env, 3), strict=False):
+        pass
+    solver = agent.plan_info.solver
+    costs = [o["cost"] for o in solver["starts"].values()]
+    assert 0 in solver["starts"] and min(costs) == pytest.approx(solver["cost"])

@@ -344,3 +344,17 @@ def test_a_leader_out_of_reach_over_the_horizon_does_not_hold_the_plan_below_the
     for x, vx in ((200.0, 0.0), (50.0, 23.0)):
         near = make_straight_scene(25.0, neighbors=[(x, 0.0, vx)], lanes_available=(False, True, False), speed_limits=(30.0, 30.0, 30.0))
         assert bool(PlannerContext.from_scene(near, constant_velocity_prediction(near)).lv_mask[0, 1])
+
+
+def test_lane_starts_report_each_starts_outcome_and_the_winner_is_the_cheapest():
+    # a slow leader ahead, the left lane free, no right lane: a start from keep and one from the left lane
+    scene = make_straight_scene(20.0, neighbors=[(25.0, 0.0, 10.0)], lanes_available=(True, True, False))
+    pred = constant_velocity_prediction(scene)
+    res = solve_lane_starts(scene, pred, torch.zeros(1, pred.shape[2], 2), torch.tensor([[0.0, 1.0, 0.0]]))
+    costs, alphas = res.start_costs[0], res.start_alphas[0]
+    assert torch.isnan(costs[2]) and alphas[2] == 0  # no right lane, no start there
+    assert torch.isfinite(costs[:2]).all()
+    assert res.final_cost[0] == costs[:2].min()  # the winner is the cheapest start ...
+    assert res.alpha_star[0] == alphas[int(costs[:2].argmin())]  # ... and its decision is the one returned
+    single = solve(scene, pred, torch.zeros(1, pred.shape[2], 2), torch.tensor([[1.0, 0.0, 0.0]]))
+    assert single.start_costs is None and torch.allclose(costs[0], single.final_cost[0])  # the left start alone

@@ -58,7 +58,7 @@ from lanechange.cli import (
 )
 from lanechange.distributed import add_device_argument, cpu_only_device, resolve_device
 from lanechange.errors import UserError
-from lanechange.metrics import AGGREGATE_KEYS, CORE_KEYS
+from lanechange.journal import read_journal
 from lanechange.openloop import OPEN_LOOP_KEYS, decision_report_lines, open_loop, plans_on_scene_batch
 from lanechange.prediction_quality import prediction_report_lines
 from lanechange.provenance import command_line, run_provenance
@@ -205,59 +205,6 @@ def write_report(out: Path, doc: dict[str, Any], render: Callable[[dict[str, Any
     ensure_writable_file(out / "report.md").write_text(report)
     print(f"wrote {out / 'report.md'}")
     return 0
-
-
-# what every finished episode's journal record carries (lanechange.harness.run_episode's record)
-JOURNAL_RECORD_KEYS = ("family", "steps", *(AGGREGATE_KEYS[k][0] for k in CORE_KEYS))
-
-
-def _record_problem(rec: Any, agents: list[str], seeds: range) -> str | None:
-    """Why a parsed journal line is not a record of this run, or None when it is one."""
-    if not isinstance(rec, dict):
-        return "is not a JSON object"
-    if rec.get("agent") not in agents:
-        return f"has agent {rec.get('agent')!r}, not one of this run's ({', '.join(agents)})"
-    seed = rec.get("seed")
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed not in seeds:
-        return f"has seed {seed!r}, outside this run's seeds {seeds.start}..{seeds.stop - 1}"
-    missing = [k for k in JOURNAL_RECORD_KEYS if k not in rec] if "error" not in rec else []
-    return f"lacks {', '.join(missing)}" if missing else None
-
-
-def read_journal(path: Path, agents: list[str], seeds: range) -> list[dict[str, Any]]:
-    """The finished episodes recorded in the journal ``path``, one per (agent, seed), in file order;
-    failed episodes are left out (they are run again). A last line cut short (a run stopped while
-    writing it) is dropped and its episode run again; a repeated identical record is ignored; both
-    are said on stderr. Any other line that is not a record of this run (not JSON, another agent or
-    seed, missing metrics, a second and different record of an episode) is refused with the file
-    and line: the journal was changed by something else, and its episodes cannot be trusted."""
-    lines = [(n, line) for n, line in enumerate(path.read_bytes().split(b"\n"), start=1) if line.strip()]
-    records: dict[tuple[str, int], dict[str, Any]] = {}
-    duplicates = 0
-    keep = "; remove that line to keep the other episodes, or the file to start afresh"
-    for i, (n, line) in enumerate(lines):
-        try:
-            rec = json.loads(line)
-        except ValueError as exc:  # not JSON, or not UTF-8
-            if i == len(lines) - 1:
-                print(f"dropped line {n} of {path}: cut short (a run stopped while writing it); its episode is run again", file=sys.stderr)
-                break
-            raise UsageError(f"{path} line {n} is not a journal record ({exc}){keep}") from None
-        problem = _record_problem(rec, agents, seeds)
-        if problem:
-            raise UsageError(f"{path} line {n} {problem}{keep}")
-        if "error" in rec:
-            continue
-        key = (rec["agent"], rec["seed"])
-        if key in records:
-            if records[key] != rec:
-                raise UsageError(f"{path} line {n} is a second, different record of agent {key[0]} seed {key[1]}{keep}")
-            duplicates += 1
-            continue
-        records[key] = rec
-    if duplicates:
-        print(f"ignored {duplicates} repeated record(s) in {path}", file=sys.stderr)
-    return list(records.values())
 
 
 def _same_run(key_file: Path, run_key: dict[str, Any]) -> bool:

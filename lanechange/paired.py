@@ -5,7 +5,8 @@ whether the interval excludes 0.
     python -m lanechange.paired results/mixed-100/results.json:ppo results/new/results.json:ppo [--metrics progress_m,collision]
 
 Each side is ``RESULTS_JSON:AGENT`` (an evaluate or compare results.json) or ``JOURNAL:AGENT`` (a run's
-``episodes.jsonl``, e.g. of a run that was stopped before it wrote its results.json). Only the seeds
+``episodes.jsonl``, read with the run.json beside it: lanechange.journal; e.g. a run that was stopped
+before it wrote its results.json). Only the seeds
 both sides finished are compared; identical per-episode values are reported as such, and each
 metric's largest per-seed |B - A| shows whether the sides differ by rounding or by whole episodes.
 
@@ -26,6 +27,7 @@ import numpy as np
 
 from lanechange.cli import ArgumentParser, run_cli
 from lanechange.errors import UsageError
+from lanechange.journal import journal_episodes
 from lanechange.metrics import AGGREGATE_KEYS, BOOTSTRAP_SEED, bootstrap_ci
 
 DEFAULT_METRICS = tuple(ep_key for ep_key, _ in AGGREGATE_KEYS.values())
@@ -46,7 +48,7 @@ def load_side(spec: str) -> tuple[str, dict[int, dict[str, Any]]]:
         raise UsageError(f"'{spec}' must be RESULTS_JSON:AGENT, e.g. results/mixed-100/results.json:difflane")
     path = Path(path_text)
     if path.suffix == ".jsonl":
-        return spec, _journal_side(path, agent)
+        return spec, journal_episodes(path, agent)
     try:
         doc = json.loads(path.read_text())
         episodes = doc["results"][agent]["episodes"]
@@ -59,35 +61,6 @@ def load_side(spec: str) -> tuple[str, dict[int, dict[str, Any]]]:
         agents = ", ".join(doc.get("results", {})) if isinstance(doc, dict) else ""
         raise UsageError(f"{path} has no episodes of agent '{agent}' (it has: {agents or 'none'})") from None
     return spec, by_seed
-
-
-def _journal_side(path: Path, agent: str) -> dict[int, dict[str, Any]]:
-    """The finished episodes of ``agent`` in a run's journal (``episodes.jsonl``) by seed; failed
-    episodes (error records) and a last line cut short are skipped."""
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise UsageError(f"no journal at {path}") from None
-    except (OSError, ValueError) as exc:
-        raise UsageError(f"{path} is not a readable journal ({exc})") from None
-    episodes: dict[int, dict[str, Any]] = {}
-    agents: set[str] = set()
-    for n, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-            name, seed = rec["agent"], int(rec["seed"])
-        except (ValueError, KeyError, TypeError) as exc:
-            if n == len(lines):  # a run stopped while writing it
-                break
-            raise UsageError(f"{path} line {n} is not a journal record ({exc})") from None
-        agents.add(name)
-        if name == agent and "error" not in rec:
-            episodes[seed] = {k: v for k, v in rec.items() if k != "agent"}
-    if not episodes:
-        raise UsageError(f"{path} has no finished episodes of agent '{agent}' (it has: {', '.join(sorted(agents)) or 'none'})")
-    return episodes
 
 
 def paired_difference(a: list[float], b: list[float], seed: int = BOOTSTRAP_SEED) -> dict[str, Any]:

@@ -72,14 +72,20 @@ def test_an_agent_spec_with_colons_is_one_agent(tmp_path):
 
 
 def test_a_journal_side_pairs_its_finished_episodes_with_a_results_file(tmp_path):
+    from lanechange.journal import JOURNAL_RECORD_KEYS
+
     a = _results(tmp_path / "a.json", "x", [500.0, 600.0, 700.0], [0, 0, 0])
-    journal = tmp_path / "episodes.jsonl"
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({"agents": ["x", "y"], "seed": 100, "episodes": 3}))
+    full = dict.fromkeys(JOURNAL_RECORD_KEYS, 0)
     lines = [
-        {"agent": "x", "seed": 100, "progress_m": 500.0, "collision": 0},
-        {"agent": "y", "seed": 100, "progress_m": 1.0, "collision": 1},  # another agent
+        {**full, "agent": "x", "seed": 100, "progress_m": 500.0, "collision": 0},
+        {**full, "agent": "y", "seed": 100, "progress_m": 1.0, "collision": 1},  # another agent
         {"agent": "x", "seed": 101, "error": "boom"},  # a failed episode
-        {"agent": "x", "seed": 102, "progress_m": 759.0, "collision": 0},
+        {**full, "agent": "x", "seed": 102, "progress_m": 759.0, "collision": 0},
     ]
+    journal = run / "episodes.jsonl"
     journal.write_text("\n".join(json.dumps(r) for r in lines) + '\n{"agent": "x", "se')  # the last line cut short
     side = paired.load_side(f"{journal}:x")[1]
     assert sorted(side) == [100, 102] and "agent" not in side[100]
@@ -87,5 +93,9 @@ def test_a_journal_side_pairs_its_finished_episodes_with_a_results_file(tmp_path
     progress = out["metrics"]["progress_m"]
     # one seed equal, one a whole different episode: the largest per-seed difference says which
     assert out["seeds"] == 2 and not out["identical"] and progress["max_abs"] == 59.0 and progress["diff"] == 29.5
-    assert "no finished episodes of agent 'z' (it has: x, y)" in refusal(paired.main, [f"{journal}:z", a])
-    assert "no journal at" in refusal(paired.main, [f"{tmp_path / 'missing.jsonl'}:x", a])
+    journal.write_text("\n".join(json.dumps(r) for r in lines) + "\n")  # the refusals below, each one line, without the cut line's note
+    assert "no finished episodes of agent 'z' (its run's agents: x, y)" in refusal(paired.main, [f"{journal}:z", a])
+    assert "no journal at" in refusal(paired.main, [f"{run / 'missing.jsonl'}:x", a])
+    assert "no run.json beside" in refusal(paired.main, [f"{tmp_path / 'episodes.jsonl'}:x", a])
+    (run / "episodes.jsonl").write_text(json.dumps({**full, "agent": "x", "seed": 7}) + "\n")  # not a seed of the run
+    assert "outside this run's seeds 100..102" in refusal(paired.main, [f"{journal}:x", a])

@@ -8,8 +8,8 @@ variant replaced it: lane keeping, a held lane change) with its probability, and
 decision (-1 left, 0 keep, +1 right), whether the solve converged and in how many iterations, and
 whether the ego crashed; for an agent with one start per lane (difflane), each lane start's final
 cost and the decision it ended with ("starts": "-1: 455.6 > 0" is the left lane's start, which
-ended keeping the lane; the cheapest start wins). An agent without a plan (idm, ppo) shows '-' for the plan's columns. ``--json`` prints one
-JSON object per step instead of the table. For finding out why an episode went wrong: the
+ended keeping the lane; the cheapest start wins). An agent without a plan (idm, ppo) shows '-' for
+the plan's columns. ``--json`` prints one JSON object per step instead of the table. For finding out why an episode went wrong: the
 evaluate tools give the episode's totals, this gives the steps that made them.
 """
 

@@ -47,9 +47,8 @@ def _digest(state: dict) -> str:
 
 
 # The run fixture's exported policy, as the trainer that made models/ppo.zip gives it for these arguments without
-# evaluations (docs/experiments.md), by processor model (lanechange.provenance.cpu_model: float rounding differs
-# between processors). The digest of the machine that made models/ppo.zip, whose processor was not recorded, was
-# d50c33790f3c1608967420bcd2094f3a7a81c15e282c38070a35610221672c05.
+# evaluations, by processor model (lanechange.provenance.cpu_model): float rounding differs between processors
+# (docs/experiments.md, "train_ppo reproduces the shipped model").
 REFERENCE_DIGESTS = {"AMD EPYC": "fb08537b8b702e43e82f91005e0528088d9a00c357969f1e86544f8393d60dbe"}
 RUN_EXTRA = ("--checkpoint-freq", "128", "--eval-freq", "64", "--eval-episodes", "2", "--export")  # before the export path
 

@@ -314,8 +314,8 @@ def test_pool_workers_exit_when_their_parent_is_killed():
 
 
 def test_written_results_do_not_make_the_commit_dirty_but_code_changes_do(tmp_path):
-    # a second evaluation from the same checkout used to record "-dirty" because the first had
-    # rewritten the tracked results/ files
+    # a second evaluation from the same checkout must not record "-dirty" because the first
+    # rewrote tracked results/ files
     from lanechange.cli import git_commit
 
     def git(*args):

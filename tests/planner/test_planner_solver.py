@@ -98,9 +98,9 @@ def test_lane_starts_end_within_one_percent_of_scipy_from_the_same_starts(i):
 @pytest.mark.slow
 @pytest.mark.parametrize("i", range(5))
 def test_final_objective_within_one_percent_of_scipy_from_the_same_start(i):
-    # from the one start; scene 2 failed this (233.5 against scipy's 215.3: scipy changed lane after
-    # 7 steps, we after 30) until the efficiency term was measured against the fastest lane's
-    # limit: now 220.4 against 220.1
+    # from the one start; scene 2 is the hard case (scipy changes lane after 7 steps): it needs the
+    # efficiency term measured against the fastest lane's limit (220.4 against scipy's 220.1; against
+    # the lanes' own limits, 233.5 against 215.3)
     ctx, u0, b0, weights, res = _scipy_problem(i)
     s0 = initial_decisions(b0, ctx.lane_mask, T, 0.02).sqrt()
     ref = _scipy_cost(ctx, u0, s0, weights, xtol=1e-10, ftol=1e-10, gtol=1e-10)
@@ -171,8 +171,8 @@ def test_free_faster_lane_is_taken_and_its_limit_reached():
 
 @pytest.mark.parametrize("stop_x", [120.0, 160.0])
 def test_red_light_ahead_does_not_send_the_plan_to_the_slowest_lane(stop_x):
-    # a red light slows every lane alike; against the lanes' own limits the slowest lane (22) looked
-    # cheapest and the plan moved into it on approach (tuning seeds signal 5001 and 5019)
+    # a red light slows every lane alike; measured against the lanes' own limits the slowest lane (22)
+    # would look cheapest and the plan would move into it on approach (tuning seeds signal 5001, 5019)
     scene = make_straight_scene(20.0, neighbors=[(45, 0, 18)], speed_limits=(30, 26, 22), stop_line_x=stop_x, signal_red=True)
     res = _lane_starts(scene)
     assert res.alpha_star.item() != 1

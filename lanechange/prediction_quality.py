@@ -117,9 +117,15 @@ def prediction_results(per_sample: dict[str, list[float]]) -> dict[str, Any]:
 
 
 def prediction_report_lines(results: dict[str, Any]) -> list[str]:
-    """Markdown lines of the open-loop prediction section, one row per agent with a ``"prediction"``
-    entry and group; none when no agent has one."""
-    agents = {name: r["prediction"] for name, r in results.items() if r.get("prediction")}
+    """Markdown lines of the open-loop prediction section, one row per group and agent with a
+    ``"prediction"`` entry; agents whose entries are equal (the same model's futures) share their rows,
+    named together. None when no agent has one."""
+    shared: dict[str, list[str]] = {}  # the first agent of each distinct entry -> every agent with it
+    for name, r in results.items():
+        if r.get("prediction"):
+            first = next((k for k in shared if results[k]["prediction"] == r["prediction"]), None)
+            shared.setdefault(first or name, []).append(name)
+    agents = {", ".join(names): results[first]["prediction"] for first, names in shared.items()}
     if not agents:
         return []
     lines = [

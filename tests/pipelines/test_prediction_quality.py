@@ -109,3 +109,19 @@ def test_open_loop_scores_the_predictions_each_agent_hands_its_planner(tiny_data
     lines = prediction_report_lines(results)
     assert "## Predictions against constant velocity" in lines
     assert sum(line.startswith("| difflane |") for line in lines) == 2 and not any(line.startswith("| il |") for line in lines)
+
+
+def test_agents_with_the_same_futures_share_their_rows_of_the_report():
+    from lanechange.prediction_quality import ERRORS, GROUPS
+
+    def entry(offset):
+        values = {}
+        for group in GROUPS:
+            for error in ERRORS:
+                values[f"predicted_{group}_{error}"] = [1.0 + offset, 2.0 + offset, 1.5 + offset]
+                values[f"cv_{group}_{error}"] = [1.2, 2.1, 1.4]
+        return {"prediction": prediction_results(values)}
+
+    results = {"difflane": entry(0.0), "difflane-fixed-weights": entry(0.0), "dipp": entry(0.5), "il": {}}
+    rows = [line for line in prediction_report_lines(results) if line.startswith("| ") and "---" not in line][1:]
+    assert [row.split(" | ")[0] for row in rows] == ["| difflane, difflane-fixed-weights"] * len(GROUPS) + ["| dipp"] * len(GROUPS)

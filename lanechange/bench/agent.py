@@ -12,7 +12,10 @@ instead (e.g. ``difflane-headway``).
 as the agent, which drives: both are timed at every step, in alternating order, and the report adds
 the shadow's step and planner times, the median of the per-step planner-time ratios, and how often
 the shadow's executed decision equals the agent's at the steps where the agent's is a lane change,
-at that step and within 1 s of it.
+at that step and within 1 s of it. It also counts the agent's lane-change runs (consecutive steps
+deciding the same change), those one step long and the shadow's misses in them, and the median
+offset from a run's first step to the shadow's nearest same change within 1 s
+(:func:`lane_change_runs`).
 """
 
 from __future__ import annotations
@@ -152,6 +155,42 @@ def agreement_within(driver: list[int], shadow: list[int], episodes: list[int], 
     return round(sum(hits) / len(hits), 4) if hits else None
 
 
+def lane_change_runs(driver: list[int], shadow: list[int], episodes: list[int], window: int) -> dict[str, int | float | None]:
+    """The driver's lane-change runs (maximal runs of steps of one episode with the same decision
+    alpha != 0) and how the shadow meets them: the runs one step long (a change begun and dropped at
+    the next step), the driver's lane-change steps in them where the shadow's decision differs, and
+    the offset in steps from each run's first step to the nearest step of the same episode, at most
+    ``window`` away, where the shadow decides the same change (negative: the shadow is earlier); its
+    median over the runs that have one, and the runs that have none."""
+    runs: list[tuple[int, int]] = []  # (first step, length)
+    for i, alpha in enumerate(driver):
+        if alpha == 0:
+            continue
+        if runs and i > 0 and driver[i - 1] == alpha and episodes[i - 1] == episodes[i]:
+            runs[-1] = (runs[-1][0], runs[-1][1] + 1)
+        else:
+            runs.append((i, 1))
+    offsets, unmet = [], 0
+    for first, _ in runs:
+        near = [
+            j - first
+            for j in range(max(0, first - window), min(len(driver), first + window + 1))
+            if shadow[j] == driver[first] and episodes[j] == episodes[first]
+        ]
+        if near:
+            offsets.append(min(near, key=lambda o: (abs(o), o)))
+        else:
+            unmet += 1
+    one_step = [first for first, length in runs if length == 1]
+    return {
+        "lane_change_runs": len(runs),
+        "one_step_runs": len(one_step),
+        "shadow_misses_in_one_step_runs": sum(shadow[i] != driver[i] for i in one_step),
+        "shadow_onset_offset_median": float(statistics.median(offsets)) if offsets else None,
+        "runs_without_shadow_change_within_1s": unmet,
+    }
+
+
 def run(args: argparse.Namespace) -> dict:
     import torch
 
@@ -237,6 +276,7 @@ def run(args: argparse.Namespace) -> dict:
                 "episodes": episode + 1,
                 **decision_agreement_at_lane_changes(decisions, shadow_decisions),
                 "shadow_agreement_within_1s": agreement_within(decisions, shadow_decisions, episode_of_step, per_second),
+                **lane_change_runs(decisions, shadow_decisions, episode_of_step, per_second),
             }
         )
     return out

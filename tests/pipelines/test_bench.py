@@ -260,3 +260,32 @@ def test_a_variant_drives_when_named():
     out = module.run(parser.parse_args(["--steps", "3", "--seed", "5000", "--agent", "difflane-headway", "--shadow", twin]))
     assert out["agent"] == "difflane-headway" and out["shadow"] == twin
     assert out["shadow_only_lane_change_steps"] == 0 and out["shadow_agreement_at_lane_changes"] in (None, 1.0)
+
+
+def test_lane_change_runs_count_one_step_runs_and_the_shadows_onset_offset():
+    from lanechange.bench.agent import lane_change_runs
+
+    driver = [0, -1, 0, -1, -1, -1, 0, 1, 1, 0, 1]
+    shadow = [0, 0, 0, 0, 0, -1, -1, 0, 0, 0, 0]
+    episodes = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1]
+    out = lane_change_runs(driver, shadow, episodes, window=2)
+    # runs: step 1 (one step, missed), steps 3-5 (the shadow's left begins at 5: +2), steps 7-8 (no right
+    # change nearby), step 10 (a new episode, one step, missed); the left at step 5 is 4 steps from step 1
+    assert out == {
+        "lane_change_runs": 4,
+        "one_step_runs": 2,
+        "shadow_misses_in_one_step_runs": 2,
+        "shadow_onset_offset_median": 2,
+        "runs_without_shadow_change_within_1s": 3,
+    }
+    # a run continued across an episode's end counts as two, and the shadow's change in the other episode
+    # does not meet the second; an earlier shadow change gives a negative offset
+    out = lane_change_runs([0, 1, 1, 0, 0, 1], [1, 0, 0, 0, 1, 0], [0, 0, 1, 1, 1, 1], window=1)
+    assert out == {
+        "lane_change_runs": 3,
+        "one_step_runs": 3,
+        "shadow_misses_in_one_step_runs": 3,
+        "shadow_onset_offset_median": -1,
+        "runs_without_shadow_change_within_1s": 1,
+    }
+    assert lane_change_runs([0, 0], [1, 1], [0, 0], window=3)["shadow_onset_offset_median"] is None

@@ -29,6 +29,12 @@ def _difflane(teacher: bool = False, **variant) -> Callable[..., Agent]:
     return build
 
 
+def _oracle(checkpoint: str | Path | None = None, device: Device = "cpu") -> Agent:
+    from agents.difflane_oracle import OracleFuturesAgent
+
+    return OracleFuturesAgent(checkpoint, device=device)
+
+
 def _il(checkpoint: str | Path | None = None, device: Device = "cpu") -> Agent:
     from agents.imitation import ILAgent
 
@@ -118,6 +124,9 @@ AGENTS: dict[str, Callable[..., Agent]] = {
     # between, with the predictions and with constant velocity (how much re-planning hides prediction errors)
     "difflane-replan-1s": _difflane(replan_every=REPLAN_STEPS, name="difflane-replan-1s"),
     "difflane-cv-prediction-replan-1s": _difflane(replan_every=REPLAN_STEPS, cv_prediction=True, name="difflane-cv-prediction-replan-1s"),
+    # not in the paper: the neighbours' true futures (a copy of the env run ahead) in place of the
+    # predictions, an upper bound for what prediction can give the planner
+    "difflane-oracle-prediction": _oracle,
     "il": _il,
     "il-opt": _il_opt,
     "ppo": lambda checkpoint=None: __import__("agents.ppo", fromlist=["PPOAgent"]).PPOAgent(checkpoint),  # lazy: SB3 loads on use

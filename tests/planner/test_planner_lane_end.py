@@ -29,7 +29,10 @@ def test_the_tapered_limit_alone_makes_a_stopped_ego_merge_into_the_free_lane():
     assert y_end < -3.0  # the plan ends in the right lane (its centre at y = -4)
 
 
-@pytest.mark.xfail(strict=True, reason="the lane end's stop line is a road-wide red light to the planner (docs/experiments.md, 'The lane-drop stall')")
+STALL = "the lane end's stop line is a road-wide red light to the planner (docs/experiments.md, 'The lane-drop stall')"
+
+
+@pytest.mark.xfail(strict=True, reason=STALL)
 def test_a_stopped_ego_merges_out_of_its_ending_lane_before_the_lane_end_line():
     alpha, y_end = _merge_decision(speed_limits=(0.0, 0.0, 25.0), stop_line_x=5.0, signal_red=True)
     assert alpha == 1 and y_end < -3.0

@@ -36,7 +36,7 @@ class OracleFuturesAgent(DiffLaneAgent):
 
         _, vehicles = scene_from_env(env, return_vehicles=True)
         steps = self.model.config.T
-        rest = self.last_controls[1:] or [(0.0, 0.0)]
+        rest = self.last_controls[self.settings.replan_every :] or [(0.0, 0.0)]  # what is left of the last plan
         controls = (rest + [rest[-1]] * steps)[:steps]
         actions = [normalize_continuous(env, a, -delta) for a, delta in controls]  # the env steers right-positive
         futures = torch.zeros(1, scene.neighbor_history.shape[1], steps, 3, dtype=scene.ego_history.dtype)

@@ -31,10 +31,10 @@ class OracleFuturesAgent(DiffLaneAgent):
         self.last_controls: list[tuple[float, float]] = []  # the last plan's controls (a, delta)
 
     def plan_step(self, env, scene) -> StepPlan:
-        from envs.scene_extraction import scene_from_env
+        from envs.scene_extraction import neighbor_vehicles
         from envs.simulated_futures import simulated_futures
 
-        _, vehicles = scene_from_env(env, return_vehicles=True)
+        vehicles = neighbor_vehicles(env, scene.neighbor_history.shape[1])
         steps = self.model.config.T
         rest = self.last_controls[self.settings.replan_every :] or [(0.0, 0.0)]  # what is left of the last plan
         controls = (rest + [rest[-1]] * steps)[:steps]

@@ -95,6 +95,16 @@ def _ends_ahead(net, lane_id: int, x: float) -> bool:
     return end is not None and end - x <= LANE_END_RANGE
 
 
+def neighbor_vehicles(env, max_neighbors: int = MAX_NEIGHBORS) -> list:
+    """The vehicles a Scene of ``env`` holds as its neighbours, in slot order: the ``max_neighbors``
+    recorded vehicles nearest to the ego now, nearest first."""
+    env = env.unwrapped
+    ego = env.vehicle
+    others = [v for v in env.road.vehicles if v is not ego and v in env.history]
+    others.sort(key=lambda v: float(np.hypot(*(v.position - ego.position))))
+    return others[:max_neighbors]
+
+
 def scene_from_env(env, max_neighbors: int = MAX_NEIGHBORS, return_vehicles: bool = False):
     """The current Scene of a LaneChangeEnv (batch of one, float32).
 
@@ -117,9 +127,7 @@ def scene_from_env(env, max_neighbors: int = MAX_NEIGHBORS, return_vehicles: boo
 
     ego_hist, ego_mask = _history_array(env.history[ego])
     ego_hist = frame.states_to_ego(ego_hist)
-    others = [v for v in env.road.vehicles if v is not ego and v in env.history]
-    others.sort(key=lambda v: float(np.hypot(*(v.position - ego.position))))
-    others = others[:max_neighbors]
+    others = neighbor_vehicles(env, max_neighbors)
     nb_hist = np.zeros((max_neighbors, HISTORY_STEPS, STATE_DIM))
     nb_mask = np.zeros((max_neighbors, HISTORY_STEPS), dtype=bool)
     nb_size = np.zeros((max_neighbors, 2))

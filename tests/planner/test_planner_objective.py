@@ -121,8 +121,7 @@ def test_analytic_jacobian_matches_autograd_with_the_speeding_hinge_active(seed)
 def test_collision_hinge_is_active_wherever_the_footprints_overlap(dx, dy):
     # a 5 x 2 m vehicle moving with the ego, its footprint overlapping the ego's (near a corner):
     # the ellipse around it must contain the corners of the two footprints' sum, or the hinge is
-    # blind there (tuning seed slow-leader 5027: a collision at dx 5.4 m, dy 1.7 m with the
-    # ellipse's lateral margin at 0.5 m)
+    # blind there (a lateral margin of 0.5 m leaves it blind at dx 5.4 m, dy 1.7 m)
     scene = make_straight_scene(20.0, neighbors=[(dx, dy, 20.0)]).to(dtype=torch.float64)
     ctx = PlannerContext.from_scene(scene, constant_velocity_prediction(scene, steps=T))
     u = torch.zeros(1, T, 2, dtype=torch.float64)

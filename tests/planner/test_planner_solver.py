@@ -172,7 +172,7 @@ def test_free_faster_lane_is_taken_and_its_limit_reached():
 @pytest.mark.parametrize("stop_x", [120.0, 160.0])
 def test_red_light_ahead_does_not_send_the_plan_to_the_slowest_lane(stop_x):
     # a red light slows every lane alike; measured against the lanes' own limits the slowest lane (22)
-    # would look cheapest and the plan would move into it on approach (tuning seeds signal 5001, 5019)
+    # would look cheapest and the plan would move into it on approach
     scene = make_straight_scene(20.0, neighbors=[(45, 0, 18)], speed_limits=(30, 26, 22), stop_line_x=stop_x, signal_red=True)
     res = _lane_starts(scene)
     assert res.alpha_star.item() != 1

@@ -116,7 +116,8 @@ def scene_from_env(env, max_neighbors: int = MAX_NEIGHBORS, return_vehicles: boo
     understands it: an adjacent one is masked (unavailable); the ego's own keeps its slot with its
     speed limit tapered (:func:`lane_end_limit`: the adjacent lanes become the faster ones, so the
     planner merges out), and within LANE_END_STOP_RANGE its end is a stop line with ``signal_red``
-    set (the ego must not pass it), unless a signal's line lies nearer.
+    and ``stop_line_lane_only`` set (the ego must not pass it in that lane), unless a signal's line
+    lies nearer.
     With ``return_vehicles`` it returns ``(scene, neighbour_vehicles)``, the vehicles in slot order.
     """
     env = env.unwrapped
@@ -161,10 +162,11 @@ def scene_from_env(env, max_neighbors: int = MAX_NEIGHBORS, return_vehicles: boo
         stop_line = world_to_ego(np.array([sig.x, -net.lane_center(lane_id)]), frame.origin, frame.heading)
         stop_present = True
     stop_red = bool(stop_present and env.road.stop_requested())
+    lane_only = False
     end = net.lane_end(lane_id) if net.lane_ends else None
     if end is not None and 0.0 <= end - ego.position[0] <= LANE_END_STOP_RANGE and not (stop_present and sig.x <= end):
         stop_line = world_to_ego(np.array([end, -net.lane_center(lane_id)]), frame.origin, frame.heading)
-        stop_present = stop_red = True
+        stop_present = stop_red = lane_only = True
 
     def f(a):
         return torch.as_tensor(np.asarray(a), dtype=torch.float32)[None]
@@ -183,5 +185,6 @@ def scene_from_env(env, max_neighbors: int = MAX_NEIGHBORS, return_vehicles: boo
         stop_line=f(stop_line),
         stop_line_mask=torch.tensor([stop_present]),
         signal_red=torch.tensor([stop_red]),
+        stop_line_lane_only=torch.tensor([lane_only]),
     ).validate()
     return (scene, others) if return_vehicles else scene

@@ -142,6 +142,8 @@ CHOICE_LABELS = {
     "first_change_decision": (-1, 0, 1),
 }
 COUNT_LABELS = ("episode_seed", "step")  # integers >= 0
+UNSTORED_SCENE_FIELDS = ("stop_line_lane_only",)
+"""Scene fields the shards do not hold: a Scene read from a dataset has them unset (their defaults)."""
 NON_SCENE_FIELDS = LABEL_FIELDS + OPTIONAL_LABEL_FIELDS
 SHARD_FIELDS = frozenset(FLOAT_BOUNDS) | frozenset(BOOL_FIELDS) | frozenset(CHOICE_LABELS) | frozenset(COUNT_LABELS)
 

@@ -42,6 +42,7 @@ from lanechange.cli import (
 from lanechange.data import (
     MANIFEST_FORMAT,
     NON_SCENE_FIELDS,
+    UNSTORED_SCENE_FIELDS,
     DatasetError,
     decision_from_lanes,
     decision_label,
@@ -176,7 +177,7 @@ def episode_samples(scenario: str, config: dict, seed: int, stride: int) -> tupl
         traj = np.concatenate([now[None], np.stack((ego_fut[0, :, 0], ego_fut[0, :, 1], ego_fut[0, :, 2], speeds), -1)])
         controls = controls_from_states(torch.from_numpy(traj)[None])[0].numpy()
         rel = np.clip(np.array(lanes[t + 1 : t + 1 + FUTURE_STEPS]) - lanes[t], -1, 1)
-        sample = {k: v[0] for k, v in scene.to_numpy().items()}
+        sample = {k: v[0] for k, v in scene.to_numpy().items() if k not in UNSTORED_SCENE_FIELDS}
         sample.update(
             ego_future=ego_fut[0].astype(np.float32),
             ego_future_mask=ego_mask[0],

@@ -7,7 +7,8 @@ predicted futures (B, N, T, >= 3) in the ego frame and flags, per plan (B,):
   width at the planned pose) overlaps a valid neighbour's footprint (its size, at its predicted pose
   of the same step); separating-axis test on the two boxes;
 * ``red_light``: the signal is red, the stop line lies ahead of the ego's front bumper now, and at
-  some step the planned front bumper (the midpoint of the box's front edge) is past it;
+  some step the planned front bumper (the midpoint of the box's front edge) is past it (for a line
+  that holds the current lane only, the end of a lane: past it with the ego's centre in that lane);
 * ``road_edge``: at some step an ego corner lies beyond the outer edge of the outermost candidate
   lane (the leftmost lane's left edge, the rightmost lane's right edge; offsets along the nearest
   centreline segment's normal, as the planner measures them).
@@ -74,8 +75,13 @@ def plan_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.T
     front = trajectory[..., 0] + half[:, None] * torch.cos(trajectory[..., 2])  # (B,T)
     stop_x = scene.stop_line[:, 0]
     red_ahead = scene.stop_line_mask & scene.signal_red & (stop_x > scene.ego_state[:, 0] + half)
-    out["red_light"] = red_ahead & (front > stop_x[:, None]).any(-1)
     lanes = scene.lanes
+    crossing = front > stop_x[:, None]  # (B,T)
+    lane_only = scene.lane_only_stop_line
+    if bool(lane_only.any()):
+        in_lane = lateral_offsets(trajectory[..., :2], lanes)[:, 1].abs() <= scene.lane_width[:, 1:2] / 2
+        crossing = crossing & (in_lane | ~lane_only[:, None])
+    out["red_light"] = red_ahead & crossing.any(-1)
     offsets = lateral_offsets(ego_box.reshape(B, T * 4, 2), lanes)  # (B,3,T*4)
     mask = scene.lane_mask
     left = torch.where(mask[:, 0], 0, 1)

@@ -185,7 +185,12 @@ def plan_figure(scene, plans: dict[str, tuple[np.ndarray, np.ndarray]], path: st
         sx = float(scene.stop_line[0, 0])
         if xmin <= sx <= xmax:
             red = bool(scene.signal_red[0])
-            ax.axvline(sx, color="tab:red" if red else "tab:green", linewidth=3, label=f"stop line ({'red' if red else 'not red'})")
+            colour, label = "tab:red" if red else "tab:green", f"stop line ({'red' if red else 'not red'})"
+            if bool(scene.lane_only_stop_line[0]):  # the end of the current lane: across that lane only
+                sy, half = float(scene.stop_line[0, 1]), float(width[1]) / 2
+                ax.plot([sx, sx], [sy - half, sy + half], color=colour, linewidth=3, label=label + ", its lane only")
+            else:
+                ax.axvline(sx, color=colour, linewidth=3, label=label)
     cmap = plt.get_cmap("tab10")
     for j, (name, (traj, _)) in enumerate(plans.items()):
         traj = np.asarray(traj)

@@ -58,6 +58,10 @@ class Scene:
         stop_line           (B, 2)     float   (x, y) where the stop line crosses the current lane
         stop_line_mask      (B,)       bool    a stop line lies ahead
         signal_red          (B,)       bool    the signal at that line demands a stop
+    Optional:
+        stop_line_lane_only (B,)       bool    the line holds the current lane only (the end of a
+                                               lane), not the whole road (a signal); None: False
+                                               for every scene (datasets do not store it)
     Training labels (optional, all or none):
         ego_future          (B, T, 5), ego_future_mask (B, T)
         neighbor_future     (B, N, T, 5), neighbor_future_mask (B, N, T)
@@ -76,6 +80,7 @@ class Scene:
     stop_line: torch.Tensor
     stop_line_mask: torch.Tensor
     signal_red: torch.Tensor
+    stop_line_lane_only: torch.Tensor | None = None
     ego_future: torch.Tensor | None = None
     ego_future_mask: torch.Tensor | None = None
     neighbor_future: torch.Tensor | None = None
@@ -97,6 +102,13 @@ class Scene:
         now = self.ego_history[:, -1]
         speed = torch.linalg.vector_norm(now[:, 3:5], dim=-1)
         return torch.stack((now[:, 0], now[:, 1], now[:, 2], speed), dim=-1)
+
+    @property
+    def lane_only_stop_line(self) -> torch.Tensor:
+        """(B,) bool: the stop line holds the current lane only (``stop_line_lane_only``, False where unset)."""
+        if self.stop_line_lane_only is None:
+            return torch.zeros_like(self.stop_line_mask)
+        return self.stop_line_lane_only
 
     @property
     def neighbor_mask(self) -> torch.Tensor:
@@ -174,6 +186,8 @@ class Scene:
             "stop_line_mask": ((b,), "bool"),
             "signal_red": ((b,), "bool"),
         }
+        if self.stop_line_lane_only is not None:
+            spec["stop_line_lane_only"] = ((b,), "bool")
         futures = [self.ego_future, self.ego_future_mask, self.neighbor_future, self.neighbor_future_mask]
         if any(f is not None for f in futures):
             if any(f is None for f in futures):
@@ -253,11 +267,13 @@ def make_straight_scene(
     stop_line_x: float | None = None,
     signal_red: bool = False,
     max_neighbors: int = MAX_NEIGHBORS,
+    stop_line_lane_only: bool | None = None,
 ) -> Scene:
     """A single-scene batch on a straight road, every agent at constant velocity.
 
     ``neighbors``: (x, y, vx) per vehicle, in the ego frame. ``ego_lateral_offset`` is the ego's y
-    relative to its lane centre (the lanes are shifted by its negative). Handy for tests and demos.
+    relative to its lane centre (the lanes are shifted by its negative). ``stop_line_lane_only``
+    sets the Scene field (None leaves it unset). Handy for tests and demos.
     """
     if len(neighbors) > max_neighbors:
         raise SceneError(f"make_straight_scene: {len(neighbors)} neighbours exceed max_neighbors={max_neighbors}")
@@ -284,6 +300,7 @@ def make_straight_scene(
         stop_line=torch.tensor([[stop_line_x if stop_line_x is not None else 0.0, c]]),
         stop_line_mask=torch.tensor([stop_line_x is not None]),
         signal_red=torch.tensor([bool(signal_red)]),
+        stop_line_lane_only=None if stop_line_lane_only is None else torch.tensor([bool(stop_line_lane_only)]),
     )
     return scene.validate()
 

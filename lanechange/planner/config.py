@@ -43,6 +43,9 @@ class PlannerGeometry:
     planned at this deceleration beyond the line."""
     speeding_gain: float = 4.0
     """G: the efficiency's speeding hinge weighs G^2 times the efficiency weight."""
+    lane_gate_smooth: float = 0.25
+    """m: a stop line that holds one lane only (a lane's end) fades out over this lateral distance as
+    the ego's centre leaves that lane (:mod:`lanechange.planner.terms.red_light`)."""
 
     def braking_within(self, bounds: ControlBounds | None) -> PlannerGeometry:
         """These constants with ``red_decel_max`` no harder than the braking ``bounds`` allow (None:

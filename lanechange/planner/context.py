@@ -167,6 +167,9 @@ class PlannerContext:
                                  the two half-widths) and ahead / behind it; 0 otherwise
     stop_x          (B,)         x of the stop line
     stop_active     (B,)         bool: red signal and the line not behind the ego's rear bumper
+    stop_lane_only  (B,)         bool: the line holds the current lane (slot 1) only, the end of a
+                                 lane (:attr:`lanechange.scene.Scene.lane_only_stop_line`): a plan
+                                 that leaves the lane may pass it
     """
 
     x0: torch.Tensor
@@ -192,6 +195,7 @@ class PlannerContext:
     obs_side: torch.Tensor
     stop_x: torch.Tensor
     stop_active: torch.Tensor
+    stop_lane_only: torch.Tensor
 
     @functools.cached_property
     def segments(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -304,6 +308,7 @@ class PlannerContext:
             obs_side=obs_side,
             stop_x=scene.stop_line[:, 0],
             stop_active=stop_active,
+            stop_lane_only=scene.lane_only_stop_line,
         )
         ctx.__dict__["segments"] = segments  # the cached property, already computed
         return ctx

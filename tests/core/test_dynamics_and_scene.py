@@ -48,6 +48,17 @@ def test_scene_validation_names_the_bad_tensor():
         scene.replace(ego_size=torch.full((1, 2), float("nan"))).validate()
     with pytest.raises(SceneError, match="current lane"):
         scene.replace(lane_mask=torch.tensor([[True, False, True]])).validate()
+    with pytest.raises(SceneError, match="stop_line_lane_only must be bool"):
+        scene.replace(stop_line_lane_only=torch.ones(1)).validate()
+    with pytest.raises(SceneError, match="stop_line_lane_only has shape"):
+        scene.replace(stop_line_lane_only=torch.ones(1, 3, dtype=torch.bool)).validate()
+
+
+def test_a_stop_line_holds_the_whole_road_unless_the_scene_says_it_holds_one_lane():
+    assert make_straight_scene(stop_line_x=20.0, signal_red=True).lane_only_stop_line.tolist() == [False]
+    lane_end = make_straight_scene(stop_line_x=20.0, signal_red=True, stop_line_lane_only=True)
+    assert lane_end.lane_only_stop_line.tolist() == [True]
+    assert Scene.from_numpy(lane_end.to_numpy()).lane_only_stop_line.tolist() == [True]
 
 
 def test_scene_stack_index_and_numpy_round_trip():

@@ -79,3 +79,16 @@ def test_a_batch_is_checked_per_plan():
     plans = torch.cat((straight_plan(20.0), straight_plan(10.0)))
     out = plan_violations(scenes, plans, constant_velocity_prediction(scenes))
     assert out["collision"].tolist() == [True, False]
+
+
+def test_passing_a_lane_only_line_beside_its_lane_is_no_planned_violation():
+    # the end of the ego's lane: a plan that has merged right when it passes the line does not cross it
+    x = torch.linspace(1.0, 60.0, T)
+    merging = torch.stack((x, torch.clamp(-(x - 5.0) * 0.4, -4.0, 0.0), torch.zeros(T), torch.full((T,), 12.0)), -1)[None]
+    in_lane = merging.clone()
+    in_lane[..., 1] = 0.0
+    for lane_only, path, expected in ((True, merging, False), (True, in_lane, True), (False, merging, True)):
+        scene = make_straight_scene(
+            12.0, lanes_available=(False, True, True), stop_line_x=40.0, signal_red=True, stop_line_lane_only=lane_only
+        )
+        assert flags(scene, path)["red_light"] is expected, (lane_only, expected)

@@ -189,6 +189,7 @@ def test_the_scene_shows_an_ending_lane_as_unavailable_and_the_end_of_the_ego_la
     beside.reset(seed=0)
     scene = scene_from_env(beside)
     assert scene.lane_mask.tolist() == [[True, True, False]] and not scene.stop_line_mask.item()
+    assert not scene.stop_line_lane_only.item()
     assert scene.lane_speed_limit[0].tolist() == [30.0, 26.0, 0.0]
     assert beside.observation_type.observe()[1, 3] == 0.0  # the observation's right lane reads as no lane too
 
@@ -205,6 +206,7 @@ def test_the_scene_shows_an_ending_lane_as_unavailable_and_the_end_of_the_ego_la
         limit = float(scene.lane_speed_limit[0, 1])
         assert limit == pytest.approx(lane_end_limit(22.0, ahead), abs=1e-4) and limit < 22.0 - 1.0  # the adjacent lane is faster
         assert scene.stop_line_mask.item() == scene.signal_red.item() == (ahead <= LANE_END_STOP_RANGE)
+        assert scene.stop_line_lane_only.item() == (ahead <= LANE_END_STOP_RANGE)  # it holds the ending lane only
         row = inside.observation_type.observe()[1]
         assert row[2] == pytest.approx(limit / 40.0, abs=1e-5)
         if ahead <= LANE_END_STOP_RANGE:

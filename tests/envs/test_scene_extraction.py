@@ -77,6 +77,7 @@ def test_stop_line_and_signal_state():
     env.reset(seed=0)
     scene = scene_from_env(env)
     assert scene.stop_line_mask.item() and scene.signal_red.item()
+    assert not scene.stop_line_lane_only.item()  # a signal's line holds every lane
     assert scene.stop_line[0, 0] == pytest.approx(80.0, abs=1e-3) and scene.stop_line[0, 1] == pytest.approx(0.0, abs=1e-4)
     assert not scene_from_env(_env()).stop_line_mask.item()
 

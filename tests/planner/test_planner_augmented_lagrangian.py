@@ -121,9 +121,16 @@ def test_penalty_is_the_default_and_never_touches_the_al_rows(monkeypatch):
         assert torch.equal(getattr(default, field), getattr(again, field)), field
 
 
-def test_al_residual_is_the_shifted_hinge_and_its_jacobian_matches_autograd():
+@pytest.mark.parametrize("lane_only", [None, True])
+def test_al_residual_is_the_shifted_hinge_and_its_jacobian_matches_autograd(lane_only):
+    # lane_only: the stop line holds the current lane only; the states' y run across its left edge
     scene = make_straight_scene(
-        18.0, neighbors=[(9, 0.5, 12), (6, 3.5, 18)], stop_line_x=25, signal_red=True, lanes_available=(True, True, False)
+        18.0,
+        neighbors=[(9, 0.5, 12), (6, 3.5, 18)],
+        stop_line_x=25,
+        signal_red=True,
+        lanes_available=(True, True, False),
+        stop_line_lane_only=lane_only,
     )
     scene = scene.to(dtype=torch.float64)
     pred = constant_velocity_prediction(scene)

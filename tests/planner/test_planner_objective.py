@@ -117,6 +117,26 @@ def test_analytic_jacobian_matches_autograd_with_the_speeding_hinge_active(seed)
     assert torch.allclose(J, ref, atol=1e-8, rtol=1e-6), (J - ref).abs().max()
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_analytic_jacobian_matches_autograd_with_a_stop_line_that_holds_one_lane(seed):
+    # the ego near the right edge of its lane: the line's lane gate is between 0 and 1 along the plan
+    scene = make_straight_scene(
+        15.0, neighbors=[(20, 0, 12)], ego_lateral_offset=-1.7, stop_line_x=25, signal_red=True, stop_line_lane_only=True
+    ).to(dtype=torch.float64)
+    pred = constant_velocity_prediction(scene, steps=T)
+    ctx = PlannerContext.from_scene(scene, pred)
+    u, s = random_point(seed=seed)
+    w = PlannerWeights()
+    r = residuals_from_root(u, s, ctx, w).reshape(1, T, RESIDUALS_PER_STEP)
+    plain = residuals_from_root(u, s, PlannerContext.from_scene(scene.replace(stop_line_lane_only=None), pred), w)
+    red = TERM_SLICES["red_light"][0]
+    assert (r[..., red] < plain.reshape(1, T, -1)[..., red]).any()  # the gate is below 1 on some steps
+    _, J = dense_jacobian(u, s, ctx, w)
+    Ju, Js = torch.autograd.functional.jacobian(lambda a, b: residuals_from_root(a, b, ctx, w), (u, s))
+    ref = torch.cat((Ju.reshape(1, -1, T * 2), Js.reshape(1, -1, T * 3)), -1)
+    assert torch.allclose(J, ref, atol=1e-8, rtol=1e-6), (J - ref).abs().max()
+
+
 @pytest.mark.parametrize("dx, dy", [(4.9, 1.9), (4.9, -1.9), (2.0, 1.95), (0.0, -1.95)])
 def test_collision_hinge_is_active_wherever_the_footprints_overlap(dx, dy):
     # a 5 x 2 m vehicle moving with the ego, its footprint overlapping the ego's (near a corner):

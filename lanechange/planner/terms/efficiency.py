@@ -1,6 +1,6 @@
 """Efficiency with per-lane speed limits (paper Eq. 16), two rows per lane: ``sqrt(w_velo) (v_x -
 v_top)``, v_top the highest limit of the candidate lanes (capped at a red light by
-:func:`red_light_speed_cap`), and the speeding hinge ``sqrt(w_velo) G max(0, v_x - v_limit_k)``
+:func:`red_light_speed_cap` in the lanes its stop line holds), and the speeding hinge ``sqrt(w_velo) G max(0, v_x - v_limit_k)``
 (G = ``PlannerGeometry.speeding_gain``). Why two rows: the objective's module docstring."""
 
 from __future__ import annotations
@@ -29,10 +29,14 @@ def red_light_speed_cap(ctx: PlannerContext, geometry: PlannerGeometry, dt: floa
 
 
 def efficiency_reference(ctx: PlannerContext, geometry: PlannerGeometry, dt: float = DT) -> torch.Tensor:
-    """(B,) the speed the efficiency term pulls every lane towards: the highest limit among the
-    available lanes, capped while the light is red by :func:`red_light_speed_cap`."""
+    """(B,) the speed the efficiency term pulls every lane towards: the highest speed an available
+    lane allows, its limit capped while the light is red by :func:`red_light_speed_cap` in the
+    lanes the stop line holds (every lane; the current lane only for the end of a lane,
+    ``PlannerContext.stop_lane_only``). With a signal this is the highest limit, capped."""
     limits = torch.where(ctx.lane_mask, ctx.speed_limit, torch.zeros_like(ctx.speed_limit))
-    return torch.minimum(limits.amax(-1), red_light_speed_cap(ctx, geometry, dt))
+    capped = torch.minimum(limits, red_light_speed_cap(ctx, geometry, dt)[:, None])
+    held = ~ctx.stop_lane_only[:, None] | (torch.arange(3, device=limits.device) == 1)
+    return torch.where(held, capped, limits).amax(-1)
 
 
 class EfficiencyConstants(NamedTuple):

@@ -147,7 +147,8 @@ class Scene:
         names = scenes[0].tensor_fields().keys()
         for s in scenes[1:]:
             if s.tensor_fields().keys() != names:
-                raise SceneError("Scene.stack: scenes carry different fields (some have futures, some not)")
+                differ = sorted(set(names) ^ set(s.tensor_fields()))
+                raise SceneError(f"Scene.stack: scenes carry different fields ({', '.join(differ)} set in some, not in others)")
         return scenes[0].replace(**{n: torch.cat([getattr(s, n) for s in scenes], dim=0) for n in names})
 
     def to_numpy(self) -> dict[str, np.ndarray]:

@@ -59,6 +59,8 @@ def test_a_stop_line_holds_the_whole_road_unless_the_scene_says_it_holds_one_lan
     lane_end = make_straight_scene(stop_line_x=20.0, signal_red=True, stop_line_lane_only=True)
     assert lane_end.lane_only_stop_line.tolist() == [True]
     assert Scene.from_numpy(lane_end.to_numpy()).lane_only_stop_line.tolist() == [True]
+    with pytest.raises(SceneError, match="stop_line_lane_only set in some, not in others"):
+        Scene.stack([lane_end, make_straight_scene()])
 
 
 def test_scene_stack_index_and_numpy_round_trip():

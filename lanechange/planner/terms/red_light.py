@@ -56,11 +56,9 @@ class LaneGateConstants(NamedTuple):
     smooth: float  # s_g
 
 
-def lane_gate(g, gate: LaneGateConstants | None) -> tuple[torch.Tensor | float, torch.Tensor | float]:
-    """The gate G (B, T) of a lane-only stop line and dG / d(x, y) (B, T, 2); (1, 0) without one. 1
-    exactly (derivative 0) where the element's line holds every lane."""
-    if gate is None:
-        return 1.0, 0.0
+def lane_gate(g, gate: LaneGateConstants) -> tuple[torch.Tensor, torch.Tensor]:
+    """The gate G (B, T) of a lane-only stop line and dG / d(x, y) (B, T, 2): 1 exactly (derivative
+    0) where the element's line holds every lane."""
     off = g.off[..., 1]
     dist = torch.sqrt(off * off + gate.smooth * gate.smooth)
     z = torch.sigmoid((gate.half_width - dist) / gate.smooth)

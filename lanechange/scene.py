@@ -354,7 +354,10 @@ def ego_to_world(xy: np.ndarray, origin: np.ndarray, origin_heading: float) -> n
 
 def only_lane(scene: Scene, alpha: torch.Tensor) -> Scene:
     """The scene with a single candidate lane: slot ``alpha + 1`` of each element moved to the current
-    slot, the other slots masked. A planner then has no lane decision to make (the DIPP baseline)."""
+    slot, the other slots masked. A planner then has no lane decision to make (the DIPP baseline).
+
+    A stop line that holds the current lane only (``stop_line_lane_only``, the end of that lane) does
+    not hold another chosen lane: where ``alpha`` is not 0 it is dropped (no stop line ahead)."""
     idx = (alpha.long() + 1).clamp(0, LANE_SLOTS - 1)
     rows = torch.arange(scene.batch_size, device=scene.lane_mask.device)
     if not scene.lane_mask[rows, idx].all():
@@ -367,6 +370,17 @@ def only_lane(scene: Scene, alpha: torch.Tensor) -> Scene:
 
     mask = torch.zeros_like(scene.lane_mask)
     mask[:, 1] = True
+    stops = {}
+    if scene.stop_line_lane_only is not None:
+        elsewhere = idx != 1
+        stops = {
+            "stop_line_mask": scene.stop_line_mask & ~(scene.stop_line_lane_only & elsewhere),
+            "stop_line_lane_only": scene.stop_line_lane_only & ~elsewhere,
+        }
     return scene.replace(
-        lanes=pick(scene.lanes), lane_mask=mask, lane_speed_limit=pick(scene.lane_speed_limit), lane_width=pick(scene.lane_width)
+        lanes=pick(scene.lanes),
+        lane_mask=mask,
+        lane_speed_limit=pick(scene.lane_speed_limit),
+        lane_width=pick(scene.lane_width),
+        **stops,
     )

@@ -137,6 +137,31 @@ def test_the_solve_stops_3_m_before_a_red_line_and_keeps_dipps_gap_to_a_slow_lea
     assert torch.allclose(sum(follow.cost_terms.values()), follow.final_cost, rtol=1e-9)
 
 
+@pytest.mark.parametrize(("speed", "line"), [(0.0, 8.0), (10.0, 25.0)])
+def test_the_end_of_the_ego_s_lane_holds_a_route_along_that_lane_only(speed, line):
+    # the ego's lane ends ahead (a red line holding that lane only, as the env marks it); the route
+    # given as the right lane passes it, the route along the ending lane stops before it
+    weights = PlannerWeights(objective=DIPP_OBJECTIVE, learnable=False)
+    scene = make_straight_scene(speed, stop_line_x=line, signal_red=True, stop_line_lane_only=True).to(dtype=torch.float64)
+
+    def plan(route):
+        lane = only_lane(scene, torch.tensor([route]))
+        pred = constant_velocity_prediction(lane, steps=T)
+        return solve(lane, pred, torch.zeros(1, T, 2, dtype=torch.float64), KEEP, weights, iterations=30).trajectory[0]
+
+    merge, keep = plan(1), plan(0)
+    assert float(merge[-1, 0]) > line + 20.0 and float(merge[-1, 1]) < -3.0  # on along the right lane (centre y = -4)
+    assert float(keep[:, 0].max()) < line and abs(float(keep[-1, 1])) < 1.0
+
+
+def test_only_lane_drops_a_lane_only_line_where_the_chosen_lane_is_another():
+    scene = make_straight_scene(10.0, stop_line_x=8.0, signal_red=True, stop_line_lane_only=True)
+    scene = type(scene).stack([scene, scene, make_straight_scene(10.0, stop_line_x=8.0, signal_red=True, stop_line_lane_only=False)])
+    lanes = only_lane(scene, torch.tensor([1, 0, 1]))
+    assert lanes.stop_line_mask.tolist() == [False, True, True]  # a signal's line holds every lane
+    assert lanes.lane_only_stop_line.tolist() == [False, True, False]
+
+
 def test_the_papers_objective_has_no_control_rate_rows():
     assert not OBJECTIVE.rate_terms and DIPP_OBJECTIVE.rate_terms
     _, _, ctx = _route_problem([])

@@ -7,7 +7,8 @@ Layout of a dataset folder (written by ``python -m lanechange.datagen``)::
     val/shard_XXXXXXX.npz
 
 Each shard holds the Scene tensor fields with a leading sample axis (see lanechange.scene.Scene,
-futures included) plus the labels:
+futures included; the optional ``stop_line_lane_only`` where the writer set it, as datagen does)
+plus the labels:
     expert_controls (S, T, 2)  the expert's (a, delta), recovered through lanechange.dynamics
     expert_lanes    (S, T)     the expert's lane relative to now at each future step, in {-1, 0, 1}
     expert_alpha    (S,)       the expert's decision, defined as the planner defines alpha*
@@ -131,6 +132,7 @@ BOOL_FIELDS = (
     "neighbor_history_mask",
     "lane_mask",
     "stop_line_mask",
+    "stop_line_lane_only",
     "signal_red",
     "ego_future_mask",
     "neighbor_future_mask",
@@ -142,8 +144,6 @@ CHOICE_LABELS = {
     "first_change_decision": (-1, 0, 1),
 }
 COUNT_LABELS = ("episode_seed", "step")  # integers >= 0
-UNSTORED_SCENE_FIELDS = ("stop_line_lane_only",)
-"""Scene fields the shards do not hold: a Scene read from a dataset has them unset (their defaults)."""
 NON_SCENE_FIELDS = LABEL_FIELDS + OPTIONAL_LABEL_FIELDS
 SHARD_FIELDS = frozenset(FLOAT_BOUNDS) | frozenset(BOOL_FIELDS) | frozenset(CHOICE_LABELS) | frozenset(COUNT_LABELS)
 

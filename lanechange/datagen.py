@@ -42,7 +42,6 @@ from lanechange.cli import (
 from lanechange.data import (
     MANIFEST_FORMAT,
     NON_SCENE_FIELDS,
-    UNSTORED_SCENE_FIELDS,
     DatasetError,
     decision_from_lanes,
     decision_label,
@@ -177,7 +176,7 @@ def episode_samples(scenario: str, config: dict, seed: int, stride: int) -> tupl
         traj = np.concatenate([now[None], np.stack((ego_fut[0, :, 0], ego_fut[0, :, 1], ego_fut[0, :, 2], speeds), -1)])
         controls = controls_from_states(torch.from_numpy(traj)[None])[0].numpy()
         rel = np.clip(np.array(lanes[t + 1 : t + 1 + FUTURE_STEPS]) - lanes[t], -1, 1)
-        sample = {k: v[0] for k, v in scene.to_numpy().items() if k not in UNSTORED_SCENE_FIELDS}
+        sample = {k: v[0] for k, v in scene.to_numpy().items()}
         sample.update(
             ego_future=ego_fut[0].astype(np.float32),
             ego_future_mask=ego_mask[0],
@@ -290,6 +289,8 @@ def main(argv: list[str] | None = None) -> int:
                 n = len(arrays["expert_alpha"])
                 if args.teacher != ("teacher_decision" in arrays):
                     raise DatasetError(f"{path} was not written with these labels")
+                if "stop_line_lane_only" not in arrays:
+                    raise DatasetError(f"{path} was written before the shards held stop_line_lane_only")
                 done.append({"path": str(path), "samples": n, "episodes": len(group), "dropped": None})
                 continue
             except DatasetError:

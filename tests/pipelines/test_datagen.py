@@ -11,7 +11,7 @@ from tiny_runs import TINY_DATAGEN_ARGS as ARGS
 import lanechange
 from lanechange import datagen, dynamics
 from lanechange.cli import UsageError
-from lanechange.data import DatasetError, SceneDataset, decision_from_lanes, file_hash, read_shard, shard_files
+from lanechange.data import DatasetError, SceneDataset, decision_from_lanes, file_hash, read_shard, shard_files, write_shard
 
 
 @pytest.fixture
@@ -61,6 +61,20 @@ def test_interrupted_run_continues_from_completed_shards(dataset, tmp_path, caps
     assert again["splits"]["train"]["shard_samples"] == counts and sum(counts.values()) == again["splits"]["train"]["samples"]
     with pytest.raises(UsageError, match="made with other arguments"):
         datagen.main([*ARGS[:-2], "--out", str(out)])
+
+
+def test_a_shard_written_before_the_lane_end_field_is_made_again_on_resume(tmp_path, capsys):
+    out = tmp_path / "old"
+    assert datagen.main([*ARGS, "--out", str(out)]) == 0
+    first = json.loads((out / "manifest.json").read_text())["content_hash"]
+    old = sorted((out / "val").glob("shard_*.npz"))[0]
+    arrays = read_shard(old)
+    del arrays["stop_line_lane_only"]
+    write_shard(old, arrays)  # as an earlier version wrote it
+    assert datagen.main([*ARGS, "--out", str(out)]) == 0
+    assert "resuming: 1 of 2 shards already complete" in capsys.readouterr().err
+    assert json.loads((out / "manifest.json").read_text())["content_hash"] == first
+    assert "stop_line_lane_only" in read_shard(old)
 
 
 def test_corrupt_shard_and_empty_folder_give_errors_naming_the_file(tmp_path, dataset):

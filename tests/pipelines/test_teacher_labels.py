@@ -31,7 +31,8 @@ from lanechange.scene import FUTURE_STEPS, Scene, constant_velocity_prediction, 
 from lanechange.training_config import TrainSettings
 
 # The content hash of the tiny dataset (tiny_runs.TINY_DATAGEN_ARGS) as datagen wrote it before the
-# teacher's labels existed, in the project's environment: the default output must not change.
+# teacher's labels and the stored stop_line_lane_only existed, in the project's environment: the
+# default output, that field taken out, must not change.
 TINY_CONTENT_HASH = "fd2d5749565353cbcd9488d8fcbb4c5526e81d0ed3c794b9e28c85a0263ab2b8"
 TWO_EPISODES = ["--scenario", "slow-leader", "--episodes", "2", "--seed", "60", "--episodes-per-shard", "1", "--val-fraction", "0.5"]
 TWO_EPISODES += ["--scenario-config", '{"duration": 8.0}']
@@ -116,12 +117,37 @@ def test_datagen_teacher_writes_the_labels_beside_the_experts_and_the_manifest_l
     assert batch.decision("first_change").tolist() == data.arrays["first_change_decision"].tolist()
 
 
-def test_default_datagen_output_is_unchanged(tiny_dataset, teacher_data):
+def test_default_datagen_output_is_unchanged_but_for_the_stored_lane_end_field(tiny_dataset, teacher_data, tmp_path):
     manifest = json.loads((tiny_dataset / "manifest.json").read_text())
-    assert manifest["content_hash"] == TINY_CONTENT_HASH
+    without = []
+    for split in ("train", "val"):
+        for shard in shard_files(tiny_dataset / split):
+            arrays = read_shard(shard)
+            lane_only = arrays.pop("stop_line_lane_only")
+            assert lane_only.dtype == bool and not lane_only.any()  # slow-leader: no lane ends
+            (tmp_path / split).mkdir(exist_ok=True)
+            write_shard(tmp_path / split / shard.name, arrays)
+            without.append(tmp_path / split / shard.name)
+    assert file_hash(without) == TINY_CONTENT_HASH
     assert manifest["labels"] == ["expert"] and "teacher" not in manifest
     assert "teacher" not in json.loads((tiny_dataset / "run.json").read_text())
     assert not {"teacher_decision", "first_change_decision"} & set(read_shard(shard_files(teacher_data[1] / "train")[0]))
+
+
+LANE_END = ["--scenario", "lane-drop", "--episodes", "1", "--seed", "0", "--val-fraction", "0", "--scenario-config"]
+LANE_END += ['{"traffic_density": 0.0, "drop_lane": "right", "ego_lane": 2, "lane_end_distance": [80.0, 80.0], "duration": 7.0}']
+
+
+def test_the_teacher_on_a_stored_lane_end_merges_where_a_road_wide_line_would_hold_it(tmp_path):
+    # the ego in the ending right lane, its end 80 m ahead: the line holds that lane only, and the
+    # shards keep that, so the teacher's solve on the stored scene leaves the lane
+    assert datagen.main([*LANE_END, "--teacher", "--out", str(tmp_path / "d")]) == 0
+    data = SceneDataset(tmp_path / "d" / "train")
+    first = data.batch(np.arange(1))
+    assert bool(first.scene.lane_only_stop_line[0]) and bool(first.scene.stop_line_mask[0])
+    assert data.arrays["teacher_decision"][0] == -1
+    road_wide = {k: a[:1] for k, a in data.arrays.items() if k not in ("stop_line_lane_only", "teacher_decision", "first_change_decision")}
+    assert datagen.teacher_labels(road_wide)["teacher_decision"].tolist() == [0]  # the stall the field prevents
 
 
 def reseal(root: Path) -> None:

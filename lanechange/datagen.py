@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
                 if args.teacher != ("teacher_decision" in arrays):
                     raise DatasetError(f"{path} was not written with these labels")
                 if "stop_line_lane_only" not in arrays:
-                    raise DatasetError(f"{path} was written before the shards held stop_line_lane_only")
+                    raise DatasetError(f"{path} lacks stop_line_lane_only")
                 done.append({"path": str(path), "samples": n, "episodes": len(group), "dropped": None})
                 continue
             except DatasetError:

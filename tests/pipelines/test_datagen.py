@@ -70,7 +70,7 @@ def test_a_shard_written_before_the_lane_end_field_is_made_again_on_resume(tmp_p
     old = sorted((out / "val").glob("shard_*.npz"))[0]
     arrays = read_shard(old)
     del arrays["stop_line_lane_only"]
-    write_shard(old, arrays)  # as an earlier version wrote it
+    write_shard(old, arrays)  # a complete shard without the field
     assert datagen.main([*ARGS, "--out", str(out)]) == 0
     assert "resuming: 1 of 2 shards already complete" in capsys.readouterr().err
     assert json.loads((out / "manifest.json").read_text())["content_hash"] == first

@@ -30,9 +30,8 @@ from lanechange.model.losses import decision_loss, inverse_frequency_weights
 from lanechange.scene import FUTURE_STEPS, Scene, constant_velocity_prediction, make_straight_scene
 from lanechange.training_config import TrainSettings
 
-# The content hash of the tiny dataset (tiny_runs.TINY_DATAGEN_ARGS) as datagen wrote it before the
-# teacher's labels and the stored stop_line_lane_only existed, in the project's environment: the
-# default output, that field taken out, must not change.
+# The content hash of the tiny dataset (tiny_runs.TINY_DATAGEN_ARGS) with the expert's labels only and
+# without stop_line_lane_only, in the project's environment: the default output must keep it.
 TINY_CONTENT_HASH = "fd2d5749565353cbcd9488d8fcbb4c5526e81d0ed3c794b9e28c85a0263ab2b8"
 TWO_EPISODES = ["--scenario", "slow-leader", "--episodes", "2", "--seed", "60", "--episodes-per-shard", "1", "--val-fraction", "0.5"]
 TWO_EPISODES += ["--scenario-config", '{"duration": 8.0}']
@@ -146,7 +145,7 @@ def test_the_teacher_on_a_stored_lane_end_merges_where_a_road_wide_line_would_ho
     first = data.batch(np.arange(1))
     assert bool(first.scene.lane_only_stop_line[0]) and bool(first.scene.stop_line_mask[0])
     assert data.arrays["teacher_decision"][0] == -1
-    road_wide = {k: a[:1] for k, a in data.arrays.items() if k not in ("stop_line_lane_only", "teacher_decision", "first_change_decision")}
+    road_wide = {k: a[:1] for k, a in data.arrays.items() if k != "stop_line_lane_only"}
     assert datagen.teacher_labels(road_wide)["teacher_decision"].tolist() == [0]  # the stall the field prevents
 
 

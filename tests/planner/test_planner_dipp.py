@@ -11,7 +11,7 @@ from lanechange.planner import DIPP_OBJECTIVE, OBJECTIVE, PlannerContext, Planne
 from lanechange.planner.objective import geometry_of, sqrt_weights, step_constants, step_terms
 from lanechange.planner.solver import dense_jacobian, normal_equations, rollout_jacobian_factors, total_cost
 from lanechange.planner.terms.dipp import KEY_FRAMES
-from lanechange.scene import constant_velocity_prediction, make_straight_scene, only_lane
+from lanechange.scene import Scene, constant_velocity_prediction, make_straight_scene, only_lane
 
 T = 50
 KEEP = torch.tensor([[0.0, 1.0, 0.0]], dtype=torch.float64)
@@ -156,7 +156,7 @@ def test_the_end_of_the_ego_s_lane_holds_a_route_along_that_lane_only(speed, lin
 
 def test_only_lane_drops_a_lane_only_line_where_the_chosen_lane_is_another():
     scene = make_straight_scene(10.0, stop_line_x=8.0, signal_red=True, stop_line_lane_only=True)
-    scene = type(scene).stack([scene, scene, make_straight_scene(10.0, stop_line_x=8.0, signal_red=True, stop_line_lane_only=False)])
+    scene = Scene.stack([scene, scene, make_straight_scene(10.0, stop_line_x=8.0, signal_red=True, stop_line_lane_only=False)])
     lanes = only_lane(scene, torch.tensor([1, 0, 1]))
     assert lanes.stop_line_mask.tolist() == [False, True, True]  # a signal's line holds every lane
     assert lanes.lane_only_stop_line.tolist() == [False, True, False]

@@ -55,6 +55,7 @@ from lanechange.cli import (
     ArgumentParser,
     UsageError,
     ensure_writable_dir,
+    git_commit,
     nonnegative_int,
     parse_json_object,
     positive_int,
@@ -63,8 +64,8 @@ from lanechange.cli import (
     thread_count,
 )
 from lanechange.evaluate import read_results, run_closed_loop, write_report
-from lanechange.metrics import AGGREGATE_KEYS, OPTIMIZER_KEYS
-from lanechange.openloop import OPEN_LOOP_KEYS, open_loop, plans_on_scene_batch
+from lanechange.metrics import AGGREGATE_KEYS, OPTIMIZER_KEYS, decision_section
+from lanechange.openloop import OPEN_LOOP_KEYS, decision_report_lines, open_loop, plans_on_scene_batch
 from lanechange.prediction_quality import prediction_report_lines
 from lanechange.provenance import command_line
 from lanechange.recipes import RECIPES
@@ -80,6 +81,7 @@ from lanechange.report import (
     paired_rows,
     paired_section,
     render_table,
+    rendered_again_lines,
 )
 from lanechange.training_seeds import SINGLE_MODEL_DEFAULT, merge_training_seeds, seed_models, training_seed_list, training_seed_section
 
@@ -208,9 +210,10 @@ def target_lines(closed: dict[str, dict]) -> list[str]:
     return out
 
 
-def render_report(doc: dict[str, Any], reference: str | None = None) -> str:
+def render_report(doc: dict[str, Any], reference: str | None = None, rendered: tuple[str, str | None] | None = None) -> str:
     """The comparison's report.md from its results.json document; the paired section's reference row is
-    ``reference``, else the document's "reference", else difflane when it is a row, else the first row."""
+    ``reference``, else the document's "reference", else difflane when it is a row, else the first row;
+    ``rendered``: see :func:`lanechange.report.rendered_again_lines`."""
     results = doc["results"]
     closed = {n: r["aggregate"] for n, r in results.items()}
     n_err = len(doc["errors"])
@@ -218,6 +221,7 @@ def render_report(doc: dict[str, Any], reference: str | None = None) -> str:
         f"# Comparison: preset `{doc.get('preset')}` on `{doc['scenario']}`, {doc['episodes']} episodes per row from seed {doc['seed']}",
         "",
         f"Command: `{doc['command']}`  ",
+        *rendered_again_lines(rendered),
         f"Commit: `{doc['git_commit']}`, lanechange {doc['lanechange_version']}  ",
         f"Wall time: {doc['timing']['total_s']:.1f} s ({_timing_line(doc['timing'])})",
         "",
@@ -242,6 +246,7 @@ def render_report(doc: dict[str, Any], reference: str | None = None) -> str:
             lines += ["", f"Open loop failed for {name}: {err}"]
         lines += ["", "dipp plans along the lane the expert drove (its reference lane); the others choose their lane."]
         lines += prediction_report_lines(ol["results"])
+        lines += decision_report_lines(ol["results"])
 
     lines += ["", "## Table III: closed loop", ""]
     lines += render_table(closed, TABLE_III)
@@ -259,6 +264,7 @@ def render_report(doc: dict[str, Any], reference: str | None = None) -> str:
     if PAPER_SETTING in results and paper_ablations:
         title = f"The ablations in the paper's setting: paired differences from {PAPER_SETTING}"
         lines += [""] + paired_section(doc, PAPER_SETTING, TABLE_III, only=paper_ablations, title=title)
+    lines += decision_section(results)
 
     opt_rows = {n: a for n, a in closed.items() if any(k in a for k in OPTIMIZER_KEYS)}
     lines += ["", "## Table IV: optimizer (rows with an optimizer)", ""]
@@ -465,14 +471,15 @@ def write_paired_plot(out: Path, doc: dict[str, Any], reference: str | None = No
     return plots.paired_plot(paired_rows(doc, ref, TABLE_III), TABLE_III, ref, out / PAIRED_PLOT, title=title)
 
 
-def rewrite_report(out: Path, reference: str | None = None) -> int:
+def rewrite_report(out: Path, reference: str | None = None, rendered: tuple[str, str | None] | None = None) -> int:
     """Render ``out/report.md`` and ``out/paired.png`` again from ``out/results.json`` (a comparison's
-    own output), with ``reference`` as the paired section's reference row if given; nothing is re-run."""
+    own output), with ``reference`` as the paired section's reference row if given; nothing is re-run.
+    ``rendered``: (this command, its commit), stated in the report."""
     path, doc = read_results(out)
     refusal = f"--report-from: {path} is not a comparison's results.json"
     if "preset" not in doc:
         raise UsageError(f"{refusal}; an evaluation's: python -m lanechange.evaluate --report-from {out}")
-    code = write_report(out, doc, lambda d: render_report(d, reference), refusal)
+    code = write_report(out, doc, lambda d: render_report(d, reference, rendered), refusal)
     write_paired_plot(out, doc, reference)
     return code
 
@@ -481,7 +488,7 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     args = build_parser().parse_args(argv)
     if args.report_from:
-        return rewrite_report(Path(args.report_from), args.reference)
+        return rewrite_report(Path(args.report_from), args.reference, (command_line("lanechange.compare", argv), git_commit()))
     from agents import check_agent_name
     from envs import make_env, scenario_id
     from lanechange.errors import UserError

@@ -50,6 +50,7 @@ from lanechange.cli import (
     UsageError,
     ensure_writable_dir,
     ensure_writable_file,
+    git_commit,
     parse_json_object,
     positive_int,
     progress_bar,
@@ -176,11 +177,12 @@ def read_results(out: Path) -> tuple[Path, dict[str, Any]]:
     return path, doc
 
 
-def rewrite_report(out: Path, reference: str | None = None) -> int:
+def rewrite_report(out: Path, reference: str | None = None, rendered: tuple[str, str | None] | None = None) -> int:
     """Render ``out/report.md`` again from ``out/results.json`` (e.g. after the report gained a
     section), with ``reference`` as the paired section's reference agent if given; the results
     themselves are not touched. Only a closed-loop evaluation's folder is
-    accepted: an open-loop one or a comparison's (``compare --report-from`` renders those) is refused."""
+    accepted: an open-loop one or a comparison's (``compare --report-from`` renders those) is refused.
+    ``rendered``: (this command, its commit), stated in the report."""
     path, doc = read_results(out)
     not_closed_loop = f"--report-from: {path} is not a closed-loop evaluation's results.json"
     if doc.get("mode") == "open_loop":
@@ -190,7 +192,7 @@ def rewrite_report(out: Path, reference: str | None = None) -> int:
     missing = [k for k in REPORT_DOC_KEYS if k not in doc]
     if missing or not isinstance(doc["results"], dict):
         raise UsageError(f"{not_closed_loop} (no {', '.join(missing) or 'results by agent'})")
-    return write_report(out, doc, lambda d: render_evaluation_report(d, reference), not_closed_loop)
+    return write_report(out, doc, lambda d: render_evaluation_report(d, reference, rendered), not_closed_loop)
 
 
 def write_report(out: Path, doc: dict[str, Any], render: Callable[[dict[str, Any]], str], refusal: str) -> int:
@@ -331,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     device = run_device(args)
     if args.report_from:
-        return rewrite_report(Path(args.report_from), args.reference)
+        return rewrite_report(Path(args.report_from), args.reference, (command_line("lanechange.evaluate", argv), git_commit()))
     if args.reference is not None and (args.open_loop or args.scenario == "waymo" or args.waymo_files is not None):
         raise UsageError("--reference is for closed-loop reports; --open-loop and --scenario waymo have no paired section")
     if args.open_loop and (args.backend != "local" or args.address is not None):

@@ -182,13 +182,24 @@ def write_results(out: Path, meta: dict[str, Any], records: list[dict[str, Any]]
     return doc
 
 
-def render_evaluation_report(doc: dict[str, Any], reference: str | None = None) -> str:
+def rendered_again_lines(rendered: tuple[str, str | None] | None) -> list[str]:
+    """The report's line saying it was rendered again from its results.json, ``rendered`` = (the
+    command that did it, the commit it ran at); none for a report written by its run."""
+    if rendered is None:
+        return []
+    command, commit = rendered
+    return [f"Report rendered again from results.json by `{command}` at commit `{commit}`; the results are the run's.  "]
+
+
+def render_evaluation_report(doc: dict[str, Any], reference: str | None = None, rendered: tuple[str, str | None] | None = None) -> str:
     """The Markdown report of a closed-loop evaluation's results.json: one row per agent, with two or
-    more agents each one's paired differences from ``reference`` (:func:`doc_reference`), per-family tables."""
+    more agents each one's paired differences from ``reference`` (:func:`doc_reference`), per-family
+    tables; ``rendered``: see :func:`rendered_again_lines`."""
     lines = [
         f"# Evaluation: {doc['scenario']}, {doc['episodes']} episodes from seed {doc['seed']}",
         "",
         f"Command: `{doc['command']}`  ",
+        *rendered_again_lines(rendered),
         f"Commit: `{doc['git_commit']}`, lanechange {doc['lanechange_version']}",
         "",
         "Each cell: mean [95% bootstrap interval, scipy.stats.bootstrap BCa].",

@@ -158,6 +158,7 @@ def test_the_evaluation_report_has_the_section_with_two_agents_and_none_with_one
     out = _written(tmp_path, "ev", doc)
     assert evaluate.main(["--report-from", str(out)]) == 0
     md = (out / "report.md").read_text()
+    assert f"rendered again from results.json by `python -m lanechange.evaluate --report-from {out}`" in md
     rows = _check_marks(md, doc, "difflane")  # difflane by default, though not the first agent
     assert rows["worse"]["metrics"]["collision_rate"]["diff"] == pytest.approx(0.5) and rows["worse"]["metrics"]["collision_rate"]["real"]
     assert evaluate.main(["--report-from", str(out), "--reference", "idm"]) == 0

@@ -115,6 +115,7 @@ from lanechange.model.checkpoint import (
     save_checkpoint,
 )
 from lanechange.model.losses import ade_fde, decision_loss, inverse_frequency_weights, multi_agent_loss, prediction_loss, score_loss
+from lanechange.model.predictor import with_lane_end_inputs
 from lanechange.openloop import HORIZONS_S
 from lanechange.planner import PlannerContext, PlannerWeights, decision_from_b, solve
 from lanechange.planner.learned_weights import planner_weights
@@ -469,6 +470,7 @@ def build_parser() -> ArgumentParser:
     add_setting(p, "decision_label", choices=list(DECISION_LABELS))
     add_setting(p, "decision_class_weights", choices=list(CLASS_WEIGHTINGS))
     add_setting(p, "decision_focal_gamma", type=focal_gamma)
+    add_setting(p, "decision_lane_end", action="store_true")
     add_setting(p, "train_only", choices=list(TRAINED_PARTS))
     add_setting(p, "planner", choices=list(PLANNERS))
     add_setting(p, "prediction_loss", choices=list(PREDICTION_LOSSES))
@@ -639,7 +641,7 @@ def train(args: argparse.Namespace, argv: list[str] | None, world: World, device
     decision, decision_record = decision_target(settings, train_data)
     out = ensure_writable_dir(args.out) if world.main else Path(args.out)
     ckpt_path = out / "checkpoint.pt"
-    config = CONFIGS[args.config]
+    config = dataclasses.replace(CONFIGS[args.config], decision_lane_end=settings.decision_lane_end)
     parent = load_checkpoint(args.init_from) if args.init_from else None
     check_planner(settings, parent, args.init_from)
 
@@ -647,7 +649,13 @@ def train(args: argparse.Namespace, argv: list[str] | None, world: World, device
     model = Predictor(config)
     weights = planner_weights(settings.planner)
     if parent is not None and not args.resume:
-        init_model, init_weights = model_from_checkpoint(parent, expect=config, source=args.init_from)
+        init_model, init_weights = model_from_checkpoint(parent, source=args.init_from)
+        if config.decision_lane_end and not init_model.config.decision_lane_end:
+            init_model = with_lane_end_inputs(init_model)
+        if init_model.config != config:
+            hint = "; its decision head reads the lane end: pass --decision-lane-end" if init_model.config.decision_lane_end else ""
+            differences = "; ".join(init_model.config.differences(config))
+            raise UsageError(f"--init-from {args.init_from}: its config does not match --config {args.config} ({differences}){hint}")
         model.load_state_dict(init_model.state_dict())
         weights.load_state_dict(init_weights.state_dict())
     model.to(device)

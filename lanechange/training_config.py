@@ -118,6 +118,15 @@ class TrainSettings:
         default=0.0,
         metadata=_doc("focal loss exponent of the decision loss, (1 - p)^gamma; 0: cross-entropy", "--decision-focal-gamma", DEFAULTED),
     )
+    decision_lane_end: bool = field(
+        default=False,
+        metadata=_doc(
+            "the decision head also reads whether the ego's lane ends ahead and how far (a stop line of that lane only); "
+            "with --init-from a model whose head does not, its head gains these inputs at zero weight",
+            "--decision-lane-end",
+            DEFAULTED,
+        ),
+    )
     train_only: str = field(
         default="all",
         metadata=_doc(

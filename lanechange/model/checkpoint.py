@@ -112,7 +112,10 @@ def config_from_checkpoint(state: dict, source: str | Path) -> PredictorConfig:
             raise ModelFileError(f"checkpoint {source}: key 'config' has an unknown field {name!r}")
         kind = type(fields[name].default)
         number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if not (number and (math.isfinite(value) if kind is float else isinstance(value, int))):
+        if kind is bool:
+            if not isinstance(value, bool):
+                raise ModelFileError(f"checkpoint {source}: key 'config' field {name!r} is {value!r}, not true or false")
+        elif not (number and (math.isfinite(value) if kind is float else isinstance(value, int))):
             raise ModelFileError(f"checkpoint {source}: key 'config' field {name!r} is {value!r}, not a finite {kind.__name__}")
     try:
         return PredictorConfig.from_dict(state["config"])

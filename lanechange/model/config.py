@@ -16,7 +16,8 @@ class PredictorConfig:
     ``K`` joint futures over ``T`` steps; ``layers`` agent-to-agent self-attention layers and
     ``map_layers`` agent-to-map cross-attention layers of width ``d_model``. The scales normalise
     the inputs inside the model (metres, m/s, vehicle metres); the control bounds shape the tanh
-    squashing of the ego's initial controls.
+    squashing of the ego's initial controls. ``decision_lane_end``: the decision head also reads
+    whether the ego's lane ends ahead, and how far (:func:`lanechange.model.decoders.lane_end_features`).
     """
 
     d_model: int = 64
@@ -33,6 +34,7 @@ class PredictorConfig:
     acc_min: float = -6.0
     acc_max: float = 4.0
     steer_max: float = 0.5
+    decision_lane_end: bool = False
 
     def __post_init__(self) -> None:
         if self.d_model % self.heads:

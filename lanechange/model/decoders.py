@@ -8,7 +8,7 @@ from torch import nn
 from lanechange import dynamics
 from lanechange.model.config import PredictorConfig
 from lanechange.model.layers import masked_max, mlp
-from lanechange.scene import DT, Scene
+from lanechange.scene import DT, LANE_SLOTS, Scene
 
 MASKED_LOGIT = -1e9  # exp(-1e9) is exactly 0 in float32/64: masked lanes get probability 0
 
@@ -113,6 +113,20 @@ class ScoreDecoder(nn.Module):
         return self.head(torch.cat((ego, pooled), dim=-1)).squeeze(-1)
 
 
+LANE_END_FEATURES = 2
+
+
+def lane_end_features(scene: Scene, pos_scale: float) -> torch.Tensor:
+    """(B, 3, 2) per lane slot: whether that lane ends ahead (the scene's stop line holds the ego's
+    lane only, ``Scene.lane_only_stop_line``: the current slot's) and the stop line's distance
+    ahead over ``pos_scale`` there; zeros for the other slots and where no lane ends."""
+    ends = (scene.lane_only_stop_line & scene.stop_line_mask).to(scene.stop_line.dtype)  # (B,)
+    out = torch.zeros(scene.batch_size, LANE_SLOTS, LANE_END_FEATURES, dtype=scene.stop_line.dtype, device=scene.stop_line.device)
+    out[:, 1, 0] = ends
+    out[:, 1, 1] = ends * scene.stop_line[:, 0] / pos_scale
+    return out
+
+
 def lateral_offsets(ego: torch.Tensor, scene: Scene) -> torch.Tensor:
     """Signed lateral offset (in lane widths) of each future's final ego position to each lane's
     nearest centreline point: (B, K, 3). Positive = the ego ends left of that centreline."""
@@ -131,30 +145,35 @@ class DecisionDecoder(nn.Module):
 
     Each (future, lane) logit comes from the future's ego trajectory features, the ego token, the
     lane's token after attending to the traffic, the future's score and the ego's final lateral
-    offset to that lane. Unavailable lanes get probability exactly 0. Returns (logits, probs),
+    offset to that lane; with ``cfg.decision_lane_end`` also from the lane's
+    :func:`lane_end_features`. Unavailable lanes get probability exactly 0. Returns (logits, probs),
     each (B, K, 3).
     """
 
     def __init__(self, cfg: PredictorConfig) -> None:
         super().__init__()
         d = cfg.d_model
-        self.head = mlp(3 * d + 2, d, 1, cfg.dropout)
+        self.lane_end = cfg.decision_lane_end
+        self.head = mlp(3 * d + 2 + (LANE_END_FEATURES if self.lane_end else 0), d, 1, cfg.dropout)
 
     def forward(
         self, ego_traj: torch.Tensor, ego_token: torch.Tensor, lanes: torch.Tensor, score_probs: torch.Tensor, lateral: torch.Tensor,
-        lane_mask: torch.Tensor,
+        lane_mask: torch.Tensor, lane_end: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``lane_end`` (B, 3, LANE_END_FEATURES): :func:`lane_end_features`, read where the config asks for them."""
         b, k, _ = ego_traj.shape
         s = lanes.shape[1]
-        feats = torch.cat(
-            (
-                ego_traj[:, :, None].expand(-1, -1, s, -1),
-                ego_token[:, None, None].expand(-1, k, s, -1),
-                lanes[:, None].expand(-1, k, -1, -1),
-                score_probs.detach()[:, :, None, None].expand(-1, -1, s, 1),
-                lateral.unsqueeze(-1),
-            ),
-            dim=-1,
-        )
+        parts = [
+            ego_traj[:, :, None].expand(-1, -1, s, -1),
+            ego_token[:, None, None].expand(-1, k, s, -1),
+            lanes[:, None].expand(-1, k, -1, -1),
+            score_probs.detach()[:, :, None, None].expand(-1, -1, s, 1),
+            lateral.unsqueeze(-1),
+        ]
+        if self.lane_end:
+            if lane_end is None:
+                raise ValueError("DecisionDecoder: this head reads the lane-end features; pass lane_end")
+            parts.append(lane_end[:, None].expand(-1, k, -1, -1))
+        feats = torch.cat(parts, dim=-1)
         logits = self.head(feats).squeeze(-1).masked_fill(~lane_mask[:, None], MASKED_LOGIT)
         return logits, torch.softmax(logits, dim=-1)

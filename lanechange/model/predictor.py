@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from lanechange.model.config import PredictorConfig, get_config
-from lanechange.model.decoders import DecisionDecoder, FutureDecoder, ScoreDecoder, TrajectoryEncoder, lateral_offsets
+from lanechange.model.decoders import DecisionDecoder, FutureDecoder, ScoreDecoder, TrajectoryEncoder, lane_end_features, lateral_offsets
 from lanechange.model.encoders import AgentHistoryEncoder, MapEncoder
 from lanechange.model.interaction import Interaction
 from lanechange.scene import LANE_SLOTS, Scene
@@ -107,8 +108,9 @@ class Predictor(nn.Module):
         score_logits = self.score_decoder(ego_traj, nb_traj, agents, scene.neighbor_mask)
         scores = torch.softmax(score_logits, dim=-1)
         lateral = lateral_offsets(ego, scene)
+        lane_end = lane_end_features(scene, self.config.pos_scale) if self.config.decision_lane_end else None
         decision_logits, decision_probs = self.decision_decoder(
-            ego_traj, agents[:, 0], map_tokens[:, :LANE_SLOTS], scores, lateral, scene.lane_mask
+            ego_traj, agents[:, 0], map_tokens[:, :LANE_SLOTS], scores, lateral, scene.lane_mask, lane_end
         )
         return PredictorOutput(
             neighbor_futures=neighbor,
@@ -121,3 +123,19 @@ class Predictor(nn.Module):
             neighbor_mask=scene.neighbor_mask,
             lane_mask=scene.lane_mask,
         )
+
+
+def with_lane_end_inputs(model: Predictor) -> Predictor:
+    """A copy of ``model`` whose decision head also reads the lane-end features
+    (``PredictorConfig.decision_lane_end``), at zero weight: its outputs equal ``model``'s until
+    those weights are trained."""
+    if model.config.decision_lane_end:
+        raise ValueError("with_lane_end_inputs: the model's decision head reads the lane-end features already")
+    wider = Predictor(dataclasses.replace(model.config, decision_lane_end=True))
+    state = model.state_dict()
+    key = "decision_decoder.head.0.weight"
+    old = state[key]
+    state[key] = torch.cat((old, old.new_zeros(old.shape[0], wider.state_dict()[key].shape[1] - old.shape[1])), dim=1)
+    wider.load_state_dict(state)
+    wider.train(model.training)
+    return wider

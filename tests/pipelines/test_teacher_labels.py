@@ -295,6 +295,30 @@ def test_train_only_decision_head_changes_the_head_alone(teacher_data, tmp_path)
     assert "exclude each other" in line
 
 
+def test_a_head_retrained_to_read_the_lane_end_keeps_the_rest_of_its_parent(teacher_data, tmp_path):
+    from lanechange.model.checkpoint import load_checkpoint, model_from_checkpoint
+
+    root = teacher_data[0]
+    base = [*QUICK_TRAIN_ARGS, "--batch-size", "4", "--data", str(root)]
+    parent = tmp_path / "parent"
+    assert train.main([*base, "--out", str(parent), "--epochs", "1", "--pretrain-epochs", "1"]) == 0
+    head_only = [*base, "--decision-label", "teacher", "--train-only", "decision-head", "--epochs", "1", "--lr", "0.01"]
+    child = tmp_path / "child"
+    assert train.main([*head_only, "--out", str(child), "--decision-lane-end", "--init-from", str(parent / "checkpoint.pt")]) == 0
+    before, after = load_checkpoint(parent / "checkpoint.pt"), load_checkpoint(child / "checkpoint.pt")
+    assert after["config"]["decision_lane_end"] and not before["config"].get("decision_lane_end", False)
+    widened = {k: v for k, v in after["model"].items() if v.shape != before["model"][k].shape}
+    assert list(widened) == ["decision_decoder.head.0.weight"] and widened["decision_decoder.head.0.weight"].shape[1] == (
+        before["model"]["decision_decoder.head.0.weight"].shape[1] + 2
+    )
+    same_shape = {**after, "model": {k: v for k, v in after["model"].items() if k not in widened}}
+    assert_only_the_decision_head_differs({**before, "model": {k: before["model"][k] for k in same_shape["model"]}}, same_shape)
+    assert model_from_checkpoint(after)[0].config.decision_lane_end  # an agent loads it as it is
+    # a head that reads the lane end cannot be trained again as one that does not
+    line = refusal(train.main, [*head_only, "--out", str(tmp_path / "back"), "--init-from", str(child / "checkpoint.pt")])
+    assert "decision_lane_end" in line and "--decision-lane-end" in line
+
+
 def test_open_loop_scores_the_head_against_the_teacher_where_the_data_stores_it(teacher_data):
     from agents.difflane import DiffLaneAgent
     from lanechange import openloop

@@ -61,7 +61,10 @@ def test_report_from_rewrites_the_report_of_a_run_with_its_family_tables(tmp_pat
     assert "## Per scenario family" in report and "| row | slow_leader ↑ | stalled ↑ |" in report
     (out / "report.md").unlink()
     assert evaluate.main(["--report-from", str(out)]) == 0
-    assert (out / "report.md").read_text() == report
+    again = (out / "report.md").read_text().splitlines()
+    said = [line for line in again if line.startswith("Report rendered again from results.json")]
+    assert len(said) == 1 and f"`python -m lanechange.evaluate --report-from {out}`" in said[0]
+    assert [line for line in again if line not in said] == report.splitlines()  # the run's report, and that line
     assert json.loads((out / "results.json").read_text()) == doc  # the results are not touched
     with pytest.raises(evaluate.UsageError, match="nowhere is missing; give the folder of a run"):
         evaluate.main(["--report-from", str(tmp_path / "nowhere")])

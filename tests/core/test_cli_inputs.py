@@ -268,11 +268,11 @@ def _bench_actions(which: str) -> list:
 
 def _cli_helps():
     """(name, help text, the parser's actions) of every CLI and bench subcommand."""
-    from lanechange import paired, play, trace, train, train_ppo
+    from lanechange import label_counts, paired, play, trace, train, train_ppo
     from lanechange.bench.__main__ import SUBCOMMANDS
     from lanechange.bench.__main__ import main as bench_main
 
-    for module in (evaluate, compare, datagen, train, train_ppo, play, paired, trace):
+    for module in (evaluate, compare, datagen, train, train_ppo, play, paired, trace, label_counts):
         yield module.__name__, _help_text(module.main, []), module.build_parser()._actions
     for which in SUBCOMMANDS:
         yield f"bench {which}", _help_text(bench_main, [which]), _bench_actions(which)

@@ -149,6 +149,25 @@ def test_the_teacher_on_a_stored_lane_end_merges_where_a_road_wide_line_would_ho
     assert datagen.teacher_labels(road_wide)["teacher_decision"].tolist() == [0]  # the stall the field prevents
 
 
+def test_label_counts_show_how_often_a_lane_ends_and_what_each_label_says_there(tmp_path, capsys):
+    from lanechange import label_counts
+
+    assert datagen.main([*LANE_END, "--teacher", "--out", str(tmp_path / "d")]) == 0
+    arrays = SceneDataset(tmp_path / "d" / "train").arrays
+    capsys.readouterr()
+    assert label_counts.main(["--data", str(tmp_path / "d"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    n, ends = len(arrays["expert_alpha"]), int((arrays["stop_line_lane_only"] & arrays["stop_line_mask"]).sum())
+    assert out["samples"]["all"] == n and 0 < out["samples"]["lane end ahead"] == ends <= n
+    teacher = out["labels"]["teacher"]
+    assert sum(teacher["all"].values()) == n and teacher["all"]["left"] == int((arrays["teacher_decision"] == -1).sum())
+    assert teacher["lane end ahead"]["left"] >= 1  # the merge out of the ending right lane (the test above)
+    assert set(out["labels"]) == {"expert", "teacher", "first_change"}
+    # a dataset without the lane-end field counts no lane end; a missing folder is refused in one line
+    assert label_counts.lane_end_ahead({k: v for k, v in arrays.items() if k != "stop_line_lane_only"}).sum() == 0
+    assert "no manifest.json" in refusal(label_counts.main, ["--data", str(tmp_path / "none")])
+
+
 def reseal(root: Path) -> None:
     """Rewrite the manifest's counts-free content hash after a shard was edited."""
     manifest = json.loads((root / "manifest.json").read_text())

@@ -17,18 +17,10 @@ from typing import Any
 import numpy as np
 
 from lanechange.cli import ArgumentParser, run_cli
-from lanechange.data import available_labels, label_array, open_dataset
+from lanechange.data import available_labels, batch_from_arrays, label_array, open_dataset
 from lanechange.metrics import DECISION_CLASSES
 
 SLOW_MPS = 3.0  # "at low speed": the ego slower than this (m/s)
-
-
-def lane_end_ahead(arrays: dict[str, np.ndarray]) -> np.ndarray:
-    """(S,) bool: the sample's stop line holds the ego's lane only (its end); False where the
-    dataset does not store ``stop_line_lane_only`` (every line then holds the whole road)."""
-    if "stop_line_lane_only" not in arrays:
-        return np.zeros(len(arrays["stop_line_mask"]), dtype=bool)
-    return arrays["stop_line_lane_only"].astype(bool) & arrays["stop_line_mask"].astype(bool)
 
 
 def class_counts(labels: np.ndarray) -> dict[str, int]:
@@ -38,9 +30,11 @@ def class_counts(labels: np.ndarray) -> dict[str, int]:
 
 def label_counts(arrays: dict[str, np.ndarray], labels: list[str]) -> dict[str, Any]:
     """The counts of each of ``labels`` (lanechange.data.DECISION_LABELS' names): over all samples,
-    where the ego's lane ends ahead, and there with the ego below SLOW_MPS."""
-    ends = lane_end_ahead(arrays)
-    slow = ends & (arrays["ego_history"][:, -1, 3] < SLOW_MPS)
+    where the ego's lane ends ahead (``Scene.lane_end_ahead``; none where the dataset does not store
+    ``stop_line_lane_only``), and there with the ego below SLOW_MPS."""
+    scene = batch_from_arrays(arrays).scene
+    ends = scene.lane_end_ahead.numpy()
+    slow = ends & (scene.ego_state[:, 3] < SLOW_MPS).numpy()
     subsets = {"all": np.ones_like(ends), "lane end ahead": ends, f"lane end ahead, below {SLOW_MPS:g} m/s": slow}
     return {
         "samples": {name: int(mask.sum()) for name, mask in subsets.items()},

@@ -111,6 +111,11 @@ class Scene:
         return self.stop_line_lane_only
 
     @property
+    def lane_end_ahead(self) -> torch.Tensor:
+        """(B,) bool: the ego's lane ends ahead (a present stop line that holds the current lane only)."""
+        return self.lane_only_stop_line & self.stop_line_mask
+
+    @property
     def neighbor_mask(self) -> torch.Tensor:
         """(B, N) bool: the neighbour is present now."""
         return self.neighbor_history_mask[:, :, -1]

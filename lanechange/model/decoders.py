@@ -117,10 +117,10 @@ LANE_END_FEATURES = 2
 
 
 def lane_end_features(scene: Scene, pos_scale: float) -> torch.Tensor:
-    """(B, 3, 2) per lane slot: whether that lane ends ahead (the scene's stop line holds the ego's
-    lane only, ``Scene.lane_only_stop_line``: the current slot's) and the stop line's distance
-    ahead over ``pos_scale`` there; zeros for the other slots and where no lane ends."""
-    ends = (scene.lane_only_stop_line & scene.stop_line_mask).to(scene.stop_line.dtype)  # (B,)
+    """(B, 3, 2) per lane slot: whether that lane ends ahead (``Scene.lane_end_ahead``: the current
+    slot's) and the stop line's distance ahead over ``pos_scale`` there; zeros for the other slots
+    and where no lane ends."""
+    ends = scene.lane_end_ahead.to(scene.stop_line.dtype)  # (B,)
     out = torch.zeros(scene.batch_size, LANE_SLOTS, LANE_END_FEATURES, dtype=scene.stop_line.dtype, device=scene.stop_line.device)
     out[:, 1, 0] = ends
     out[:, 1, 1] = ends * scene.stop_line[:, 0] / pos_scale

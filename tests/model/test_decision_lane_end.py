@@ -28,7 +28,7 @@ def test_the_lane_end_features_mark_the_current_lane_only_and_its_distance():
     assert not lane_end_features(make_straight_scene(20.0), 50.0).any()  # no stop line at all
 
 
-def test_a_head_widened_at_zero_weight_decides_as_before_and_its_new_inputs_then_tell_a_lane_end_from_a_light():
+def test_a_head_widened_at_zero_weight_decides_as_its_parent_and_its_new_inputs_then_tell_a_lane_end_from_a_light():
     torch.manual_seed(0)
     model = Predictor(CONFIGS["tiny"]).eval()
     wider = with_lane_end_inputs(model)
@@ -45,7 +45,7 @@ def test_a_head_widened_at_zero_weight_decides_as_before_and_its_new_inputs_then
         with_lane_end_inputs(wider)
 
 
-def test_the_setting_travels_in_the_checkpoint_config_and_a_file_without_it_reads_as_before():
+def test_the_setting_travels_in_the_checkpoint_config_and_a_file_without_it_reads_with_the_setting_off():
     assert config_from_checkpoint({"config": LANE_END.to_dict()}, "f.pt").decision_lane_end
     old = {k: v for k, v in CONFIGS["tiny"].to_dict().items() if k != "decision_lane_end"}
     assert not config_from_checkpoint({"config": old}, "old.pt").decision_lane_end

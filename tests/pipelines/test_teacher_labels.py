@@ -164,7 +164,8 @@ def test_label_counts_show_how_often_a_lane_ends_and_what_each_label_says_there(
     assert teacher["lane end ahead"]["left"] >= 1  # the merge out of the ending right lane (the test above)
     assert set(out["labels"]) == {"expert", "teacher", "first_change"}
     # a dataset without the lane-end field counts no lane end; a missing folder is refused in one line
-    assert label_counts.lane_end_ahead({k: v for k, v in arrays.items() if k != "stop_line_lane_only"}).sum() == 0
+    no_field = label_counts.label_counts({k: v for k, v in arrays.items() if k != "stop_line_lane_only"}, ["teacher"])
+    assert no_field["samples"]["lane end ahead"] == 0 and no_field["samples"]["all"] == n
     assert "no manifest.json" in refusal(label_counts.main, ["--data", str(tmp_path / "none")])
 
 

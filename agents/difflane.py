@@ -33,6 +33,8 @@ Variants (the paper's ablations and baselines share this loop):
     replan_every=N       not in the paper: a solve every N policy steps, its planned controls executed one
                          per step in between (1, the default: a solve at every step); a test of how much
                          the re-planning at 10 Hz hides prediction errors (docs/experiments.md)
+    stop_beaten_starts=True  not in the paper: a lane start stops once another has converged at a lower
+                         cost than its current one (faster; it can change the winner: docs/performance.md)
     execute="track"      not in the paper: instead of the first planned control, pure pursuit of the
                          planned path 1.5 s ahead and the acceleration that reaches the planned speed
                          0.5 s ahead (registered as ``difflane-track``): it follows the plan's
@@ -134,6 +136,9 @@ class DiffLaneSettings:
     replan_every: int = 1
     """Closed loop: solve every this many policy steps and execute the plan's controls in between
     (1: solve at every step). Only with execute="first-control"."""
+    stop_beaten_starts: bool = False
+    """starts="lanes": a lane start stops once another has converged at a lower cost
+    (``SolverSettings.stop_beaten_starts``)."""
 
     def solver(self, bounds: ControlBounds | None = None) -> SolverSettings:
         """The solver's settings: inference, with this agent's beta and iterations where given, and the
@@ -143,7 +148,7 @@ class DiffLaneSettings:
         changes = {k: v for k, v in (("beta", self.beta), ("iterations", self.iterations)) if v is not None}
         if bounds is not None:
             changes["bounds"] = bounds
-        return SolverSettings.inference(**changes, constraints=self.constraints)
+        return SolverSettings.inference(**changes, constraints=self.constraints, stop_beaten_starts=self.stop_beaten_starts)
 
     def record(self) -> dict:
         """These settings and the solver's they give, as a JSON-ready dict."""
@@ -234,6 +239,7 @@ class DiffLaneAgent:
         hold: bool = DEFAULT_SETTINGS.hold,
         headway_s: float = DEFAULT_SETTINGS.headway_s,
         replan_every: int = DEFAULT_SETTINGS.replan_every,
+        stop_beaten_starts: bool = DEFAULT_SETTINGS.stop_beaten_starts,
         name: str | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
@@ -277,6 +283,7 @@ class DiffLaneAgent:
             hold=hold,
             headway_s=headway_s,
             replan_every=replan_every,
+            stop_beaten_starts=bool(stop_beaten_starts),
         )
         self.settings.solver().validated()  # an unknown constraints mode is refused here
         self.iterations, self.beta, self.execute, self.starts = iterations, beta, execute, starts

@@ -147,6 +147,10 @@ class SolverSettings:
     """Augmented Lagrangian, m: every constraint within this of c <= 0 is feasible (inference stops early there)."""
     bounds: ControlBounds | None = ControlBounds()
     """The ranges every planned control lies in (:mod:`lanechange.planner.bounds`); None: unbounded."""
+    stop_beaten_starts: bool = False
+    """:func:`lanechange.planner.solve_lane_starts` only: a lane start stops iterating once another start
+    of the same scene has converged at a lower cost than its current one (its cost could still have
+    fallen below: this can change the winner). False: every start runs until it converges."""
 
     @classmethod
     def inference(cls, **changes) -> SolverSettings:

@@ -104,6 +104,8 @@ class PlanResult:
                            (with constraints="augmented-lagrangian": in the last round run, and every
                            constraint within al_tol; cost_terms and final_cost are then those of the
                            augmented-Lagrangian rows at the final multipliers)
+                           (False for a lane start stopped because another beat it,
+                           ``SolverSettings.stop_beaten_starts``)
     failed      (B,)       bool: some step was non-finite (the last good iterate was kept)
     b_init      (B, T, 3)  the initial decision as used (masked, renormalised, floored)
     start_costs (B, 3)     :func:`solve_lane_starts` only (else None): the final cost of each lane's
@@ -376,6 +378,7 @@ def solve(
     *,
     settings: SolverSettings | None = None,
     context: PlannerContext | None = None,
+    groups: torch.Tensor | None = None,
     ftol: float | None = None,
     damping: float | None = None,
     b_floor: float | None = None,
@@ -395,15 +398,20 @@ def solve(
         beta, iterations, ftol, damping, b_floor: override those of the settings (None: keep).
         settings: the :class:`SolverSettings` to start from.
         context: a precomputed :class:`PlannerContext` (else built from scene and predictions).
+        groups: (B,) long, rows with the same value are starts of one scene: with
+            ``settings.stop_beaten_starts`` a row stops once another of its group has converged at a
+            lower cost (:func:`beaten_starts`). None: every row is its own scene.
     Raises:
         PlannerInputError (a ValueError) naming the bad tensor or setting.
     """
     settings = solver_settings(mode, settings, beta=beta, iterations=iterations, ftol=ftol, damping=damping, b_floor=b_floor)
     context = _check_inputs(scene, predictions, u_init, b_init, context)
+    if groups is not None:
+        check_tensor("groups", groups, (scene.batch_size,), torch.long, float_ok=False)
     if settings.differentiable:
-        return _solve(context, u_init, b_init, weights, settings)
+        return _solve(context, u_init, b_init, weights, settings, groups)
     with torch.inference_mode():
-        return _solve(context, u_init, b_init, weights, settings)
+        return _solve(context, u_init, b_init, weights, settings, groups)
 
 
 def solve_lane_starts(
@@ -456,6 +464,7 @@ def solve_lane_starts(
         beta=beta,
         iterations=iterations,
         settings=settings,
+        groups=idx,
     )
     cost = torch.where(res.failed | ~torch.isfinite(res.final_cost), torch.full_like(res.final_cost, float("inf")), res.final_cost)
     best = []
@@ -529,7 +538,8 @@ class Iterate:
     """The solver's state over a batch: the current (best) point, its costs and the bookkeeping.
 
     u (B, T, 2), states (B, T, 4), st its step terms, b (B, T, 3); ctrl_cost, penalty (the decision
-    terms' cost) and cost (B,); lam the per-element damping; failed, done (bool), iters (long) (B,)."""
+    terms' cost) and cost (B,); lam the per-element damping; failed, done (bool), iters (long) (B,); stopped (bool) (B,): done because
+    beaten (:func:`beaten_starts`), not converged."""
 
     u: torch.Tensor
     states: torch.Tensor
@@ -542,6 +552,7 @@ class Iterate:
     failed: torch.Tensor
     done: torch.Tensor
     iters: torch.Tensor
+    stopped: torch.Tensor
 
 
 def trial_point(
@@ -579,6 +590,7 @@ def start(ctx: PlannerContext, u: torch.Tensor, b_init: torch.Tensor, sc: StepCo
         failed=~torch.isfinite(cost),
         done=torch.zeros(B, dtype=torch.bool, device=dev),
         iters=torch.zeros(B, dtype=torch.long, device=dev),
+        stopped=torch.zeros(B, dtype=torch.bool, device=dev),
     )
 
 
@@ -683,13 +695,15 @@ def finalise(sc: StepConstants, x: Iterate, b0: torch.Tensor) -> PlanResult:
         cost_terms=objective.cost_terms_from_residuals(r),
         final_cost=x.cost,
         iterations=x.iters,
-        converged=x.done,
+        converged=x.done & ~x.stopped,
         failed=x.failed,
         b_init=b0,
     )
 
 
-def _solve(ctx: PlannerContext, u: torch.Tensor, b_init: torch.Tensor, weights, settings: SolverSettings) -> PlanResult:
+def _solve(
+    ctx: PlannerContext, u: torch.Tensor, b_init: torch.Tensor, weights, settings: SolverSettings, groups: torch.Tensor | None = None
+) -> PlanResult:
     objective = objective_of(weights)
     sw = sqrt_weights(weights, ctx.dtype, objective, ctx.x0.device)
     sc = step_constants(ctx, sw, geometry_of(weights).braking_within(settings.bounds), objective)
@@ -703,10 +717,10 @@ def _solve(ctx: PlannerContext, u: torch.Tensor, b_init: torch.Tensor, weights, 
     for k in range(rounds):
         if al is not None and not x.st.has_jacobian:
             _refresh(ctx, sc, x)
-        _iterate(ctx, sc, x, settings, w_bi, inner, last=k == rounds - 1)
+        _iterate(ctx, sc, x, settings, w_bi, inner, last=k == rounds - 1, groups=groups if settings.stop_beaten_starts else None)
         if al is not None:
             feasible = al.feasible(al.update(x.states, sc))
-            x.done = x.done & feasible
+            x.done = (x.done & feasible) | x.stopped
             if k == rounds - 1 or (settings.early_stop and bool(x.done.all())):
                 break
             sc = al.constants(sc)
@@ -716,9 +730,19 @@ def _solve(ctx: PlannerContext, u: torch.Tensor, b_init: torch.Tensor, weights, 
     return finalise(sc, x, b0)
 
 
-def _iterate(ctx: PlannerContext, sc: StepConstants, x: Iterate, settings: SolverSettings, w_bi, n: int, last: bool) -> None:
+def _iterate(
+    ctx: PlannerContext,
+    sc: StepConstants,
+    x: Iterate,
+    settings: SolverSettings,
+    w_bi,
+    n: int,
+    last: bool,
+    groups: torch.Tensor | None = None,
+) -> None:
     """``n`` iterations (:func:`control_step`, :func:`decision_update`, :func:`converged_now`) on the
-    elements not done; ``last``: no Jacobian is needed after the final one."""
+    elements not done; ``last``: no Jacobian is needed after the final one. ``groups`` (B,) given:
+    the starts that another of their group has beaten stop (:func:`beaten_starts`)."""
     for it in range(n):
         active = ~x.done
         cost_start = x.cost
@@ -727,8 +751,18 @@ def _iterate(ctx: PlannerContext, sc: StepConstants, x: Iterate, settings: Solve
         conv_now = converged_now(settings, gap, accept, stationary, cost_start, x.cost)
         x.iters = x.iters + active.long()
         x.done = x.done | conv_now
+        if groups is not None:
+            beaten = beaten_starts(groups, x.cost, x.done & ~x.stopped, ~x.done)
+            x.stopped, x.done = x.stopped | beaten, x.done | beaten
         if settings.early_stop and bool(x.done.all()):
             break
+
+
+def beaten_starts(groups: torch.Tensor, cost: torch.Tensor, converged: torch.Tensor, running: torch.Tensor) -> torch.Tensor:
+    """(B,) bool: the running rows whose cost is above that of a converged row of the same group
+    (``groups`` (B,) long, values 0..B-1)."""
+    best = torch.full_like(cost, float("inf")).scatter_reduce(0, groups, torch.where(converged, cost, float("inf")), "amin")
+    return running & (cost > best[groups])
 
 
 def _refresh(ctx: PlannerContext, sc: StepConstants, x: Iterate) -> None:

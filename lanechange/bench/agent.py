@@ -6,7 +6,8 @@ with the predictor and planner parts measured on the same scenes. ``--device`` (
 where the predictor and the solver run; the parts are timed on a scene already on that device, up
 to the device's finishing its queued work (``torch.cuda.synchronize`` on CUDA), and the step
 includes the scene's move there and the action's move back. ``--agent`` times a variant of difflane
-instead (e.g. ``difflane-headway``).
+instead (e.g. ``difflane-headway``). Iterations: the winning start's (median and mean) and the
+solve's batch's (the most any lane start ran, :func:`solve_iterations`).
 
 ``--shadow AGENT`` (a variant of difflane, e.g. ``difflane-single-start``) acts on the same states
 as the agent, which drives: both are timed at every step, in alternating order, and the report adds
@@ -191,6 +192,14 @@ def lane_change_runs(driver: list[int], shadow: list[int], episodes: list[int], 
     }
 
 
+def solve_iterations(result) -> int:
+    """The iterations a solve of one scene ran: with lane starts, the most any start ran (the batch
+    runs until its last start stops), else the solve's own."""
+    if result.start_iterations is not None:
+        return int(result.start_iterations[0].max())
+    return int(result.iterations[0])
+
+
 def run(args: argparse.Namespace) -> dict:
     import torch
 
@@ -216,6 +225,7 @@ def run(args: argparse.Namespace) -> dict:
         who.reset(env)
     times: dict[str, list[float]] = {key: [] for key in ("step", "predictor", "planner", "shadow_step", "shadow_planner")}
     iterations, decisions, shadow_decisions, episode_of_step = [], [], [], []
+    batch_iterations: dict[str, list[int]] = {"": [], "shadow_": []}  # per solve, the most any start ran
     episode = 0
     for i in range(args.steps):
         order = timed if i % 2 == 0 else timed[::-1]
@@ -244,6 +254,7 @@ def run(args: argparse.Namespace) -> dict:
             times[prefix + "planner"].append(1000 * (time.perf_counter() - t0))
             if who is agent:
                 iterations.append(int(result.iterations[0]))
+            batch_iterations[prefix].append(solve_iterations(result))
         if shadow is not None:
             decisions.append(agent.solves[-1].alpha)
             shadow_decisions.append(shadow.solves[-1].alpha)
@@ -260,6 +271,8 @@ def run(args: argparse.Namespace) -> dict:
         "predictor_ms": round(statistics.median(times["predictor"]), 2),
         "planner_ms": round(statistics.median(times["planner"]), 2),
         "planner_iterations_median": statistics.median(iterations),
+        "planner_iterations_mean": round(statistics.mean(iterations), 2),
+        "planner_batch_iterations_mean": round(statistics.mean(batch_iterations[""]), 2),
         "steps": args.steps,
         "threads": args.threads,
         "device": str(device),
@@ -273,6 +286,7 @@ def run(args: argparse.Namespace) -> dict:
                 "shadow_agent_step_ms": round(statistics.median(times["shadow_step"]), 2),
                 "shadow_planner_ms": round(statistics.median(times["shadow_planner"]), 2),
                 "shadow_planner_ratio": round(statistics.median(ratios), 3),
+                "shadow_planner_batch_iterations_mean": round(statistics.mean(batch_iterations["shadow_"]), 2),
                 "episodes": episode + 1,
                 **decision_agreement_at_lane_changes(decisions, shadow_decisions),
                 "shadow_agreement_within_1s": agreement_within(decisions, shadow_decisions, episode_of_step, per_second),

@@ -113,6 +113,8 @@ class PlanResult:
                            no start)
     start_alphas (B, 3)    :func:`solve_lane_starts` only: the decision alpha* each start ended with
                            (0 where the lane has no start)
+    start_iterations (B, 3) :func:`solve_lane_starts` only: the iterations each start ran (0 where the
+                           lane has no start); the batch ran as many as the most of them
     """
 
     controls: torch.Tensor
@@ -127,6 +129,7 @@ class PlanResult:
     b_init: torch.Tensor
     start_costs: torch.Tensor | None = None
     start_alphas: torch.Tensor | None = None
+    start_iterations: torch.Tensor | None = None
 
 
 # ---------------------------------------------------------------------- rollout Jacobian
@@ -477,6 +480,8 @@ def solve_lane_starts(
     start_costs[idx, lane] = cost
     start_alphas = torch.zeros((scene.batch_size, 3), dtype=res.alpha_star.dtype, device=cost.device)
     start_alphas[idx, lane] = res.alpha_star
+    start_iterations = torch.zeros((scene.batch_size, 3), dtype=res.iterations.dtype, device=cost.device)
+    start_iterations[idx, lane] = res.iterations
     return PlanResult(
         controls=res.controls[pick],
         trajectory=res.trajectory[pick],
@@ -490,6 +495,7 @@ def solve_lane_starts(
         b_init=res.b_init[pick],
         start_costs=start_costs,
         start_alphas=start_alphas,
+        start_iterations=start_iterations,
     )
 
 

@@ -252,6 +252,16 @@ def test_a_shadow_acts_on_the_drivers_states_and_is_timed_beside_it():
     assert out["shadow_agreement_within_1s"] in (None, 1.0)
 
 
+def test_a_shadow_whose_beaten_starts_stop_runs_no_more_iterations_on_the_same_states():
+    parser = ArgumentParser(prog="x")
+    module = _module("agent")
+    module.add_arguments(parser)
+    out = module.run(parser.parse_args(["--steps", "4", "--seed", "5000", "--shadow", "difflane-stop-beaten"]))
+    # each start runs as in difflane's solve of the same scene or stops earlier, so the batch does too
+    assert out["shadow_planner_batch_iterations_mean"] <= out["planner_batch_iterations_mean"]
+    assert out["planner_iterations_mean"] <= out["planner_batch_iterations_mean"]
+
+
 def test_a_variant_drives_when_named():
     parser = ArgumentParser(prog="x")
     module = _module("agent")

@@ -58,6 +58,10 @@ def test_stopping_beaten_starts_keeps_every_decision_of_these_scenes():
     assert torch.equal(fast.alpha_star, full.alpha_star)
     # where another start wins, it is a near tie of the same lane (measured: within 0.03%)
     assert torch.allclose(fast.final_cost, full.final_cost, rtol=1e-3)
+    # each scene's batch runs as long as its longest start: never longer, and shorter in some scenes
+    assert (fast.start_iterations.amax(1) <= full.start_iterations.amax(1)).all()
+    assert (fast.start_iterations.amax(1) < full.start_iterations.amax(1)).sum() >= 5
+    assert (full.iterations <= full.start_iterations.amax(1)).all()
 
 
 def test_groups_must_be_one_long_index_per_row():

@@ -411,6 +411,8 @@ def solve(
     context = _check_inputs(scene, predictions, u_init, b_init, context)
     if groups is not None:
         check_tensor("groups", groups, (scene.batch_size,), torch.long, float_ok=False)
+        if bool((groups < 0).any() | (groups >= scene.batch_size).any()):
+            raise PlannerInputError(f"groups values must lie in 0..{scene.batch_size - 1}, got {groups.tolist()}")
     if settings.differentiable:
         return _solve(context, u_init, b_init, weights, settings, groups)
     with torch.inference_mode():

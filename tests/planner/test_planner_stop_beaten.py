@@ -69,3 +69,5 @@ def test_groups_must_be_one_long_index_per_row():
     pred = constant_velocity_prediction(scenes)
     with pytest.raises(PlannerInputError, match="groups has shape"):
         solve(scenes, pred, torch.zeros(2, T, 2), torch.full((2, 3), 1 / 3), groups=torch.zeros(3, dtype=torch.long))
+    with pytest.raises(PlannerInputError, match=r"groups values must lie in 0..1"):
+        solve(scenes, pred, torch.zeros(2, T, 2), torch.full((2, 3), 1 / 3), groups=torch.tensor([0, 2]))

@@ -546,8 +546,8 @@ class Iterate:
     """The solver's state over a batch: the current (best) point, its costs and the bookkeeping.
 
     u (B, T, 2), states (B, T, 4), st its step terms, b (B, T, 3); ctrl_cost, penalty (the decision
-    terms' cost) and cost (B,); lam the per-element damping; failed, done (bool), iters (long) (B,); stopped (bool) (B,): done because
-    beaten (:func:`beaten_starts`), not converged."""
+    terms' cost) and cost (B,); lam the per-element damping; failed, done (bool), iters (long) (B,);
+    stopped (bool) (B,): done because beaten (:func:`beaten_starts`), not converged."""
 
     u: torch.Tensor
     states: torch.Tensor

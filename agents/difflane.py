@@ -268,6 +268,8 @@ class DiffLaneAgent:
             raise ValueError(f"replan_every must be a whole number of policy steps >= 1, got {replan_every!r}")
         if replan_every > 1 and execute != "first-control":
             raise ValueError(f"replan_every={replan_every} executes planned controls; it needs execute='first-control', got {execute!r}")
+        if not isinstance(stop_beaten_starts, bool):
+            raise ValueError(f"stop_beaten_starts must be true or false, got {stop_beaten_starts!r}")
         if headway_s:
             self.weights.geometry = dataclasses.replace(self.weights.geometry, headway_s=float(headway_s))
         self.device = torch.device(device)
@@ -283,7 +285,7 @@ class DiffLaneAgent:
             hold=hold,
             headway_s=headway_s,
             replan_every=replan_every,
-            stop_beaten_starts=bool(stop_beaten_starts),
+            stop_beaten_starts=stop_beaten_starts,
         )
         self.settings.solver().validated()  # an unknown constraints mode is refused here
         self.iterations, self.beta, self.execute, self.starts = iterations, beta, execute, starts

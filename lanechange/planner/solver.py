@@ -469,7 +469,7 @@ def solve_lane_starts(
         beta=beta,
         iterations=iterations,
         settings=settings,
-        groups=idx,
+        groups=idx if settings is not None and settings.stop_beaten_starts else None,
     )
     cost = torch.where(res.failed | ~torch.isfinite(res.final_cost), torch.full_like(res.final_cost, float("inf")), res.final_cost)
     best = []

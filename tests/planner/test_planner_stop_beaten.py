@@ -5,7 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 from planner_scenes import random_batch
+from repo import ROOT
 
+import agents.difflane as difflane
 from lanechange.errors import PlannerInputError
 from lanechange.planner import SolverSettings, solve, solve_lane_starts
 from lanechange.planner.solver import beaten_starts
@@ -34,7 +36,7 @@ def every_lane_start(n: int, seed: int):
     return rows, constant_velocity_prediction(rows), torch.nn.functional.one_hot(lanes, 3).float(), owners
 
 
-def test_beaten_starts_stop_early_and_the_rest_run_as_before():
+def test_beaten_starts_stop_early_and_the_rest_run_as_without_the_setting():
     scene, pred, b0, owners = every_lane_start(40, seed=11)
     u0 = torch.zeros(len(owners), T, 2)
     full = solve(scene, pred, u0, b0, settings=SolverSettings.inference(beta=1.0))
@@ -71,3 +73,9 @@ def test_groups_must_be_one_long_index_per_row():
         solve(scenes, pred, torch.zeros(2, T, 2), torch.full((2, 3), 1 / 3), groups=torch.zeros(3, dtype=torch.long))
     with pytest.raises(PlannerInputError, match=r"groups values must lie in 0..1"):
         solve(scenes, pred, torch.zeros(2, T, 2), torch.full((2, 3), 1 / 3), groups=torch.tensor([0, 2]))
+
+
+@pytest.mark.parametrize("bad", ["false", 1, None])
+def test_the_agent_option_must_be_a_bool(bad):
+    with pytest.raises(ValueError, match="stop_beaten_starts must be true or false"):
+        difflane.DiffLaneAgent(checkpoint=ROOT / "models" / "difflane-small.pt", stop_beaten_starts=bad)

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.external import AgentSpecError, split_spec
 from lanechange.cli import ArgumentParser, run_cli
 from lanechange.errors import UsageError
 from lanechange.journal import journal_episodes
@@ -48,19 +49,48 @@ def load_side(spec: str) -> tuple[str, dict[int, dict[str, Any]]]:
         raise UsageError(f"'{spec}' must be RESULTS_JSON:AGENT, e.g. results/mixed-100/results.json:difflane")
     path = Path(path_text)
     if path.suffix == ".jsonl":
-        return spec, journal_episodes(path, agent)
+        return spec, journal_episodes(path, agent_key(agent, _run_agents(path)))
     try:
         doc = json.loads(path.read_text())
-        episodes = doc["results"][agent]["episodes"]
+        episodes = doc["results"][agent_key(agent, list(doc["results"]))]["episodes"]
         by_seed = {int(ep["seed"]): ep for ep in episodes}
     except FileNotFoundError:
         raise UsageError(f"no results file at {path}") from None
     except (OSError, ValueError, TypeError) as exc:
         raise UsageError(f"{path} is not a readable results.json ({exc})") from None
     except KeyError:
-        agents = ", ".join(doc.get("results", {})) if isinstance(doc, dict) else ""
+        agents = ", ".join(_spec_name(key) or key for key in doc.get("results", {})) if isinstance(doc, dict) else ""
         raise UsageError(f"{path} has no episodes of agent '{agent}' (it has: {agents or 'none'})") from None
     return spec, by_seed
+
+
+def agent_key(agent: str, keys: list[str]) -> str:
+    """The run's key of ``agent``: the agent itself where the run has it, else the one agent spec
+    whose keyword arguments name it (``MODULE:CLASS{"name": AGENT, ...}``); ``agent`` otherwise."""
+    if agent in keys:
+        return agent
+    named = [key for key in keys if _spec_name(key) == agent]
+    if len(named) > 1:
+        raise UsageError(f"agent '{agent}' names {len(named)} of the run's agents; give the whole spec: {' | '.join(named)}")
+    return named[0] if named else agent
+
+
+def _spec_name(key: str) -> str | None:
+    """The ``"name"`` keyword argument of an agent spec, None where it has none."""
+    try:
+        name = split_spec(key)[1].get("name")
+    except AgentSpecError:
+        return None
+    return name if isinstance(name, str) else None
+
+
+def _run_agents(journal: Path) -> list[str]:
+    """The agents of the run.json beside ``journal`` (none where it is missing or unreadable: the
+    journal's reader then says why in one line)."""
+    try:
+        return [str(a) for a in json.loads(journal.with_name("run.json").read_text())["agents"]]
+    except (OSError, ValueError, TypeError, KeyError):
+        return []
 
 
 def paired_difference(a: list[float], b: list[float], seed: int = BOOTSTRAP_SEED) -> dict[str, Any]:

@@ -99,3 +99,18 @@ def test_a_journal_side_pairs_its_finished_episodes_with_a_results_file(tmp_path
     assert "no run.json beside" in refusal(paired.main, [f"{tmp_path / 'episodes.jsonl'}:x", a])
     (run / "episodes.jsonl").write_text(json.dumps({**full, "agent": "x", "seed": 7}) + "\n")  # not a seed of the run
     assert "outside this run's seeds 100..102" in refusal(paired.main, [f"{journal}:x", a])
+
+
+def test_an_agent_given_by_a_spec_is_found_by_the_name_in_its_spec(tmp_path):
+    spec = 'agents.difflane:DiffLaneAgent{"replan_every": 5, "name": "difflane-r5"}'
+    twin = 'agents.difflane:DiffLaneAgent{"replan_every": 1, "name": "difflane-r5"}'
+    _results(tmp_path / "a.json", spec, [500.0, 600.0], [0, 0])
+    _, by_name = paired.load_side(f"{tmp_path / 'a.json'}:difflane-r5")
+    _, by_spec = paired.load_side(f"{tmp_path / 'a.json'}:{spec}")
+    assert by_name == by_spec and sorted(by_name) == [100, 101]
+    assert "(it has: difflane-r5)" in refusal(paired.main, [f"{tmp_path / 'a.json'}:other", f"{tmp_path / 'a.json'}:difflane-r5"])
+    doc = json.loads((tmp_path / "a.json").read_text())
+    doc["results"][twin] = doc["results"][spec]
+    (tmp_path / "b.json").write_text(json.dumps(doc))
+    both = [f"{tmp_path / 'b.json'}:difflane-r5", f"{tmp_path / 'a.json'}:difflane-r5"]
+    assert "names 2 of the run's agents" in refusal(paired.main, both)

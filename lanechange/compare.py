@@ -15,10 +15,12 @@ giving both ``--agents`` and ``--preset`` is refused (``--extra-agents`` adds ro
 Writes into OUT:
     results.json      the closed-loop harness's document (lanechange.evaluate's schema, every row),
                       plus "preset", "open_loop" (Table II: data, data_hash, per-row aggregates, or
-                      "skipped" with the reason), "timing" (wall seconds per phase) and "plots"
+                      "skipped" with the reason), "timing" (wall seconds per phase) and "plots";
+                      "episode_wall" sums each row's over its training seeds
     episodes.jsonl    the harness's journal: an interrupted compare with the same arguments resumes
     report.md         Tables II-V, the paired differences from the reference row, the per-family
-                      breakdown, failed episodes (agent, seed, error), timing
+                      breakdown, failed episodes (agent, seed, error), timing (per phase, and
+                      each row's wall time per episode and per step)
     closed_loop.png   bar charts with 95% intervals of the closed-loop metrics
     paired.png        each row's paired difference from the reference row per Table III metric
     families.png      collision rate and progress per scenario family
@@ -75,9 +77,11 @@ from lanechange.report import (
     TABLE_III,
     choose_reference,
     doc_reference,
+    episode_wall_lines,
     failed_episode_lines,
     family_section,
     format_cell,
+    merge_episode_wall,
     paired_rows,
     paired_section,
     render_table,
@@ -217,13 +221,15 @@ def render_report(doc: dict[str, Any], reference: str | None = None, rendered: t
     results = doc["results"]
     closed = {n: r["aggregate"] for n, r in results.items()}
     n_err = len(doc["errors"])
+    wall_lines = episode_wall_lines(doc)
     lines = [
         f"# Comparison: preset `{doc.get('preset')}` on `{doc['scenario']}`, {doc['episodes']} episodes per row from seed {doc['seed']}",
         "",
         f"Command: `{doc['command']}`  ",
         *rendered_again_lines(rendered),
         f"Commit: `{doc['git_commit']}`, lanechange {doc['lanechange_version']}  ",
-        f"Wall time: {doc['timing']['total_s']:.1f} s ({_timing_line(doc['timing'])})",
+        f"Wall time: {doc['timing']['total_s']:.1f} s ({_timing_line(doc['timing'])})" + ("  " if wall_lines else ""),
+        *wall_lines,
         "",
         f"Rows: {', '.join(results)}. Every row ran on the same seeds and the same traffic. Each cell is the mean "
         "[95% bootstrap interval]; **bold** is the best mean of its column (↓ lower is better, ↑ higher is better; "
@@ -552,10 +558,13 @@ def main(argv: list[str] | None = None) -> int:
         for s in args.training_seeds or ()
     }
     resumed = sum(d.pop("resumed_episodes", 0) for d in seed_docs.values())
+    walls = [d.get("episode_wall", {}) for d in seed_docs.values()]
     if single:
         doc = closed_loop(single, {r: checkpoints[r] for r in single}, out, "closed loop")
+        walls.append(doc.get("episode_wall", {}))
     else:  # every row is seeded: the first seed's document gives the run's metadata
         doc = {**next(iter(seed_docs.values())), "results": {}, "errors": []}
+    doc["episode_wall"] = merge_episode_wall(walls)
     resumed += doc.pop("resumed_episodes", 0)
     if seed_docs:
         merge_training_seeds(doc, seed_docs, seeded, rows)

@@ -26,6 +26,8 @@ results.json schema (version 1):
      "results": {agent: {"episodes": [{"seed", "family", <metric>: value, ...}],
                          "aggregate": {<key>: {"mean", "ci95": [lo, hi], "n"}}}},
      "errors": [{"agent", "seed", "error"}],
+     "episode_wall": {agent: {"episodes", "steps", "seconds"}} (the wall time of the episodes this run
+                     drove, env and agent together, each in its worker; resumed and failed ones are not counted),
      "reference": agent (only where --reference was given: the paired section's reference row)}
 Aggregate keys: see lanechange.metrics.AGGREGATE_KEYS (agents may add
 per-episode keys, which are aggregated too).
@@ -36,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 import traceback
 from collections.abc import Callable
 from pathlib import Path
@@ -63,7 +66,16 @@ from lanechange.journal import read_journal
 from lanechange.openloop import OPEN_LOOP_KEYS, decision_report_lines, open_loop, plans_on_scene_batch
 from lanechange.prediction_quality import prediction_report_lines
 from lanechange.provenance import command_line, run_provenance
-from lanechange.report import REPORT_DOC_KEYS, SCHEMA_VERSION, choose_reference, format_cell, render_evaluation_report, write_results
+from lanechange.report import (
+    EPISODE_SECONDS,
+    REPORT_DOC_KEYS,
+    SCHEMA_VERSION,
+    add_episode_wall,
+    choose_reference,
+    format_cell,
+    render_evaluation_report,
+    write_results,
+)
 
 if TYPE_CHECKING:
     import torch
@@ -85,8 +97,9 @@ def _task(args: tuple[str, str, str, int, str | None, str]) -> dict[str, Any]:
             torch.set_num_threads(1)  # batch-1 inference: threads only add contention
             _CACHE[key] = make_agent_env(agent_name, scenario, json.loads(config_json), checkpoint=checkpoint, device=device)
         agent, env = _CACHE[key]
+        started = time.perf_counter()
         record, _ = run_episode(agent, env, seed)
-        return {"agent": agent_name, **record}
+        return {"agent": agent_name, **record, EPISODE_SECONDS: time.perf_counter() - started}
     except Exception as exc:  # noqa: BLE001 - reported with its seed; the other results are kept
         return {"agent": agent_name, "seed": seed, "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=4)}
 
@@ -301,10 +314,11 @@ def run_closed_loop(
     config_json = json.dumps(config, sort_keys=True)
     seeds = range(seed, seed + episodes)
     tasks = [(a, scenario, config_json, s, checkpoints[a], str(device)) for a in agents for s in seeds if (a, s) not in done]
+    wall: dict[str, dict[str, float]] = {}
     with open(journal, "a") as fh, progress_bar(total=len(tasks), desc=progress, unit="ep") as bar:
 
         def collect(rec: dict[str, Any]) -> None:
-            records.append(rec)
+            records.append(add_episode_wall(wall, rec))
             fh.write(json.dumps(rec) + "\n")
             fh.flush()
             bar.update(1)
@@ -313,6 +327,7 @@ def run_closed_loop(
 
         for rec in map_unordered(_task, tasks, workers, backend):
             collect(rec)
+    meta["episode_wall"] = wall
     doc = write_results(out, meta, records, agents)
     doc["resumed_episodes"] = len(done)
     return doc

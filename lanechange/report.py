@@ -218,7 +218,55 @@ def render_evaluation_report(doc: dict[str, Any], reference: str | None = None, 
         lines += ["", "## Per scenario family", ""] + family_section(doc)
     lines += decision_section(doc["results"])
     lines += failed_episode_lines(doc["errors"])
+    wall_lines = episode_wall_lines(doc)
+    lines += [""] + wall_lines if wall_lines else []
     return "\n".join(lines) + "\n"
+
+
+EPISODE_SECONDS = "episode_s"  # a worker's record: the episode's wall seconds, taken out before the journal
+
+
+def add_episode_wall(wall: dict[str, dict[str, float]], record: dict[str, Any]) -> dict[str, Any]:
+    """Take the wall seconds out of a worker's episode ``record`` (so that the journal and results keep
+    only the episode's own, reproducible values) and add them to ``wall`` (agent -> episodes, policy
+    steps and wall seconds of the episodes this run drove); returns the record."""
+    seconds = record.pop(EPISODE_SECONDS, None)
+    if seconds is not None and "error" not in record:
+        entry = wall.setdefault(record["agent"], {"episodes": 0, "steps": 0, "seconds": 0.0})
+        entry["episodes"] += 1
+        entry["steps"] += int(record.get("steps", 0))
+        entry["seconds"] += float(seconds)
+    return record
+
+
+def merge_episode_wall(walls: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
+    """The sum, per agent, of several runs' ``episode_wall`` records (e.g. one per training seed)."""
+    out: dict[str, dict[str, float]] = {}
+    for wall in walls:
+        for agent, entry in wall.items():
+            total = out.setdefault(agent, {"episodes": 0, "steps": 0, "seconds": 0.0})
+            for key in total:
+                total[key] += entry[key]
+    return out
+
+
+def episode_wall_lines(doc: dict[str, Any]) -> list[str]:
+    """The report's lines on where the closed loop's time went: each agent's wall seconds per episode
+    and per policy step (env and agent together, in its worker process), costliest first, from the
+    document's ``episode_wall``; none where it has none (a run from before it was recorded, or one
+    whose episodes were all resumed)."""
+    wall = {a: e for a, e in doc.get("episode_wall", {}).items() if e["episodes"]}
+    if not wall:
+        return []
+    total = sum(e["seconds"] for e in wall.values())
+    cells = []
+    for a, e in sorted(wall.items(), key=lambda item: -item[1]["seconds"]):
+        per_step = 1000 * e["seconds"] / max(e["steps"], 1)
+        cells.append(f"{a} {e['seconds'] / e['episodes']:.1f} s ({per_step:.1f} ms/step, {100 * e['seconds'] / total:.0f}%)")
+    return [
+        f"Wall time per episode, by agent (the episodes this run drove, env and agent together in one worker; "
+        f"{total:.0f} worker-seconds in all): " + "; ".join(cells) + "."
+    ]
 
 
 REPORT_DOC_KEYS = ("scenario", "episodes", "seed", "command", "git_commit", "lanechange_version", "results", "errors")

@@ -115,6 +115,9 @@ def test_results_json_has_every_row_on_the_same_seeds_and_the_crash_with_its_see
     timing = doc["timing"]  # the phases run one after the other inside the total
     phases = [timing[k] for k in ("closed_loop_s", "open_loop_s", "plots_s", "video_s")]
     assert min(phases) > 0 and timing["total_s"] >= sum(phases) and f"Wall time: {timing['total_s']:.1f} s (" in md
+    wall = doc["episode_wall"]  # one worker: the episodes ran one after the other inside the closed loop
+    assert {row: w["episodes"] for row, w in wall.items()} == {r: 1 if r == CRASH[0] else 2 for r in ROWS}  # a crash is not timed
+    assert "Wall time per episode, by agent" in md and sum(w["seconds"] for w in wall.values()) < timing["closed_loop_s"]
 
 
 def test_tables_contain_every_row_and_bold_marks_the_best_cell(report):

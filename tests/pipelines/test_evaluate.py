@@ -83,6 +83,19 @@ def test_interrupted_run_resumes_from_its_journal(tmp_path, capsys):
     again, _ = _run(tmp_path, "r")
     assert "resuming: 2 episodes" in capsys.readouterr().err
     assert again["results"]["idm"]["aggregate"] == first["results"]["idm"]["aggregate"]
+    assert again["results"]["idm"]["episodes"] == first["results"]["idm"]["episodes"]
+    assert again["episode_wall"]["idm"]["episodes"] == 2  # only the episodes this run drove are timed
+
+
+def test_the_wall_time_of_each_agents_episodes_is_reported_but_kept_out_of_the_episodes(tmp_path):
+    doc, out = _run(tmp_path, "w")
+    episodes = doc["results"]["idm"]["episodes"]
+    wall = doc["episode_wall"]["idm"]
+    assert wall["episodes"] == 4 and wall["steps"] == sum(e["steps"] for e in episodes) and wall["seconds"] > 0
+    journal = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(journal) == 4 and not any("episode_s" in r for r in journal + episodes)  # re-runs stay identical
+    line = next(line for line in (out / "report.md").read_text().splitlines() if line.startswith("Wall time per episode"))
+    assert f"idm {wall['seconds'] / 4:.1f} s (" in line and "100%" in line
 
 
 @pytest.fixture(scope="module")

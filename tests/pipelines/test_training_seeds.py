@@ -97,6 +97,7 @@ def test_compare_runs_each_seed_and_shows_the_mean_over_them(tmp_path, seeded_mo
             assert ep["progress_m"] == pytest.approx((per_seed[0][i]["progress_m"] + per_seed[1][i]["progress_m"]) / 2)
         assert doc["results"][row]["per_training_seed"]["1"]["aggregate"] == aggregate(per_seed[1])
     assert "training_seeds" not in doc["results"]["idm"]["episodes"][0]  # idm loads no model: one run
+    assert {row: w["episodes"] for row, w in doc["episode_wall"].items()} == {"idm": 2, "difflane": 4, "difflane-cv-prediction": 4}
     # the paired section pairs the seed-averaged rows on the episode seeds
     diff = paired_differences(doc["results"]["difflane"]["episodes"], doc["results"]["difflane-cv-prediction"]["episodes"], ("progress_m",))
     report = (out / "report.md").read_text()

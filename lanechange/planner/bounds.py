@@ -41,7 +41,7 @@ def bound_violation(u: torch.Tensor, bounds: ControlBounds) -> torch.Tensor:
     if u.shape[1] > 1:
         out = torch.maximum(out, ((delta[:, 1:] - delta[:, :-1]).abs() - bounds.steering_rate).amax(-1))
     if bounds.steering_now is not None:
-        out = torch.maximum(out, (delta[:, 0] - bounds.steering_now).abs() - bounds.steering_rate)
+        out = torch.maximum(out, (delta[:, 0] - _steering_now(bounds, u)).abs() - bounds.steering_rate)
     out = out.clamp_min(0.0)
     return torch.where(torch.isfinite(u).all(-1).all(-1), out, torch.full_like(out, float("inf")))
 
@@ -59,34 +59,86 @@ def feasible_controls(u: torch.Tensor, bounds: ControlBounds | None) -> torch.Te
     gradient). ``bounds`` None: u itself."""
     if bounds is None:
         return u
-    (a_lo, a_hi), (d_lo, d_hi), rate = bounds.acceleration, bounds.steering, bounds.steering_rate
+    if bounds.coupling is not None:
+        return _feasible_by_group(u, bounds)
     if _inside(u, bounds):
         return u
+    a, delta = _clamped(u, bounds)
+    if bool(((delta[:, 1:] - delta[:, :-1]).abs() > bounds.steering_rate).any()):
+        delta = _rate_clamped(delta, bounds)
+    return torch.stack((a, delta), -1)
+
+
+def _feasible_by_group(u: torch.Tensor, bounds: ControlBounds) -> torch.Tensor:
+    """:func:`feasible_controls` of each group of rows (``bounds.coupling``) as of that group alone:
+    the same tests over the group's rows, and the same values."""
+    groups = torch.tensor(bounds.coupling, device=u.device)
+    inside = _in_group(_inside_rows(u, bounds), groups, every=True)
+    if bool(inside.all()):
+        return u
+    a, delta = _clamped(u, bounds)
+    fast = _in_group(((delta[:, 1:] - delta[:, :-1]).abs() > bounds.steering_rate).any(-1), groups, every=False)
+    if bool(fast.any()):
+        delta = torch.where(fast[:, None], _rate_clamped(delta, bounds), delta)
+    return torch.where(inside[:, None, None], u, torch.stack((a, delta), -1))
+
+
+def _in_group(flags: torch.Tensor, groups: torch.Tensor, every: bool) -> torch.Tensor:
+    """(B,) bool: for each row, whether every (``every``) or any row of its group has the flag."""
+    counted = ~flags if every else flags
+    per_group = torch.zeros(int(groups.max()) + 1, dtype=torch.long, device=flags.device).index_add_(0, groups, counted.long())
+    return (per_group == 0)[groups] if every else (per_group > 0)[groups]
+
+
+def _clamped(u: torch.Tensor, bounds: ControlBounds) -> tuple[torch.Tensor, torch.Tensor]:
+    """The acceleration and steering (B, T) of u clamped to their ranges, the first steering to its
+    range now (:func:`first_steering_range`)."""
+    (a_lo, a_hi), (d_lo, d_hi) = bounds.acceleration, bounds.steering
     a = u[..., 0].clamp(a_lo, a_hi)
     delta = u[..., 1].clamp(d_lo, d_hi)
     if bounds.steering_now is not None:
         first_lo, first_hi = first_steering_range(bounds)
+        if isinstance(first_lo, tuple):  # each row its own (the float values a scalar bound would be cast from)
+            first_lo, first_hi = (torch.tensor(v, dtype=u.dtype, device=u.device)[:, None] for v in (first_lo, first_hi))
         delta = torch.cat((delta[:, :1].clamp(first_lo, first_hi), delta[:, 1:]), 1)
-    if bool(((delta[:, 1:] - delta[:, :-1]).abs() > rate).any()):
-        steps = [delta[:, 0]]
-        for t in range(1, delta.shape[1]):
-            prev = steps[-1]
-            steps.append(torch.minimum(torch.maximum(delta[:, t], (prev - rate).clamp_min(d_lo)), (prev + rate).clamp_max(d_hi)))
-        delta = torch.stack(steps, 1)
-    return torch.stack((a, delta), -1)
+    return a, delta
+
+
+def _rate_clamped(delta: torch.Tensor, bounds: ControlBounds) -> torch.Tensor:
+    """The steering (B, T) with each step clamped to within ``steering_rate`` of the (already
+    clamped) one before, forward in time, within the steering range."""
+    (d_lo, d_hi), rate = bounds.steering, bounds.steering_rate
+    steps = [delta[:, 0]]
+    for t in range(1, delta.shape[1]):
+        prev = steps[-1]
+        steps.append(torch.minimum(torch.maximum(delta[:, t], (prev - rate).clamp_min(d_lo)), (prev + rate).clamp_max(d_hi)))
+    return torch.stack(steps, 1)
 
 
 def _inside(u: torch.Tensor, bounds: ControlBounds) -> bool:
     """Every control of u (B, T, 2) lies within the bounds exactly (``within_bounds`` with tol 0, by
     the same comparisons: a difference of two floats is <= 0 exactly where the first is <= the second)."""
+    return bool(_inside_rows(u, bounds).all())
+
+
+def _inside_rows(u: torch.Tensor, bounds: ControlBounds) -> torch.Tensor:
+    """(B,) bool: :func:`_inside` of each row alone."""
     lo, hi = _range_ends(bounds, u.dtype, u.device)
-    inside = ((u >= lo) & (u <= hi)).all()
+    inside = ((u >= lo) & (u <= hi)).all(-1).all(-1)
     delta = u[..., 1]
     if u.shape[1] > 1:
-        inside = inside & ((delta[:, 1:] - delta[:, :-1]).abs() <= bounds.steering_rate).all()
+        inside = inside & ((delta[:, 1:] - delta[:, :-1]).abs() <= bounds.steering_rate).all(-1)
     if bounds.steering_now is not None:
-        inside = inside & ((delta[:, 0] - bounds.steering_now).abs() <= bounds.steering_rate).all()
-    return bool(inside)
+        inside = inside & ((delta[:, 0] - _steering_now(bounds, u)).abs() <= bounds.steering_rate)
+    return inside
+
+
+def _steering_now(bounds: ControlBounds, u: torch.Tensor) -> float | torch.Tensor:
+    """The steering in effect of the bounds: a float, or with one per row a tensor (B,) of u's dtype
+    (each value rounded as an op rounds a float it is given)."""
+    if isinstance(bounds.steering_now, tuple):
+        return torch.tensor(bounds.steering_now, dtype=u.dtype, device=u.device)
+    return bounds.steering_now
 
 
 @functools.lru_cache(maxsize=64)
@@ -100,25 +152,36 @@ def _range_ends(bounds: ControlBounds, dtype: torch.dtype, device: torch.device)
 @functools.lru_cache(maxsize=64)
 def _held_ends(bounds: ControlBounds, T: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """The lowest and highest (acceleration, steering) of every step (T, 2), the first steering's
-    range narrowed (:func:`first_steering_range`); normal tensors even when made under inference mode."""
+    range narrowed (:func:`first_steering_range`; (B, T, 2) where each row has its own); normal
+    tensors even when made under inference mode."""
     lo, hi = _range_ends(bounds, dtype, device)
     if bounds.steering_now is None:
         return lo, hi
     with torch.inference_mode(False):
         first_lo, first_hi = first_steering_range(bounds)
-        lo = lo.expand(T, 2).clone()
-        hi = hi.expand(T, 2).clone()
-        lo[0, 1], hi[0, 1] = first_lo, first_hi
+        rows = len(first_lo) if isinstance(first_lo, tuple) else None
+        shape = (T, 2) if rows is None else (rows, T, 2)
+        lo = lo.expand(shape).clone()
+        hi = hi.expand(shape).clone()
+        if rows is None:
+            lo[0, 1], hi[0, 1] = first_lo, first_hi
+        else:
+            lo[:, 0, 1] = torch.tensor(first_lo, dtype=dtype, device=device)
+            hi[:, 0, 1] = torch.tensor(first_hi, dtype=dtype, device=device)
     return lo, hi
 
 
-def first_steering_range(bounds: ControlBounds) -> tuple[float, float]:
+def first_steering_range(bounds: ControlBounds) -> tuple[float, float] | tuple[tuple[float, ...], tuple[float, ...]]:
     """(low, high) of the first planned steering: the steering range, narrowed to within
-    ``steering_rate`` of ``steering_now`` where that is set."""
+    ``steering_rate`` of ``steering_now`` where that is set; with a steering in effect per row, the
+    rows' lows and highs."""
     lo, hi = bounds.steering
-    if bounds.steering_now is None:
+    now, rate = bounds.steering_now, bounds.steering_rate
+    if now is None:
         return lo, hi
-    return max(lo, bounds.steering_now - bounds.steering_rate), min(hi, bounds.steering_now + bounds.steering_rate)
+    if isinstance(now, tuple):
+        return tuple(max(lo, v - rate) for v in now), tuple(min(hi, v + rate) for v in now)
+    return max(lo, now - rate), min(hi, now + rate)
 
 
 def hold_at_bounds(A: torch.Tensor, g: torch.Tensor, u: torch.Tensor, bounds: ControlBounds | None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -15,6 +15,7 @@ The objective's weights are declared, with their defaults, by the cost terms the
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 
@@ -72,9 +73,15 @@ class ControlBounds:
     """rad: (lowest, highest) steering angle (positive: to the left)."""
     steering_rate: float = STEERING_RATE
     """rad per step: the largest |delta(t) - delta(t-1)| between consecutive planned steps."""
-    steering_now: float | None = None
+    steering_now: float | tuple[float, ...] | None = None
     """rad: the steering in effect now (the control executed last); the first planned steering lies
-    within ``steering_rate`` of it. None: the first step is free (a batch of unrelated scenes)."""
+    within ``steering_rate`` of it. A tuple gives each row of the batch its own (:meth:`of_rows`).
+    None: the first step is free (a batch of unrelated scenes)."""
+    coupling: tuple[int, ...] | None = None
+    """The group of each row: rows of one group are mapped into the bounds together, as the rows of a
+    batch without groups are (:func:`lanechange.planner.bounds.feasible_controls` tests the group's
+    rows together), so that a batch of groups maps each group as that group alone. None: the batch
+    is one group."""
 
     def at(self, steering_now: float | None) -> ControlBounds:
         """These bounds with the steering in effect now set to ``steering_now`` (clamped into the
@@ -82,6 +89,32 @@ class ControlBounds:
         if steering_now is not None:
             steering_now = min(max(float(steering_now), self.steering[0]), self.steering[1])
         return dataclasses.replace(self, steering_now=steering_now)
+
+    @staticmethod
+    def of_rows(rows: Sequence[ControlBounds], coupling: Sequence[int] | None = None) -> ControlBounds:
+        """The bounds of a batch whose row i has ``rows[i]``: the same ranges, each row's steering in
+        effect (a float each), and the rows' groups (``coupling``); a ValueError where the ranges
+        differ or a row has no steering in effect."""
+        first = dataclasses.replace(rows[0], steering_now=None)
+        if any(dataclasses.replace(r, steering_now=None) != first for r in rows):
+            raise ValueError("ControlBounds.of_rows: the rows' bounds have different ranges")
+        if any(not isinstance(r.steering_now, float) for r in rows):
+            raise ValueError("ControlBounds.of_rows: every row needs one steering in effect (a float)")
+        groups = None if coupling is None else tuple(int(g) for g in coupling)
+        return dataclasses.replace(first, steering_now=tuple(r.steering_now for r in rows), coupling=groups)
+
+    def rows(self, index: Sequence[int]) -> ControlBounds:
+        """These bounds for the batch of rows ``index`` of this one's (a per-row steering in effect
+        and the rows' groups selected; a single steering in effect, or none, kept)."""
+        now = tuple(self.steering_now[i] for i in index) if isinstance(self.steering_now, tuple) else self.steering_now
+        coupling = None if self.coupling is None else tuple(self.coupling[i] for i in index)
+        return dataclasses.replace(self, steering_now=now, coupling=coupling)
+
+    def per_row_count(self) -> int | None:
+        """How many rows these bounds describe one by one (None: any batch)."""
+        if isinstance(self.steering_now, tuple):
+            return len(self.steering_now)
+        return None if self.coupling is None else len(self.coupling)
 
     @classmethod
     def from_env_config(cls, config: dict, steering_rate: float = STEERING_RATE) -> ControlBounds:
@@ -102,8 +135,11 @@ class ControlBounds:
                 raise PlannerInputError(f"bounds.{name} must be finite (low, high) with low < high, got {(lo, hi)}")
         if not (math.isfinite(self.steering_rate) and self.steering_rate > 0):
             raise PlannerInputError(f"bounds.steering_rate must be finite and > 0, got {self.steering_rate}")
-        if self.steering_now is not None and not (self.steering[0] <= self.steering_now <= self.steering[1]):
+        now = self.steering_now if isinstance(self.steering_now, tuple) else () if self.steering_now is None else (self.steering_now,)
+        if not all(self.steering[0] <= v <= self.steering[1] for v in now):
             raise PlannerInputError(f"bounds.steering_now must lie in the steering range {self.steering}, got {self.steering_now}")
+        if isinstance(self.steering_now, tuple) and self.coupling is not None and len(self.coupling) != len(self.steering_now):
+            raise PlannerInputError(f"bounds.coupling has {len(self.coupling)} rows and bounds.steering_now {len(self.steering_now)}")
         return self
 
 
@@ -195,5 +231,6 @@ class SolverSettings:
         lists, without the steering in effect, which changes every step)."""
         out = dataclasses.asdict(self)
         if out["bounds"] is not None:
-            out["bounds"] = {k: list(v) if isinstance(v, tuple) else v for k, v in out["bounds"].items() if k != "steering_now"}
+            per_row = ("steering_now", "coupling")
+            out["bounds"] = {k: list(v) if isinstance(v, tuple) else v for k, v in out["bounds"].items() if k not in per_row}
         return out

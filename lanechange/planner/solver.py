@@ -213,7 +213,14 @@ def _block_masks(T: int, dtype: torch.dtype, device: torch.device) -> tuple[torc
 
 
 # ---------------------------------------------------------------------- linear algebra
-def normal_equations(factors: tuple[torch.Tensor, torch.Tensor], st: StepTerms, b: torch.Tensor, u: torch.Tensor, sc: StepConstants):
+def normal_equations(
+    factors: tuple[torch.Tensor, torch.Tensor],
+    st: StepTerms,
+    b: torch.Tensor,
+    u: torch.Tensor,
+    sc: StepConstants,
+    groups: tuple[int, ...] | None = None,
+):
     """J_u^T J_u and J_u^T r of the controls at fixed decisions b, without building J (M x 2T).
 
     The residuals of step t depend on the controls only through the state x(t+1) (and, for
@@ -224,16 +231,28 @@ def normal_equations(factors: tuple[torch.Tensor, torch.Tensor], st: StepTerms, 
     (j, k) of A is ``V(j)^T C(max(j, k)) V(k)`` and the block j of g is ``V(j)^T c(j)``, where
     ``C(j) = sum_{t >= j} U(t)^T (J_x^T J_x)_t U(t)`` and ``c(j) = sum_{t >= j} U(t)^T (J_x^T r)_t``
     (reverse cumulative sums), so A costs O(T^2) small products instead of O(T^3).
-    Returns A (B, 2T, 2T), g (B, 2T).
+    ``groups`` (one per row, in contiguous runs; ``ControlBounds.coupling``): the product with the
+    steering-rate Hessian is taken one group of rows at a time, as for that group alone (the rounding
+    of a matrix product depends on its number of rows). Returns A (B, 2T, 2T), g (B, 2T).
     """
     U, V = factors
     T = U.shape[1]
     masks = _upper_ones(T, U.dtype, U.device), *_block_masks(T, U.dtype, U.device)
-    args = (U, V, st.J, st.r, b, u, sc.state_ones, sc.control_diag, sc.w_control2, masks, st.lane_rows, sc.rate_hessian)
+    args = (U, V, st.J, st.r, b, u, sc.state_ones, sc.control_diag, sc.w_control2, masks, st.lane_rows, sc.rate_hessian, groups)
     return (compiled(_normal_equations) if compile_enabled() else _normal_equations)(*args)
 
 
-def _normal_equations(U, V, J, r, b, u, state_ones, control_diag, w_control2, masks, lane_rows: int, rate_hessian=None):
+def _by_group(x: torch.Tensor, H: torch.Tensor, groups: tuple[int, ...]) -> torch.Tensor:
+    """``x @ H`` (x (B, n)) taken one contiguous run of equal ``groups`` at a time."""
+    out, start = [], 0
+    for end in range(1, len(groups) + 1):
+        if end == len(groups) or groups[end] != groups[start]:
+            out.append(x[start:end] @ H)
+            start = end
+    return torch.cat(out)
+
+
+def _normal_equations(U, V, J, r, b, u, state_ones, control_diag, w_control2, masks, lane_rows: int, rate_hessian=None, groups=None):
     """:func:`normal_equations` from tensors (J (B,T,27,4) the step terms' state Jacobian, r their residuals)."""
     B, T = U.shape[:2]
     upper_ones, upper, strict = masks
@@ -249,7 +268,8 @@ def _normal_equations(U, V, J, r, b, u, state_ones, control_diag, w_control2, ma
     A = X * upper + (X * strict).mT + control_diag  # A is symmetric
     g = (V.mT @ Cc[..., 4:]).reshape(B, 2 * T) + (u * w_control2).reshape(B, 2 * T)
     if rate_hessian is not None:
-        g = g + u.reshape(B, 2 * T) @ rate_hessian
+        flat = u.reshape(B, 2 * T)
+        g = g + (flat @ rate_hessian if groups is None else _by_group(flat, rate_hessian, groups))
     return A, g
 
 
@@ -409,6 +429,9 @@ def solve(
     """
     settings = solver_settings(mode, settings, beta=beta, iterations=iterations, ftol=ftol, damping=damping, b_floor=b_floor)
     context = _check_inputs(scene, predictions, u_init, b_init, context)
+    rows = settings.bounds.per_row_count() if settings.bounds is not None else None
+    if rows is not None and rows != scene.batch_size:
+        raise PlannerInputError(f"bounds give {rows} rows their own steering in effect or group; the batch has {scene.batch_size}")
     if groups is not None:
         check_tensor("groups", groups, (scene.batch_size,), torch.long, float_ok=False)
         if bool((groups < 0).any() | (groups >= scene.batch_size).any()):
@@ -459,6 +482,8 @@ def solve_lane_starts(
                 else:
                     starts.append(torch.nn.functional.one_hot(torch.tensor(k, device=b_init.device), 3).to(b_init))
     idx = torch.tensor(owners, device=b_init.device)
+    if settings is not None and settings.bounds is not None:  # a steering in effect per scene goes to each of its starts
+        settings = dataclasses.replace(settings, bounds=settings.bounds.rows(owners))
     res = solve(
         scene[idx],
         predictions[idx],
@@ -612,7 +637,8 @@ def control_step(ctx: PlannerContext, sc: StepConstants, x: Iterate, settings: S
     every trial point is mapped into the bounds (:mod:`lanechange.planner.bounds`)."""
     B, T = ctx.batch_size, ctx.horizon
     beta, bounds = settings.beta, settings.bounds
-    A, g = normal_equations(rollout_jacobian_factors(ctx.x0, x.u, x.states), x.st, x.b, x.u, sc)
+    groups = bounds.coupling if bounds is not None else None
+    A, g = normal_equations(rollout_jacobian_factors(ctx.x0, x.u, x.states), x.st, x.b, x.u, sc, groups)
     A, g = hold_at_bounds(A, g, x.u, bounds)
     du, ok = damped_step(A, g, x.lam)
     du = _where(ok, du, torch.zeros_like(du))

@@ -1,0 +1,178 @@
+"""Solves asked for one at a time, run one at a time or together in one batch.
+
+An agent that plans states each solve it needs as a :class:`SolveRequest` (a batch of scenes with its
+inputs, its weights and settings). :func:`solve_each` drives a generator of requests with one solve
+each (an agent acting alone); :func:`solve_requests` solves many requests, e.g. those of several
+episodes at the same step, as few batches as their settings allow, and gives each request its own
+rows. The solver plans each request's rows in a batch as it plans them alone: each row with its
+own steering in effect (``ControlBounds.of_rows``), each request's rows tested together by the map
+into the bounds and multiplied by the steering-rate Hessian together (``ControlBounds.coupling``).
+Only the rounding can differ: a vectorised elementwise op (e.g. a softplus) computes the elements
+at a tensor's end by another code path, so a plan can differ from its plan alone in the last bits.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Generator
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import torch
+
+from .config import ControlBounds, SolverSettings
+from .solver import PlanResult, solve, solve_lane_starts
+
+T = TypeVar("T")
+
+Solves = Generator["SolveRequest", PlanResult, T]
+"""A computation that yields each SolveRequest it needs and is sent its PlanResult; returns T."""
+
+
+@dataclass(frozen=True)
+class SolveRequest:
+    """One solve: ``solve_lane_starts`` (``lane_starts``) or ``solve`` of a batch of scenes with these
+    inputs, cost weights and settings (inference)."""
+
+    scene: Any
+    predictions: torch.Tensor
+    u_init: torch.Tensor
+    b_init: torch.Tensor
+    weights: Any
+    settings: SolverSettings
+    lane_starts: bool
+
+    def solve(self) -> PlanResult:
+        """The plan of this request alone."""
+        plan = solve_lane_starts if self.lane_starts else solve
+        return plan(self.scene, self.predictions, self.u_init, self.b_init, self.weights, settings=self.settings)
+
+    def rows(self) -> int:
+        """The batch its solve runs alone: a row per scene, or with lane starts one per available lane
+        of each scene and the predicted lane where that is not available."""
+        if not self.lane_starts:
+            return self.scene.batch_size
+        mask = self.scene.lane_mask
+        predicted = self.b_init.argmax(-1)
+        return int(mask.sum()) + int((~mask.gather(1, predicted[:, None])).sum())
+
+
+def solve_each(steps: Solves[T]) -> T:
+    """The value of ``steps``, each of its requests solved alone as it comes."""
+    try:
+        request = next(steps)
+        while True:
+            request = steps.send(request.solve())
+    except StopIteration as done:
+        return done.value
+
+
+def solve_requests(requests: list[SolveRequest]) -> list[PlanResult]:
+    """Each request's plan, the requests that can share a batch (the same kind of solve, settings
+    apart from the steering in effect, and equal weights) solved in one. A request whose solve alone
+    runs a batch of one row is solved alone: torch computes the matrix products of a batch of one
+    by other kernels, so its plan would differ from its plan alone in the last bits at every step."""
+    groups: list[list[int]] = []
+    single = [[i] for i, request in enumerate(requests) if request.rows() < 2]
+    for i, request in enumerate(requests):
+        if request.rows() < 2:
+            continue
+        for group in groups:
+            if _batchable(requests[group[0]], request):
+                group.append(i)
+                break
+        else:
+            groups.append([i])
+    groups += single
+    plans: list[PlanResult | None] = [None] * len(requests)
+    for group in groups:
+        if len(group) == 1:
+            plans[group[0]] = requests[group[0]].solve()
+            continue
+        together = _stacked([requests[i] for i in group]).solve()
+        start = 0
+        for i in group:
+            rows = requests[i].scene.batch_size
+            plans[i] = plan_rows(together, slice(start, start + rows))
+            start += rows
+    return plans  # type: ignore[return-value]
+
+
+def plan_rows(result: PlanResult, rows: slice) -> PlanResult:
+    """The PlanResult of the batch rows ``rows`` of ``result``."""
+    fields = {f.name: getattr(result, f.name) for f in dataclasses.fields(result)}
+    picked = {k: v[rows] for k, v in fields.items() if isinstance(v, torch.Tensor)}
+    return dataclasses.replace(result, **picked, cost_terms={k: v[rows] for k, v in result.cost_terms.items()})
+
+
+def _stacked(requests: list[SolveRequest]) -> SolveRequest:
+    """One request of all the requests' rows, each row with its own steering in effect, each
+    request's rows one group of the bounds (``ControlBounds.coupling``: mapped as that request alone)."""
+    first = requests[0]
+    bounds = first.settings.bounds
+    if bounds is not None:
+        coupling = [k for k, r in enumerate(requests) for _ in range(r.scene.batch_size)]
+        if bounds.steering_now is None:
+            bounds = dataclasses.replace(bounds, coupling=tuple(coupling))
+        else:
+            bounds = ControlBounds.of_rows([row for r in requests for row in _row_bounds(r.settings.bounds, r.scene.batch_size)], coupling)
+    return dataclasses.replace(
+        first,
+        scene=type(first.scene).stack([r.scene for r in requests]),
+        predictions=torch.cat([r.predictions for r in requests]),
+        u_init=torch.cat([r.u_init for r in requests]),
+        b_init=torch.cat([r.b_init for r in requests]),
+        settings=dataclasses.replace(first.settings, bounds=bounds),
+    )
+
+
+def _row_bounds(bounds: ControlBounds, rows: int) -> list[ControlBounds]:
+    """The bounds of each of a request's ``rows``, with one steering in effect each."""
+    now = bounds.steering_now
+    values = now if isinstance(now, tuple) else (now,) * rows
+    return [dataclasses.replace(bounds, steering_now=float(v)) for v in values]
+
+
+def _batchable(a: SolveRequest, b: SolveRequest) -> bool:
+    """The two requests can be solved in one batch: the same kind of solve, the same settings apart
+    from each row's steering in effect (both set or both unset), the same scene fields and dtype,
+    and equal weights."""
+    if a.lane_starts != b.lane_starts or _without_steering(a.settings) != _without_steering(b.settings):
+        return False
+    if (a.settings.bounds is None) != (b.settings.bounds is None):
+        return False
+    if a.settings.bounds is not None and (a.settings.bounds.steering_now is None) != (b.settings.bounds.steering_now is None):
+        return False
+    if a.settings.bounds is not None and (a.settings.bounds.coupling is not None or b.settings.bounds.coupling is not None):
+        return False
+    if a.scene.tensor_fields().keys() != b.scene.tensor_fields().keys() or a.u_init.dtype != b.u_init.dtype:
+        return False
+    if a.u_init.device != b.u_init.device or a.predictions.shape[1:] != b.predictions.shape[1:]:
+        return False
+    return same_weights(a.weights, b.weights)
+
+
+def _without_steering(settings: SolverSettings) -> SolverSettings:
+    """The settings with no steering in effect."""
+    if settings.bounds is None:
+        return settings
+    return dataclasses.replace(settings, bounds=dataclasses.replace(settings.bounds, steering_now=None))
+
+
+def same_weights(a: Any, b: Any) -> bool:
+    """The two cost weights are the same: one object, equal name->value maps, or modules of one type
+    with equal tensors (e.g. two agents' copies of one model file's weights)."""
+    if a is b:
+        return True
+    if isinstance(a, torch.nn.Module) and type(a) is type(b):
+        sa, sb = a.state_dict(), b.state_dict()
+        same_tensors = sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+        return same_tensors and _module_settings(a) == _module_settings(b)
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a == b
+    return False
+
+
+def _module_settings(weights: torch.nn.Module) -> dict[str, Any]:
+    """The plain (non-tensor, non-module) attributes of a weights module, e.g. its objective."""
+    return {k: v for k, v in vars(weights).items() if not k.startswith("_") and not isinstance(v, (torch.Tensor, torch.nn.Module))}

@@ -73,10 +73,12 @@ import numpy as np
 import torch
 
 from agents.base import PlanInfo, normalize_continuous
+from lanechange.planner.requests import solve_each
 
 if TYPE_CHECKING:
     from lanechange.data import Batch
     from lanechange.planner import ControlBounds, PlanResult, SolverSettings
+    from lanechange.planner.requests import SolveRequest, Solves
     from lanechange.scene import Scene
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "difflane-small.pt"
@@ -336,34 +338,46 @@ class DiffLaneAgent:
             d0 = torch.nn.functional.one_hot(torch.full_like(self.head_decision, self.held + 1), 3).to(d0)
         return preds, u0, d0
 
-    def optimize(self, scene, preds, u0, d0):
-        """The optimizer in inference mode, from this variant's starts: a PlanResult, on the agent's
-        device (where its inputs are moved)."""
-        from lanechange.planner import solve, solve_lane_starts
+    def solve_request(self, scene, preds, u0, d0) -> SolveRequest:
+        """The optimizer's solve in inference mode from this variant's starts, as a request (on the
+        agent's device, where its inputs are moved): :meth:`optimize` solves it at once, an episode
+        run beside others (lanechange.harness) with theirs."""
+        from lanechange.planner.requests import SolveRequest
 
         scene = scene_on(scene, self.device)
         preds, u0, d0 = preds.to(self.device), u0.to(self.device), d0.to(self.device)
         settings = self.settings.solver(self.bounds)
-        if self.starts == "lanes":
-            return solve_lane_starts(scene, preds, u0, d0, self.weights, settings=settings)
-        return solve(scene, preds, u0, d0, self.weights, settings=settings)
+        return SolveRequest(scene, preds, u0, d0, self.weights, settings, lane_starts=self.starts == "lanes")
+
+    def optimize(self, scene, preds, u0, d0):
+        """The optimizer in inference mode, from this variant's starts: a PlanResult, on the agent's
+        device (where its inputs are moved)."""
+        return self.solve_request(scene, preds, u0, d0).solve()
+
+    def plan_solves(self, scene) -> Solves[tuple[PlanResult, torch.Tensor, torch.Tensor]]:
+        """:meth:`plan`, yielding its solve (lanechange.planner.requests)."""
+        home = scene.ego_state.device
+        on_device = scene_on(scene, self.device)
+        preds, u0, d0 = self.predict(on_device)
+        result = yield self.solve_request(on_device, preds, u0, d0)
+        self.head_decision = self.head_decision.to(home)
+        return plan_result_on(result, home), preds.to(home), d0.to(home)
 
     def plan(self, scene):
         """Predict and optimize for a Scene batch; returns (plan result, predictions, initial decision),
         and the decision head's proposal in ``self.head_decision``, on the device ``scene`` is on."""
-        home = scene.ego_state.device
-        on_device = scene_on(scene, self.device)
-        preds, u0, d0 = self.predict(on_device)
-        result = self.optimize(on_device, preds, u0, d0)
-        self.head_decision = self.head_decision.to(home)
-        return plan_result_on(result, home), preds.to(home), d0.to(home)
+        return solve_each(self.plan_solves(scene))
+
+    def plan_step_solves(self, env, scene: Scene) -> Solves[StepPlan]:
+        """:meth:`plan_step`, yielding its solves."""
+        result, preds, d0 = yield from self.plan_solves(scene)
+        head = int(self.head_decision[0])
+        return StepPlan(result, preds, d0, alpha_init=int(d0[0].argmax()) - 1, alpha=int(result.alpha_star[0]), alpha_head=head)
 
     def plan_step(self, env, scene: Scene) -> StepPlan:
         """The closed-loop plan for the env's current step (``scene``: its Scene): the optimized
         decision is the one executed."""
-        result, preds, d0 = self.plan(scene)
-        head = int(self.head_decision[0])
-        return StepPlan(result, preds, d0, alpha_init=int(d0[0].argmax()) - 1, alpha=int(result.alpha_star[0]), alpha_head=head)
+        return solve_each(self.plan_step_solves(env, scene))
 
     def plan_batch(self, batch: Batch) -> PlanResult:
         """The plan (a PlanResult) for a data Batch, open loop."""
@@ -375,14 +389,18 @@ class DiffLaneAgent:
         return result, preds
 
     def act(self, env, obs) -> np.ndarray:
+        return solve_each(self.act_solves(env, obs))
+
+    def act_solves(self, env, obs) -> Solves[np.ndarray]:
+        """:meth:`act`, yielding the solves it needs (none while it executes a kept plan)."""
         if self.planned:  # settings.replan_every > 1: the last plan's next control
             a, delta = self.planned.pop(0)
             return normalize_continuous(env, a, -delta)
-        return self.solve_and_act(env)
+        return (yield from self.solve_and_act(env))
 
-    def solve_and_act(self, env) -> np.ndarray:
-        """A solve at the env's current step; returns its action (the plan's first control, or the
-        fallback braking where it failed), and keeps the next ``replan_every - 1`` controls."""
+    def solve_and_act(self, env) -> Solves[np.ndarray]:
+        """A solve at the env's current step, yielded; returns its action (the plan's first control,
+        or the fallback braking where it failed), and keeps the next ``replan_every - 1`` controls."""
         from envs.scene_extraction import scene_from_env
         from lanechange.plan_checks import plan_violations
         from lanechange.planner import within_bounds
@@ -395,7 +413,7 @@ class DiffLaneAgent:
             self.held = held_lane_change(self.solves[-1] if self.solves else None, ego.lane_index[2], scene.lane_mask[0])
         self.last_held = self.held
         try:
-            step = self.plan_step(env, scene)
+            step = yield from self.plan_step_solves(env, scene)
         finally:
             bounds, self.bounds, self.held = self.bounds, self.env_bounds, None
         result, preds, d0, alpha = step.result, step.predictions, step.decision_init, step.alpha

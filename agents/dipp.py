@@ -24,6 +24,7 @@ from agents.difflane import DiffLaneAgent, StepPlan
 if TYPE_CHECKING:
     from lanechange.data import Batch
     from lanechange.planner import PlanResult
+    from lanechange.planner.requests import Solves
     from lanechange.scene import Scene
 
 DIPP_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "dipp-small.pt"
@@ -52,10 +53,14 @@ class ReferenceLaneAgent(DiffLaneAgent):
 
         return self.plan(only_lane(scene, alpha.to(scene.lane_mask.device)))
 
-    def plan_step(self, env, scene: Scene) -> StepPlan:
-        """The plan along the expert's lane at this step; that lane is both decisions logged."""
+    def plan_step_solves(self, env, scene: Scene) -> Solves[StepPlan]:
+        """The plan along the expert's lane at this step, its solve yielded; that lane is both
+        decisions logged."""
+        from lanechange.scene import only_lane
+
         reference = expert_lane(env)
-        result, preds, d0 = self.plan_on_lane(scene, torch.tensor([reference], device=scene.lane_mask.device))
+        alpha = torch.tensor([reference], device=scene.lane_mask.device)
+        result, preds, d0 = yield from self.plan_solves(only_lane(scene, alpha))
         return StepPlan(result, preds, d0, alpha_init=reference, alpha=reference)
 
     def plan_batch_with_predictions(self, batch: Batch) -> tuple[PlanResult, torch.Tensor]:

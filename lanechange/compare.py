@@ -65,7 +65,7 @@ from lanechange.cli import (
     seed_value,
     thread_count,
 )
-from lanechange.evaluate import read_results, run_closed_loop, write_report
+from lanechange.evaluate import add_together_argument, read_results, run_closed_loop, write_report
 from lanechange.metrics import AGGREGATE_KEYS, OPTIMIZER_KEYS, decision_section
 from lanechange.openloop import OPEN_LOOP_KEYS, decision_report_lines, open_loop, plans_on_scene_batch
 from lanechange.prediction_quality import prediction_report_lines
@@ -422,6 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=seed_value, default=100000, help="first episode seed (never used for training)")
     p.add_argument("--out", default="results/compare", help="output directory")
     p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes for the closed loop")
+    add_together_argument(p)
     add_backend_arguments(p, "closed loop's episodes")
     p.add_argument("--scenario", default="mixed", help=f"scenario ({', '.join(SCENARIOS)})")
     p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides, e.g. '{\"duration\": 10.0}'")
@@ -550,6 +551,7 @@ def main(argv: list[str] | None = None) -> int:
             progress=what,
             backend=backend,
             built={r: built[r] for r in names},
+            together=args.episodes_together,
         )
 
     single = [r for r in rows if r not in seeded]

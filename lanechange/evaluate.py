@@ -12,6 +12,11 @@ journal and results (lanechange.backends, docs/cluster.md). ``--device auto|cpu|
 is where difflane and its variants, dipp, il and il-opt run their predictor and solver (idm and ppo
 run on the CPU); each worker process builds its own agents there, so ``--workers N`` on one GPU puts
 N copies of each model on it. Ray's episode tasks and log replay run on the CPU.
+``--episodes-together K`` (default 8) steps K episodes of an agent whose solves can share a batch
+(difflane and its variants with one start per lane) side by side in each worker, their solves at
+each step in one batch (lanechange.harness.run_episodes_together), in blocks of K seeds fixed by
+the seeds alone: in less time, reproducibly for the same K; a plan can differ from its plan one at
+a time in the last bits (a vectorised op rounds an element at a tensor's end otherwise).
 The same loop as a function: ``run_closed_loop(agents, scenario, config, seed, episodes, out, ...)``
 (used by lanechange.compare); ``--open-loop`` runs lanechange.openloop's ``open_loop(built_agents, dataset)``.
 
@@ -26,6 +31,8 @@ results.json schema (version 1):
      "results": {agent: {"episodes": [{"seed", "family", <metric>: value, ...}],
                          "aggregate": {<key>: {"mean", "ci95": [lo, hi], "n"}}}},
      "errors": [{"agent", "seed", "error"}],
+     "episodes_together": {agent: K} (the agents whose episodes ran K side by side, their lane starts
+                          solved in one batch; their plans can differ from one at a time in the last bits),
      "episode_wall": {agent: {"episodes", "steps", "seconds"}} (the wall time of the episodes this run
                      drove, env and agent together, each in its worker; resumed and failed ones are not counted),
      "reference": agent (only where --reference was given: the paired section's reference row)}
@@ -83,25 +90,83 @@ if TYPE_CHECKING:
 _CACHE: dict[tuple, tuple] = {}
 
 
-def _task(args: tuple[str, str, str, int, str | None, str]) -> dict[str, Any]:
-    """Worker: one (agent, seed) episode, the agent on the device named last. Errors are returned,
-    not raised, with their seed."""
-    agent_name, scenario, config_json, seed, checkpoint, device = args
-    from lanechange.harness import make_agent_env, run_episode
+EPISODES_TOGETHER = 8
+"""How many episodes of one agent a worker steps side by side where the agent's solves can share a
+batch (lanechange.harness.run_episodes_together); their records are those of one at a time."""
+
+
+def _task(args: tuple[str, str, str, tuple[int, ...], str | None, str]) -> list[dict[str, Any]]:
+    """Worker: the episodes of one agent from ``seeds``, stepped side by side where there are several,
+    the agent on the device named last. Errors are returned, not raised, with their seed: where an
+    episode fails among others, each of them runs again alone, so that only the failing one is lost."""
+    agent_name, scenario, config_json, seeds, checkpoint, device = args
+    if len(seeds) > 1:
+        from lanechange.harness import run_episodes_together
+
+        try:
+            pairs = _agents_envs((agent_name, scenario, config_json, checkpoint, device), len(seeds))
+            started = time.perf_counter()
+            records = run_episodes_together([a for a, _ in pairs], [e for _, e in pairs], list(seeds))
+            seconds = time.perf_counter() - started
+            steps = sum(int(r["steps"]) for r in records) or 1
+            return [{"agent": agent_name, **r, EPISODE_SECONDS: seconds * int(r["steps"]) / steps} for r in records]
+        except Exception:  # noqa: BLE001 - each episode again alone, each with its own error
+            pass
+    return [_episode(agent_name, scenario, config_json, seed, checkpoint, device) for seed in seeds]
+
+
+def _episode(agent_name: str, scenario: str, config_json: str, seed: int, checkpoint: str | None, device: str) -> dict[str, Any]:
+    """One (agent, seed) episode's record, or its error with its seed."""
+    from lanechange.harness import run_episode
 
     try:
-        key = (agent_name, scenario, config_json, checkpoint, device)
-        if key not in _CACHE:
-            import torch
-
-            torch.set_num_threads(1)  # batch-1 inference: threads only add contention
-            _CACHE[key] = make_agent_env(agent_name, scenario, json.loads(config_json), checkpoint=checkpoint, device=device)
-        agent, env = _CACHE[key]
+        agent, env = _agents_envs((agent_name, scenario, config_json, checkpoint, device), 1)[0]
         started = time.perf_counter()
         record, _ = run_episode(agent, env, seed)
         return {"agent": agent_name, **record, EPISODE_SECONDS: time.perf_counter() - started}
     except Exception as exc:  # noqa: BLE001 - reported with its seed; the other results are kept
         return {"agent": agent_name, "seed": seed, "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=4)}
+
+
+def _agents_envs(key: tuple[str, str, str, str | None, str], n: int) -> list[tuple[Any, Any]]:
+    """``n`` (agent, env) pairs of the key (agent, scenario, config, checkpoint, device), built once
+    per worker process and kept for its later episodes."""
+    from lanechange.harness import make_agent_env
+
+    pairs = _CACHE.setdefault(key, [])
+    if not pairs:
+        import torch
+
+        torch.set_num_threads(1)  # batch-1 inference: threads only add contention
+    agent_name, scenario, config_json, checkpoint, device = key
+    while len(pairs) < n:
+        pairs.append(make_agent_env(agent_name, scenario, json.loads(config_json), checkpoint=checkpoint, device=device))
+    return pairs[:n]
+
+
+def add_together_argument(p: argparse.ArgumentParser) -> None:
+    """``--episodes-together K``: :data:`EPISODES_TOGETHER` by default."""
+    p.add_argument(
+        "--episodes-together",
+        type=positive_int,
+        default=EPISODES_TOGETHER,
+        metavar="K",
+        help="episodes of one agent a worker steps side by side, so that the lane starts of difflane and its "
+        "variants are solved as one batch (faster; the same results for the same K; 1: one at a time)",
+    )
+
+
+def episode_tasks(agents: list[str], seeds: range, done: set, together: dict[str, int]) -> list[tuple[str, tuple[int, ...]]]:
+    """(agent, seeds) of each worker task: each agent's seeds in blocks of ``together[agent]`` (default 1)
+    from the first, every block with a seed not ``done``, whole. The blocks are fixed by the seeds
+    alone, so that an episode is stepped beside the same others however many workers there are and
+    after a resume (its plans can differ from its plans beside others in the last bits)."""
+    tasks = []
+    for a in agents:
+        size = max(1, together.get(a, 1))
+        blocks = [tuple(seeds[i : i + size]) for i in range(0, len(seeds), size)]
+        tasks += [(a, block) for block in blocks if any((a, s) not in done for s in block)]
+    return tasks
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -132,6 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=seed_value, default=1000, help="first episode seed")
     p.add_argument("--out", default="results/eval", help="output directory")
     p.add_argument("--workers", type=positive_int, default=1, help="parallel worker processes (at most one per CPU and episode)")
+    add_together_argument(p)
     add_backend_arguments(p)
     p.add_argument("--scenario-config", default=None, help="JSON object overriding scenario config keys, e.g. '{\"lanes_count\": 4}'")
     p.add_argument(
@@ -250,6 +316,7 @@ def run_closed_loop(
     built: dict[str, Any] | None = None,
     reference: str | None = None,
     device: Any = "cpu",
+    together: int = EPISODES_TOGETHER,
 ) -> dict[str, Any]:
     """Every agent on seeds ``seed .. seed+episodes-1`` of ``scenario``; writes ``out``'s results.json,
     report.md and episodes.jsonl, and returns the results.json document.
@@ -262,6 +329,9 @@ def run_closed_loop(
     built in this process (``validate`` builds them), whose settings results.json records under
     ``agent_sources``. ``reference``: the report's reference agent, recorded when given. ``device``: where
     the agents that choose one run (agents.make_agent), in every worker; recorded, and part of the
+    journal's key. ``together``: how many episodes of an agent whose solves can share a batch
+    (``act_solves``, e.g. difflane's) a worker steps side by side (lanechange.harness.run_episodes_together,
+    in the fixed blocks of :func:`episode_tasks`; 1: one at a time); recorded, and part of the
     journal's key. A failing episode does not
     stop the run: it is returned under ``errors`` with its agent and seed, and every other episode
     is kept.
@@ -291,8 +361,11 @@ def run_closed_loop(
     meta["agent_sources"] = agent_sources(agents, built)
     if reference is not None:
         meta["reference"] = choose_reference(agents, reference)
+    # the agents whose episodes are stepped side by side, and how many at a time
+    meta["episodes_together"] = {a: together for a in agents if together > 1 and hasattr((built or {}).get(a), "act_solves")}
     # the code's commit is part of the key: episodes driven by other code are never mixed in
-    run_key = {k: meta[k] for k in ("scenario", "scenario_config", "seed", "episodes", "agents", "checkpoint", "device", "git_commit")}
+    keys = ("scenario", "scenario_config", "seed", "episodes", "agents", "checkpoint", "device", "git_commit", "episodes_together")
+    run_key = {k: meta[k] for k in keys}
     external = {a: src for a, src in meta["agent_sources"].items() if src["source"] != "built-in"}
     if external:  # a third-party agent's file (its sha256) is part of the key too
         run_key["agent_sources"] = external
@@ -313,11 +386,15 @@ def run_closed_loop(
     done = {(r["agent"], r["seed"]) for r in records}
     config_json = json.dumps(config, sort_keys=True)
     seeds = range(seed, seed + episodes)
-    tasks = [(a, scenario, config_json, s, checkpoints[a], str(device)) for a in agents for s in seeds if (a, s) not in done]
+    blocks = episode_tasks(agents, seeds, done, meta["episodes_together"])
+    tasks = [(a, scenario, config_json, block, checkpoints[a], str(device)) for a, block in blocks]
     wall: dict[str, dict[str, float]] = {}
-    with open(journal, "a") as fh, progress_bar(total=len(tasks), desc=progress, unit="ep") as bar:
+    to_run = sum((a, s) not in done for a, block in blocks for s in block)
+    with open(journal, "a") as fh, progress_bar(total=to_run, desc=progress, unit="ep") as bar:
 
         def collect(rec: dict[str, Any]) -> None:
+            if (rec["agent"], rec["seed"]) in done:  # run again beside its block's others; journaled before
+                return
             records.append(add_episode_wall(wall, rec))
             fh.write(json.dumps(rec) + "\n")
             fh.flush()
@@ -325,8 +402,9 @@ def run_closed_loop(
             if "error" in rec:
                 tqdm.write(f"episode failed: agent {rec['agent']} seed {rec['seed']}: {rec['error']}", file=sys.stderr)
 
-        for rec in map_unordered(_task, tasks, workers, backend):
-            collect(rec)
+        for recs in map_unordered(_task, tasks, workers, backend):
+            for rec in recs:
+                collect(rec)
     meta["episode_wall"] = wall
     doc = write_results(out, meta, records, agents)
     doc["resumed_episodes"] = len(done)
@@ -382,6 +460,7 @@ def main(argv: list[str] | None = None) -> int:
         built=built,
         reference=args.reference,
         device=device,
+        together=args.episodes_together,
     )
     print((out / "report.md").read_text())
     if doc["errors"]:

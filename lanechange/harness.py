@@ -37,15 +37,85 @@ def run_episode(agent, env, seed: int, on_step: Callable[[Any, Any, dict], None]
 
     ``on_step(env, agent, info)`` is called after reset and after every step (for rendering).
     """
-    from lanechange.metrics import episode_metrics
-
     infos = []
     for info in drive(agent, env, seed):
         infos.append(info)
         if on_step:
             on_step(env, agent, info)
+    return episode_record(agent, env, seed, infos), infos
+
+
+def episode_record(agent, env, seed: int, infos: list[dict]) -> dict[str, Any]:
+    """The record of a finished episode: its seed and family, the metrics of its per-step ``infos``
+    and the agent's own episode metrics."""
+    from lanechange.metrics import episode_metrics
+
     extra = agent.episode_metrics() if hasattr(agent, "episode_metrics") else {}
     record = {"seed": int(seed), "family": env.unwrapped.family}
     record.update(episode_metrics(infos, solver_failures=int(extra.get("solver_failures", 0))))
     record.update(extra)
-    return record, infos
+    return record
+
+
+def run_episodes_together(agents: list, envs: list, seeds: list[int]) -> list[dict[str, Any]]:
+    """Episodes stepped side by side (``agents[i]`` on ``envs[i]`` from ``seeds[i]``), their records in
+    that order, as :func:`run_episode` makes them. At each step the solves the agents ask for
+    (``act_solves``, e.g. difflane's) run in as few batches as they allow
+    (lanechange.planner.requests: each plan as its agent gets it alone, up to the last bits); every
+    other agent acts as alone."""
+    obs, infos = [], []
+    for agent, env, seed in zip(agents, envs, seeds, strict=True):
+        first, info = env.reset(seed=seed)
+        agent.reset(env)
+        obs.append(first)
+        infos.append([info])
+    running = list(range(len(seeds)))
+    while running:
+        actions = act_together([agents[i] for i in running], [envs[i] for i in running], [obs[i] for i in running])
+        still = []
+        for i, action in zip(running, actions, strict=True):
+            obs[i], _, terminated, truncated, info = envs[i].step(action)
+            infos[i].append(info)
+            if not (terminated or truncated):
+                still.append(i)
+        running = still
+    return [episode_record(agent, env, seed, steps) for agent, env, seed, steps in zip(agents, envs, seeds, infos, strict=True)]
+
+
+def act_together(agents: list, envs: list, obs: list) -> list:
+    """Each agent's action on its env, the solves they ask for at this step solved together."""
+    from lanechange.planner.requests import solve_requests
+
+    steps = [_acting(agent, env, o) for agent, env, o in zip(agents, envs, obs, strict=True)]
+    actions: list = [None] * len(steps)
+    pending: dict[int, Any] = {}
+    for i, step in enumerate(steps):
+        _advance(step, None, i, pending, actions)
+    while pending:
+        asking = list(pending)
+        plans = solve_requests([pending.pop(i) for i in asking])
+        for i, plan in zip(asking, plans, strict=True):
+            _advance(steps[i], plan, i, pending, actions)
+    return actions
+
+
+def _acting(agent, env, obs) -> Iterator:
+    """The agent's action as a generator of its solves: ``act_solves`` where it has one, else
+    ``act`` (no solve to share)."""
+    if hasattr(agent, "act_solves"):
+        return agent.act_solves(env, obs)
+    return _at_once(agent, env, obs)
+
+
+def _at_once(agent, env, obs) -> Iterator:
+    return agent.act(env, obs)
+    yield  # a generator that asks for nothing
+
+
+def _advance(step, value, i: int, pending: dict, actions: list) -> None:
+    """Send ``value`` (None: start) to agent i's step: its next request goes to ``pending``, its
+    action, once it returns one, to ``actions``."""
+    try:
+        pending[i] = next(step) if value is None else step.send(value)
+    except StopIteration as done:
+        actions[i] = done.value

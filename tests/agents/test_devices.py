@@ -199,7 +199,7 @@ def test_dipp_moves_its_one_lane_scene_to_the_device():
 
 
 def test_the_solver_gets_the_scene_predictions_initial_point_and_weights_on_the_agents_device(monkeypatch):
-    import lanechange.planner as planner
+    from lanechange.planner import requests
 
     seen = []
 
@@ -207,8 +207,8 @@ def test_the_solver_gets_the_scene_predictions_initial_point_and_weights_on_the_
         seen.append((_devices(scene), _devices(preds, u0, d0), _devices(weights)))
         raise Reached
 
-    monkeypatch.setattr(planner, "solve_lane_starts", solver)
-    monkeypatch.setattr(planner, "solve", solver)
+    monkeypatch.setattr(requests, "solve_lane_starts", solver)  # what an agent's SolveRequest solves with
+    monkeypatch.setattr(requests, "solve", solver)
     for kwargs in ({}, {"starts": "predicted"}, {"fixed_weights": True}):
         from agents.difflane import DiffLaneAgent
 

@@ -17,14 +17,14 @@ SHIPPED = ROOT / "models" / "difflane-small.pt"
 
 def _recording_plans(agent) -> list[torch.Tensor]:
     """The list that every plan's controls are appended to from now on."""
-    plans, real_plan = [], agent.plan
+    plans, real_plan = [], agent.plan_solves
 
-    def plan(scene):
-        out = real_plan(scene)
+    def plan_solves(scene):
+        out = yield from real_plan(scene)
         plans.append(out[0].controls.clone())
         return out
 
-    agent.plan = plan
+    agent.plan_solves = plan_solves
     return plans
 
 

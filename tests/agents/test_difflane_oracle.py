@@ -48,18 +48,18 @@ def test_the_agents_planner_reads_the_simulated_futures_of_its_neighbours(monkey
     agent, env = make_agent_env("difflane-oracle-prediction", "slow-leader", {"duration": 0.3}, checkpoint=SHIPPED)
     assert isinstance(agent, OracleFuturesAgent) and agent.name == "difflane-oracle-prediction"
     read, made = [], []
-    real_optimize, real_futures = agent.optimize, simulated_futures
+    real_request, real_futures = agent.solve_request, simulated_futures
 
-    def optimize(scene, preds, u0, d0):
+    def solve_request(scene, preds, u0, d0):
         read.append(preds.clone())
-        return real_optimize(scene, preds, u0, d0)
+        return real_request(scene, preds, u0, d0)
 
     def futures(env, vehicles, actions):
         out = real_futures(env, vehicles, actions)
         made.append((out, len(actions)))
         return out
 
-    agent.optimize = optimize
+    agent.solve_request = solve_request
     monkeypatch.setattr("envs.simulated_futures.simulated_futures", futures)
     try:
         record, _ = run_episode(agent, env, seed=1)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import io
+import json
 import runpy
 import sys
 from contextlib import redirect_stderr, redirect_stdout
@@ -59,6 +60,7 @@ BAD_NUMBERS = {  # every numeric argument of each subcommand, with values invali
         "--batches": ints_below(1),
     },
     "agent": {"--steps": ints_below(1), "--seed": ints_below(0), "--threads": BAD_THREADS},
+    "episodes": {"--episodes": ints_below(1), "--seed": ints_below(0), "--rounds": ints_below(1)},
 }
 
 
@@ -77,7 +79,7 @@ def test_every_typed_argument_has_its_bad_values_here(which):
     _module(which).add_arguments(parser)
     typed = {a.option_strings[0]: a.type for a in parser._actions if a.type is not None}
     assert all(t not in (int, float) for t in typed.values()), typed  # plain int/float would take 0 and -1
-    named = ("difflane_model", "scenario_name", "checkout_root", "shadow_agent", "driver_agent")
+    named = ("difflane_model", "scenario_name", "checkout_root", "shadow_agent", "driver_agent", "agent_name")
     numeric = {opt for opt, t in typed.items() if t.__name__ not in named}
     assert numeric == set(BAD_NUMBERS[which])
 
@@ -299,3 +301,12 @@ def test_lane_change_runs_count_one_step_runs_and_the_shadows_onset_offset():
         "runs_without_shadow_change_within_1s": 1,
     }
     assert lane_change_runs([0, 0], [1, 1], [0, 0], window=3)["shadow_onset_offset_median"] is None
+
+
+def test_episodes_side_by_side_are_timed_against_one_at_a_time_with_the_same_records(capsys):
+    assert bench_main(["episodes", "--episodes", "2", "--rounds", "2", "--scenario-config", '{"duration": 1.0}', "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["episodes_differing"] == 0 and out["largest_progress_difference_m"] == 0.0  # these two match to the bit
+    assert out["steps_per_round"] == 20 and out["seeds"] == "5000..5001"
+    assert out["ratio_side_by_side"] > 0 and out["one_at_a_time_ms_per_step"] > 0 and out["side_by_side_ms_per_step"] > 0
+    assert "unknown agent 'nosuch'" in refusal(bench_main, ["episodes", "--agent", "nosuch"])

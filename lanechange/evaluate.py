@@ -87,12 +87,13 @@ from lanechange.report import (
 if TYPE_CHECKING:
     import torch
 
-_CACHE: dict[tuple, tuple] = {}
+_CACHE: dict[tuple, list[tuple[Any, Any]]] = {}  # a worker's (agent, env) pairs by key
 
 
 EPISODES_TOGETHER = 8
 """How many episodes of one agent a worker steps side by side where the agent's solves can share a
-batch (lanechange.harness.run_episodes_together); their records are those of one at a time."""
+batch (lanechange.harness.run_episodes_together): the same K gives the same records, which can
+differ from those of one at a time in the last bits of a plan."""
 
 
 def _task(args: tuple[str, str, str, tuple[int, ...], str | None, str]) -> list[dict[str, Any]]:

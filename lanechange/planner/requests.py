@@ -72,20 +72,20 @@ def solve_requests(requests: list[SolveRequest]) -> list[PlanResult]:
     apart from the steering in effect, and equal weights) solved in one. A request whose solve alone
     runs a batch of one row is solved alone: torch computes the matrix products of a batch of one
     by other kernels, so its plan would differ from its plan alone in the last bits at every step."""
-    groups: list[list[int]] = []
-    single = [[i] for i, request in enumerate(requests) if request.rows() < 2]
+    batched: list[list[int]] = []
+    single: list[list[int]] = []
     for i, request in enumerate(requests):
         if request.rows() < 2:
+            single.append([i])
             continue
-        for group in groups:
+        for group in batched:
             if _batchable(requests[group[0]], request):
                 group.append(i)
                 break
         else:
-            groups.append([i])
-    groups += single
+            batched.append([i])
     plans: list[PlanResult | None] = [None] * len(requests)
-    for group in groups:
+    for group in batched + single:
         if len(group) == 1:
             plans[group[0]] = requests[group[0]].solve()
             continue
@@ -138,9 +138,7 @@ def _batchable(a: SolveRequest, b: SolveRequest) -> bool:
     from each row's steering in effect (both set or both unset), the same scene fields and dtype,
     and equal weights."""
     if a.lane_starts != b.lane_starts or _without_steering(a.settings) != _without_steering(b.settings):
-        return False
-    if (a.settings.bounds is None) != (b.settings.bounds is None):
-        return False
+        return False  # (equal settings have bounds on both or on neither)
     if a.settings.bounds is not None and (a.settings.bounds.steering_now is None) != (b.settings.bounds.steering_now is None):
         return False
     if a.settings.bounds is not None and (a.settings.bounds.coupling is not None or b.settings.bounds.coupling is not None):

@@ -7,8 +7,10 @@ episodes at the same step, as few batches as their settings allow, and gives eac
 rows. The solver plans each request's rows in a batch as it plans them alone: each row with its
 own steering in effect (``ControlBounds.of_rows``), each request's rows tested together by the map
 into the bounds and multiplied by the steering-rate Hessian together (``ControlBounds.coupling``).
-Only the rounding can differ: a vectorised elementwise op (e.g. a softplus) computes the elements
-at a tensor's end by another code path, so a plan can differ from its plan alone in the last bits.
+Only the rounding can differ, so a plan can differ from its plan alone in the last bits: a
+vectorised elementwise op (e.g. a softplus) computes the elements at a tensor's end by another code
+path, and torch computes the matrix products of a batch of one (a request of one row solved alone)
+by other kernels than those of a larger batch.
 """
 
 from __future__ import annotations
@@ -47,15 +49,6 @@ class SolveRequest:
         plan = solve_lane_starts if self.lane_starts else solve
         return plan(self.scene, self.predictions, self.u_init, self.b_init, self.weights, settings=self.settings)
 
-    def rows(self) -> int:
-        """The batch its solve runs alone: a row per scene, or with lane starts one per available lane
-        of each scene and the predicted lane where that is not available."""
-        if not self.lane_starts:
-            return self.scene.batch_size
-        mask = self.scene.lane_mask
-        predicted = self.b_init.argmax(-1)
-        return int(mask.sum()) + int((~mask.gather(1, predicted[:, None])).sum())
-
 
 def solve_each(steps: Solves[T]) -> T:
     """The value of ``steps``, each of its requests solved alone as it comes."""
@@ -69,15 +62,9 @@ def solve_each(steps: Solves[T]) -> T:
 
 def solve_requests(requests: list[SolveRequest]) -> list[PlanResult]:
     """Each request's plan, the requests that can share a batch (the same kind of solve, settings
-    apart from the steering in effect, and equal weights) solved in one. A request whose solve alone
-    runs a batch of one row is solved alone: torch computes the matrix products of a batch of one
-    by other kernels, so its plan would differ from its plan alone in the last bits at every step."""
+    apart from the steering in effect, and equal weights) solved in one."""
     batched: list[list[int]] = []
-    single: list[list[int]] = []
     for i, request in enumerate(requests):
-        if request.rows() < 2:
-            single.append([i])
-            continue
         for group in batched:
             if _batchable(requests[group[0]], request):
                 group.append(i)
@@ -85,7 +72,7 @@ def solve_requests(requests: list[SolveRequest]) -> list[PlanResult]:
         else:
             batched.append([i])
     plans: list[PlanResult | None] = [None] * len(requests)
-    for group in batched + single:
+    for group in batched:
         if len(group) == 1:
             plans[group[0]] = requests[group[0]].solve()
             continue

@@ -1,5 +1,6 @@
 """Episodes stepped side by side (lanechange.harness.run_episodes_together), their solves in one
-batch: the records are those of one episode at a time, and evaluate's chunks keep that."""
+batch: the records are those of one episode at a time (up to rounding where one row is batched),
+and evaluate's chunks keep that."""
 
 import json
 
@@ -43,14 +44,29 @@ def test_episodes_side_by_side_give_the_records_of_one_at_a_time(name, monkeypat
     asked_together, solved_together = sum(asked), len(solved)
     agent, env = make_agent_env(name, "interactive", SHORT)
     alone = [run_episode(agent, env, seed)[0] for seed in SEEDS]
-    assert together == alone and [r["seed"] for r in together] == SEEDS
+    assert [r["seed"] for r in together] == SEEDS
     if name == "idm":
         assert not asked and not solved  # an agent without act_solves acts on its own
-    elif name in ("dipp", "difflane-single-start"):  # one row each: solved one by one, as alone
-        assert solved_together == asked_together and max(solved) == 1
+        assert together == alone
+    elif name in ("dipp", "difflane-single-start"):  # one row each: a batch of the episodes' rows
+        assert max(asked) == len(SEEDS) and solved_together < asked_together and max(solved) == len(SEEDS)
+        for row_together, row_alone in zip(together, alone, strict=True):  # a batch of one rounds otherwise
+            assert _exact(row_together) == _exact(row_alone)
+            assert _numbers(row_together) == pytest.approx(_numbers(row_alone), rel=1e-6, abs=1e-6)
     else:  # the episodes' lane starts of a step solved as one batch
+        assert together == alone
         assert max(asked) == len(SEEDS) and solved_together < asked_together and max(solved) == len(SEEDS)
         assert (name == "difflane-replan-1s") == (asked_together < 30)  # it solves once a second
+
+
+def _numbers(record: dict) -> dict:
+    """The record's real-valued fields."""
+    return {k: v for k, v in record.items() if isinstance(v, float)}
+
+
+def _exact(record: dict) -> dict:
+    """The record's other fields: counts, flags, the seed and the family."""
+    return {k: v for k, v in record.items() if not isinstance(v, float)}
 
 
 def test_an_episode_that_fails_among_others_is_the_only_one_lost(monkeypatch):

@@ -82,6 +82,17 @@ seed_value = int_in_range(0, MAX_SEED)
 thread_count = int_in_range(1, MAX_THREADS)
 
 
+def seed_list(text: str) -> list[int]:
+    """argparse type: comma-separated distinct seeds (each a :data:`seed_value`), e.g. ``100049,100050``."""
+    try:
+        seeds = [seed_value(part.strip()) for part in text.split(",")]
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated seeds from 0 to {MAX_SEED}, got {text!r}") from None
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"must name each seed once, got {text!r}")
+    return seeds
+
+
 def positive_float(text: str) -> float:
     """argparse type: a finite number > 0."""
     return _number(text, float, "a finite number > 0", lambda v: math.isfinite(v) and v > 0)

@@ -58,28 +58,40 @@ def episode_record(agent, env, seed: int, infos: list[dict]) -> dict[str, Any]:
 
 
 def run_episodes_together(agents: list, envs: list, seeds: list[int]) -> list[dict[str, Any]]:
-    """Episodes stepped side by side (``agents[i]`` on ``envs[i]`` from ``seeds[i]``), their records in
-    that order, as :func:`run_episode` makes them. At each step the solves the agents ask for
-    (``act_solves``, e.g. difflane's) run in as few batches as they allow
-    (lanechange.planner.requests: each plan as its agent gets it alone, up to the last bits); every
-    other agent acts as alone."""
-    obs, infos = [], []
+    """Episodes stepped side by side (``agents[i]`` on ``envs[i]`` from ``seeds[i]``, :func:`drive_together`),
+    their records in that order, as :func:`run_episode` makes them."""
+    infos: list[list[dict]] = [[] for _ in seeds]
+    for step in drive_together(agents, envs, seeds):
+        for kept, info in zip(infos, step, strict=True):
+            if info is not None:
+                kept.append(info)
+    return [episode_record(agent, env, seed, steps) for agent, env, seed, steps in zip(agents, envs, seeds, infos, strict=True)]
+
+
+def drive_together(agents: list, envs: list, seeds: list[int]) -> Iterator[list[dict | None]]:
+    """:func:`drive` of several episodes side by side (``agents[i]`` on ``envs[i]`` from ``seeds[i]``)
+    until each has ended: yields each episode's info after the resets and after every step (None for
+    an episode that has ended). At each step the solves the agents ask for (``act_solves``, e.g.
+    difflane's) run in as few batches as they allow (lanechange.planner.requests: each plan as its
+    agent gets it alone, up to the last bits); every other agent acts as alone."""
+    obs, first = [], []
     for agent, env, seed in zip(agents, envs, seeds, strict=True):
-        first, info = env.reset(seed=seed)
+        o, info = env.reset(seed=seed)
         agent.reset(env)
-        obs.append(first)
-        infos.append([info])
+        obs.append(o)
+        first.append(info)
+    yield first
     running = list(range(len(seeds)))
     while running:
         actions = act_together([agents[i] for i in running], [envs[i] for i in running], [obs[i] for i in running])
+        step: list[dict | None] = [None] * len(seeds)
         still = []
         for i, action in zip(running, actions, strict=True):
-            obs[i], _, terminated, truncated, info = envs[i].step(action)
-            infos[i].append(info)
+            obs[i], _, terminated, truncated, step[i] = envs[i].step(action)
             if not (terminated or truncated):
                 still.append(i)
         running = still
-    return [episode_record(agent, env, seed, steps) for agent, env, seed, steps in zip(agents, envs, seeds, infos, strict=True)]
+        yield step
 
 
 def act_together(agents: list, envs: list, obs: list) -> list:

@@ -11,6 +11,11 @@ cost and the decision it ended with ("starts": "-1: 455.6 > 0" is the left lane'
 ended keeping the lane; the cheapest start wins). An agent without a plan (idm, ppo) shows '-' for
 the plan's columns. ``--json`` prints one JSON object per step instead of the table. For finding out why an episode went wrong: the
 evaluate tools give the episode's totals, this gives the steps that made them.
+
+``--beside SEEDS`` steps the episode side by side with those seeds' episodes, its solves in one
+batch with theirs, as ``evaluate --episodes-together K`` runs the block of K seeds it lies in (the
+run's seeds SEED..SEED+K-1, then the next K): the steps of an episode whose numbers differ from its
+run one at a time.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import math
 import sys
 from typing import Any
 
-from lanechange.cli import ArgumentParser, UsageError, nonnegative_int, parse_json_object, run_cli, seed_value
+from lanechange.cli import ArgumentParser, UsageError, nonnegative_int, parse_json_object, run_cli, seed_list, seed_value
 
 COLUMNS = ("step", "lane", "speed", "gap", "proposed", "start", "p", "alpha", "converged", "iterations", "starts", "crashed")
 
@@ -65,11 +70,18 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def trace(agent, env, seed: int, first: int = 0, last: int | None = None):
-    """Yield the rows of steps ``first`` to ``last`` (inclusive; None: to the end) of one episode."""
-    from lanechange.harness import drive
+def trace(agent, env, seed: int, first: int = 0, last: int | None = None, beside: list[tuple[Any, Any, int]] = ()):
+    """Yield the rows of steps ``first`` to ``last`` (inclusive; None: to the end) of one episode,
+    stepped alone or side by side with the episodes ``beside`` ((agent, env, seed) each)."""
+    from lanechange.harness import drive, drive_together
 
-    for step, info in enumerate(drive(agent, env, seed)):
+    if beside:
+        together = drive_together([agent, *(b[0] for b in beside)], [env, *(b[1] for b in beside)], [seed, *(b[2] for b in beside)])
+        infos = (step[0] for step in together)
+        infos = (info for info in infos if info is not None)
+    else:
+        infos = drive(agent, env, seed)
+    for step, info in enumerate(infos):
         if step == 0:
             continue  # the reset: nothing decided yet
         if last is not None and step > last:
@@ -91,6 +103,14 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--scenario-config", default=None, help="JSON object of scenario config overrides")
     p.add_argument("--from-step", type=nonnegative_int, default=0, help="first step shown")
     p.add_argument("--to-step", type=nonnegative_int, default=None, help="last step shown (default: the episode's end)")
+    p.add_argument(
+        "--beside",
+        type=seed_list,
+        default=[],
+        metavar="SEEDS",
+        help="seeds of episodes stepped side by side with this one, its solves batched with theirs, e.g. 100049 "
+        "(the rest of its block in evaluate --episodes-together; default: none, the episode alone)",
+    )
     p.add_argument("--json", action="store_true", help="one JSON object per step instead of the table")
     return p
 
@@ -102,15 +122,20 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.to_step is not None and args.to_step < args.from_step:
         raise UsageError(f"--to-step {args.to_step} is before --from-step {args.from_step}")
+    if args.seed in args.beside:
+        raise UsageError(f"--beside holds the traced seed {args.seed}: give the other seeds of its block")
     config = parse_json_object(args.scenario_config, "--scenario-config")
     import torch
 
     torch.set_num_threads(1)  # batch-1 inference
-    agent = build_agents([args.agent], {args.agent: args.checkpoint})[args.agent]
-    env = make_env(args.scenario, {**config, "action_type": agent.action_type})
+    pairs = []
+    for _ in range(1 + len(args.beside)):  # an agent and an env for each episode
+        agent = build_agents([args.agent], {args.agent: args.checkpoint})[args.agent]
+        pairs.append((agent, make_env(args.scenario, {**config, "action_type": agent.action_type})))
+    (agent, env), beside = pairs[0], [(a, e, s) for (a, e), s in zip(pairs[1:], args.beside, strict=True)]
     if not args.json:
         print("| " + " | ".join(COLUMNS) + " |\n|" + "---|" * len(COLUMNS))
-    for row in trace(agent, env, args.seed, args.from_step, args.to_step):
+    for row in trace(agent, env, args.seed, args.from_step, args.to_step, beside):
         if args.json:
             print(json.dumps(row))
         else:

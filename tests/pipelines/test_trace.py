@@ -6,11 +6,13 @@ from contextlib import redirect_stdout
 
 import numpy as np
 import pytest
+import torch
 from cli_checks import refusal
 
 from agents.base import PlanInfo
 from lanechange import trace
-from lanechange.harness import drive, make_agent_env
+from lanechange.harness import drive, drive_together, make_agent_env
+from lanechange.planner import requests
 
 
 def test_a_row_has_the_heads_proposal_the_executed_decision_and_the_solve():
@@ -74,6 +76,36 @@ def test_bad_arguments_are_one_line():
     assert "--to-step 2 is before --from-step 5" in refusal(trace.main, ["--from-step", "5", "--to-step", "2"])
     assert "unknown agent 'nope'" in refusal(trace.main, ["--agent", "nope"])
     assert "unknown scenario 'nope'" in refusal(trace.main, ["--agent", "idm", "--scenario", "nope"])
+    assert "--beside holds the traced seed 3" in refusal(trace.main, ["--agent", "idm", "--seed", "3", "--beside", "4,3"])
+    assert "must name each seed once, got '4,4'" in refusal(trace.main, ["--agent", "idm", "--beside", "4,4"])
+    assert "must be comma-separated seeds" in refusal(trace.main, ["--agent", "idm", "--beside", "4,x"])
+
+
+def test_an_episode_traced_beside_others_is_the_one_its_block_runs(monkeypatch):
+    batches = []
+    solve_requests = requests.solve_requests
+
+    def counted(these):
+        batches.append(len(these))
+        return solve_requests(these)
+
+    monkeypatch.setattr(requests, "solve_requests", counted)
+    threads = torch.get_num_threads()
+    out = io.StringIO()
+    with redirect_stdout(out):
+        argv = ["--agent", "difflane-single-start", "--scenario", "interactive", "--seed", "5000", "--beside", "5001,5002"]
+        assert trace.main([*argv, "--to-step", "4", "--json"]) == 0
+    rows = [json.loads(line) for line in out.getvalue().splitlines()]
+    assert batches and max(batches) == 3  # the three episodes' solves in one batch
+    try:
+        torch.set_num_threads(1)  # as the trace ran
+        pairs = [make_agent_env("difflane-single-start", "interactive") for _ in range(3)]
+        block = drive_together([a for a, _ in pairs], [e for _, e in pairs], [5000, 5001, 5002])
+        infos = [step[0] for _, step in zip(range(5), block, strict=False)]
+    finally:
+        torch.set_num_threads(threads)
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]
+    assert [(r["speed"], r["gap"]) for r in rows] == [(infos[s]["speed"], infos[s]["gap_m"]) for s in (1, 2, 3, 4)]
 
 
 def test_each_lane_starts_outcome_is_shown_where_the_agent_solved_one_per_lane():

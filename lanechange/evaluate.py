@@ -13,10 +13,11 @@ is where difflane and its variants, dipp, il and il-opt run their predictor and 
 run on the CPU); each worker process builds its own agents there, so ``--workers N`` on one GPU puts
 N copies of each model on it. Ray's episode tasks and log replay run on the CPU.
 ``--episodes-together K`` (default 8) steps K episodes of an agent whose solves can share a batch
-(difflane and its variants with one start per lane) side by side in each worker, their solves at
-each step in one batch (lanechange.harness.run_episodes_together), in blocks of K seeds fixed by
-the seeds alone: in less time, reproducibly for the same K; a plan can differ from its plan one at
-a time in the last bits (a vectorised op rounds an element at a tensor's end otherwise).
+(difflane and its variants, il-opt, dipp) side by side in each worker, their solves at each step in
+one batch (lanechange.harness.run_episodes_together), in blocks of K seeds fixed by the seeds alone:
+in less time, reproducibly for the same K; a plan can differ from its plan one at a time in the
+last bits (a vectorised op rounds an element at a tensor's end otherwise, and torch multiplies the
+matrices of a batch of one by other kernels).
 The same loop as a function: ``run_closed_loop(agents, scenario, config, seed, episodes, out, ...)``
 (used by lanechange.compare); ``--open-loop`` runs lanechange.openloop's ``open_loop(built_agents, dataset)``.
 
@@ -31,8 +32,8 @@ results.json schema (version 1):
      "results": {agent: {"episodes": [{"seed", "family", <metric>: value, ...}],
                          "aggregate": {<key>: {"mean", "ci95": [lo, hi], "n"}}}},
      "errors": [{"agent", "seed", "error"}],
-     "episodes_together": {agent: K} (the agents whose episodes ran K side by side, their lane starts
-                          solved in one batch; their plans can differ from one at a time in the last bits),
+     "episodes_together": {agent: K} (the agents whose episodes ran K side by side, their solves
+                          in one batch; their plans can differ from one at a time in the last bits),
      "episode_wall": {agent: {"episodes", "steps", "seconds"}} (the wall time of the episodes this run
                      drove, env and agent together, each in its worker; resumed and failed ones are not counted),
      "reference": agent (only where --reference was given: the paired section's reference row)}
@@ -152,8 +153,8 @@ def add_together_argument(p: argparse.ArgumentParser) -> None:
         type=positive_int,
         default=EPISODES_TOGETHER,
         metavar="K",
-        help="episodes of one agent a worker steps side by side, so that the lane starts of difflane and its "
-        "variants are solved as one batch (faster; the same results for the same K; 1: one at a time)",
+        help="episodes of one agent a worker steps side by side, so that the solves of difflane, its "
+        "variants and dipp are made as one batch (faster; the same results for the same K; 1: one at a time)",
     )
 
 

@@ -23,6 +23,8 @@ from __future__ import annotations
 import json
 import math
 import sys
+from collections.abc import Sequence
+from itertools import takewhile
 from typing import Any
 
 from lanechange.cli import ArgumentParser, UsageError, nonnegative_int, parse_json_object, run_cli, seed_list, seed_value
@@ -70,15 +72,14 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def trace(agent, env, seed: int, first: int = 0, last: int | None = None, beside: list[tuple[Any, Any, int]] = ()):
+def trace(agent, env, seed: int, first: int = 0, last: int | None = None, beside: Sequence[tuple[Any, Any, int]] = ()):
     """Yield the rows of steps ``first`` to ``last`` (inclusive; None: to the end) of one episode,
     stepped alone or side by side with the episodes ``beside`` ((agent, env, seed) each)."""
     from lanechange.harness import drive, drive_together
 
     if beside:
         together = drive_together([agent, *(b[0] for b in beside)], [env, *(b[1] for b in beside)], [seed, *(b[2] for b in beside)])
-        infos = (step[0] for step in together)
-        infos = (info for info in infos if info is not None)
+        infos = takewhile(lambda info: info is not None, (step[0] for step in together))  # to its end
     else:
         infos = drive(agent, env, seed)
     for step, info in enumerate(infos):

@@ -107,10 +107,10 @@ def build_parser() -> ArgumentParser:
     p.add_argument(
         "--beside",
         type=seed_list,
-        default=[],
+        default=None,
         metavar="SEEDS",
         help="seeds of episodes stepped side by side with this one, its solves batched with theirs, e.g. 100049 "
-        "(the rest of its block in evaluate --episodes-together; default: none, the episode alone)",
+        "(the rest of its block in evaluate --episodes-together); without it the episode runs alone",
     )
     p.add_argument("--json", action="store_true", help="one JSON object per step instead of the table")
     return p
@@ -121,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     from lanechange.agent_options import build_agents
 
     args = build_parser().parse_args(argv)
+    args.beside = args.beside or []
     if args.to_step is not None and args.to_step < args.from_step:
         raise UsageError(f"--to-step {args.to_step} is before --from-step {args.from_step}")
     if args.seed in args.beside:

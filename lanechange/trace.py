@@ -121,20 +121,23 @@ def main(argv: list[str] | None = None) -> int:
     from lanechange.agent_options import build_agents
 
     args = build_parser().parse_args(argv)
-    args.beside = args.beside or []
+    beside_seeds = args.beside or []
     if args.to_step is not None and args.to_step < args.from_step:
         raise UsageError(f"--to-step {args.to_step} is before --from-step {args.from_step}")
-    if args.seed in args.beside:
+    if args.seed in beside_seeds:
         raise UsageError(f"--beside holds the traced seed {args.seed}: give the other seeds of its block")
     config = parse_json_object(args.scenario_config, "--scenario-config")
     import torch
 
     torch.set_num_threads(1)  # batch-1 inference
-    pairs = []
-    for _ in range(1 + len(args.beside)):  # an agent and an env for each episode
+
+    def agent_env():
+        """A new agent and its env (one for each episode)."""
         agent = build_agents([args.agent], {args.agent: args.checkpoint})[args.agent]
-        pairs.append((agent, make_env(args.scenario, {**config, "action_type": agent.action_type})))
-    (agent, env), beside = pairs[0], [(a, e, s) for (a, e), s in zip(pairs[1:], args.beside, strict=True)]
+        return agent, make_env(args.scenario, {**config, "action_type": agent.action_type})
+
+    agent, env = agent_env()
+    beside = [(*agent_env(), seed) for seed in beside_seeds]
     if not args.json:
         print("| " + " | ".join(COLUMNS) + " |\n|" + "---|" * len(COLUMNS))
     for row in trace(agent, env, args.seed, args.from_step, args.to_step, beside):

@@ -73,12 +73,13 @@ import numpy as np
 import torch
 
 from agents.base import PlanInfo, normalize_continuous
-from lanechange.planner.requests import solve_each
+from lanechange.batching import Asks, answer_each
 
 if TYPE_CHECKING:
     from lanechange.data import Batch
+    from lanechange.model import MostLikely
     from lanechange.planner import ControlBounds, PlanResult, SolverSettings
-    from lanechange.planner.requests import SolveRequest, Solves
+    from lanechange.planner.requests import SolveRequest
     from lanechange.scene import Scene
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "difflane-small.pt"
@@ -312,17 +313,29 @@ class DiffLaneAgent:
         self.env_bounds = ControlBounds.from_env_config(config) if ranged else ControlBounds()
         self.bounds = self.env_bounds
 
-    @torch.inference_mode()
     def predict(self, scene):
         """The predictor's most likely future: (neighbour predictions, initial controls, initial
-        decision), with this variant's changes (anchoring, constant velocity, zeroed inits).
-        Keeps the decision head's own proposal, (B,) in {-1, 0, 1} before those changes, in
-        ``self.head_decision``. Runs on the agent's device, and returns its tensors there."""
+        decision), with this variant's changes (:meth:`from_most_likely`). Runs on the agent's
+        device, and returns its tensors there."""
+        return answer_each(self.predict_solves(scene))
+
+    def predict_solves(self, scene) -> Asks[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """:meth:`predict`, yielding its prediction as a request (lanechange.model.prediction_requests)."""
+        from lanechange.model.prediction_requests import PredictRequest
+
+        scene = scene_on(scene, self.device)
+        most_likely = yield PredictRequest(self.model, scene)
+        return self.from_most_likely(scene, most_likely)
+
+    @torch.inference_mode()
+    def from_most_likely(self, scene, ml: MostLikely):
+        """(neighbour predictions, initial controls, initial decision) from the predictor's most
+        likely future ``ml`` on ``scene``, with this variant's changes (anchoring, constant
+        velocity, zeroed inits). Keeps the decision head's own proposal, (B,) in {-1, 0, 1} before
+        those changes, in ``self.head_decision``."""
         from lanechange.planner import decision_from_b
         from lanechange.scene import anchor_predictions, constant_velocity_prediction
 
-        scene = scene_on(scene, self.device)
-        ml = self.model(scene).most_likely()
         preds, u0, d0 = ml.neighbor_futures, ml.ego_controls, ml.decision_probs
         self.head_decision = decision_from_b(ml.decision_probs)
         if self.cv_prediction:
@@ -354,11 +367,11 @@ class DiffLaneAgent:
         device (where its inputs are moved)."""
         return self.solve_request(scene, preds, u0, d0).solve()
 
-    def plan_solves(self, scene) -> Solves[tuple[PlanResult, torch.Tensor, torch.Tensor]]:
-        """:meth:`plan`, yielding its solve (lanechange.planner.requests)."""
+    def plan_solves(self, scene) -> Asks[tuple[PlanResult, torch.Tensor, torch.Tensor]]:
+        """:meth:`plan`, yielding its prediction and its solve (lanechange.batching's requests)."""
         home = scene.ego_state.device
         on_device = scene_on(scene, self.device)
-        preds, u0, d0 = self.predict(on_device)
+        preds, u0, d0 = yield from self.predict_solves(on_device)
         result = yield self.solve_request(on_device, preds, u0, d0)
         self.head_decision = self.head_decision.to(home)
         return plan_result_on(result, home), preds.to(home), d0.to(home)
@@ -366,10 +379,10 @@ class DiffLaneAgent:
     def plan(self, scene):
         """Predict and optimize for a Scene batch; returns (plan result, predictions, initial decision),
         and the decision head's proposal in ``self.head_decision``, on the device ``scene`` is on."""
-        return solve_each(self.plan_solves(scene))
+        return answer_each(self.plan_solves(scene))
 
-    def plan_step_solves(self, env, scene: Scene) -> Solves[StepPlan]:
-        """:meth:`plan_step`, yielding its solves."""
+    def plan_step_solves(self, env, scene: Scene) -> Asks[StepPlan]:
+        """:meth:`plan_step`, yielding its requests (its prediction and its solve)."""
         result, preds, d0 = yield from self.plan_solves(scene)
         head = int(self.head_decision[0])
         return StepPlan(result, preds, d0, alpha_init=int(d0[0].argmax()) - 1, alpha=int(result.alpha_star[0]), alpha_head=head)
@@ -377,7 +390,7 @@ class DiffLaneAgent:
     def plan_step(self, env, scene: Scene) -> StepPlan:
         """The closed-loop plan for the env's current step (``scene``: its Scene): the optimized
         decision is the one executed."""
-        return solve_each(self.plan_step_solves(env, scene))
+        return answer_each(self.plan_step_solves(env, scene))
 
     def plan_batch(self, batch: Batch) -> PlanResult:
         """The plan (a PlanResult) for a data Batch, open loop."""
@@ -389,16 +402,17 @@ class DiffLaneAgent:
         return result, preds
 
     def act(self, env, obs) -> np.ndarray:
-        return solve_each(self.act_solves(env, obs))
+        return answer_each(self.act_solves(env, obs))
 
-    def act_solves(self, env, obs) -> Solves[np.ndarray]:
-        """:meth:`act`, yielding the solves it needs (none while it executes a kept plan)."""
+    def act_solves(self, env, obs) -> Asks[np.ndarray]:
+        """:meth:`act`, yielding the requests it needs: its prediction and its solve (none while it
+        executes a kept plan)."""
         if self.planned:  # settings.replan_every > 1: the last plan's next control
             a, delta = self.planned.pop(0)
             return normalize_continuous(env, a, -delta)
         return (yield from self.solve_and_act(env))
 
-    def solve_and_act(self, env) -> Solves[np.ndarray]:
+    def solve_and_act(self, env) -> Asks[np.ndarray]:
         """A solve at the env's current step, yielded; returns its action (the plan's first control,
         or the fallback braking where it failed), and keeps the next ``replan_every - 1`` controls."""
         from envs.scene_extraction import scene_from_env

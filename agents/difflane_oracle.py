@@ -20,7 +20,7 @@ from agents.base import normalize_continuous
 from agents.difflane import DiffLaneAgent, StepPlan
 
 if TYPE_CHECKING:
-    from lanechange.planner.requests import Solves
+    from lanechange.batching import Asks
 
 
 class OracleFuturesAgent(DiffLaneAgent):
@@ -35,7 +35,7 @@ class OracleFuturesAgent(DiffLaneAgent):
         self.futures: torch.Tensor | None = None  # (1, N, T, 3): what predict hands the planner this step
         self.last_controls: list[tuple[float, float]] = []  # the last plan's controls (a, delta)
 
-    def plan_step_solves(self, env, scene) -> Solves[StepPlan]:
+    def plan_step_solves(self, env, scene) -> Asks[StepPlan]:
         from envs.scene_extraction import neighbor_vehicles
         from envs.simulated_futures import simulated_futures
 
@@ -56,10 +56,10 @@ class OracleFuturesAgent(DiffLaneAgent):
         return step
 
     @torch.inference_mode()
-    def predict(self, scene):
+    def from_most_likely(self, scene, ml):
         from lanechange.scene import constant_velocity_prediction
 
-        preds, u0, d0 = super().predict(scene)
+        preds, u0, d0 = super().from_most_likely(scene, ml)
         if self.futures is not None:
             preds = self.futures.to(preds)
         elif scene.has_future:  # open loop: the recorded futures

@@ -22,9 +22,9 @@ import torch
 from agents.difflane import DiffLaneAgent, StepPlan
 
 if TYPE_CHECKING:
+    from lanechange.batching import Asks
     from lanechange.data import Batch
     from lanechange.planner import PlanResult
-    from lanechange.planner.requests import Solves
     from lanechange.scene import Scene
 
 DIPP_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "dipp-small.pt"
@@ -53,7 +53,7 @@ class ReferenceLaneAgent(DiffLaneAgent):
 
         return self.plan(only_lane(scene, alpha.to(scene.lane_mask.device)))
 
-    def plan_step_solves(self, env, scene: Scene) -> Solves[StepPlan]:
+    def plan_step_solves(self, env, scene: Scene) -> Asks[StepPlan]:
         """The plan along the expert's lane at this step, its solve yielded; that lane is both
         decisions logged."""
         from lanechange.scene import only_lane

@@ -12,12 +12,13 @@ journal and results (lanechange.backends, docs/cluster.md). ``--device auto|cpu|
 is where difflane and its variants, dipp, il and il-opt run their predictor and solver (idm and ppo
 run on the CPU); each worker process builds its own agents there, so ``--workers N`` on one GPU puts
 N copies of each model on it. Ray's episode tasks and log replay run on the CPU.
-``--episodes-together K`` (default 8) steps K episodes of an agent whose solves can share a batch
-(difflane and its variants, il-opt, dipp) side by side in each worker, their solves at each step in
-one batch (lanechange.harness.run_episodes_together), in blocks of K seeds fixed by the seeds alone:
-in less time, reproducibly for the same K; a plan can differ from its plan one at a time in the
-last bits (a vectorised op rounds an element at a tensor's end otherwise, and torch multiplies the
-matrices of a batch of one by other kernels).
+``--episodes-together K`` (default 8) steps K episodes of an agent whose predictions and solves can
+share a batch (difflane and its variants, il-opt, dipp) side by side in each worker, their
+predictions at each step in one forward pass and their solves in one batch
+(lanechange.harness.run_episodes_together), in blocks of K seeds fixed by the seeds alone: in less
+time, reproducibly for the same K; a prediction or a plan can differ from the one made one at a
+time in the last bits (a vectorised op rounds an element at a tensor's end otherwise, and torch
+computes a matrix product's rows by kernels that depend on how many rows it has).
 The same loop as a function: ``run_closed_loop(agents, scenario, config, seed, episodes, out, ...)``
 (used by lanechange.compare); ``--open-loop`` runs lanechange.openloop's ``open_loop(built_agents, dataset)``.
 
@@ -32,8 +33,8 @@ results.json schema (version 1):
      "results": {agent: {"episodes": [{"seed", "family", <metric>: value, ...}],
                          "aggregate": {<key>: {"mean", "ci95": [lo, hi], "n"}}}},
      "errors": [{"agent", "seed", "error"}],
-     "episodes_together": {agent: K} (the agents whose episodes ran K side by side, their solves
-                          in one batch; their plans can differ from one at a time in the last bits),
+     "episodes_together": {agent: K} (the agents whose episodes ran K side by side, their predictions
+                          and solves in one batch each; they can differ from one at a time in the last bits),
      "episode_wall": {agent: {"episodes", "steps", "seconds"}} (the wall time of the episodes this run
                      drove, env and agent together, each in its worker; resumed and failed ones are not counted),
      "reference": agent (only where --reference was given: the paired section's reference row)}
@@ -92,9 +93,9 @@ _CACHE: dict[tuple, list[tuple[Any, Any]]] = {}  # a worker's (agent, env) pairs
 
 
 EPISODES_TOGETHER = 8
-"""How many episodes of one agent a worker steps side by side where the agent's solves can share a
-batch (lanechange.harness.run_episodes_together): the same K gives the same records, which can
-differ from those of one at a time in the last bits of a plan."""
+"""How many episodes of one agent a worker steps side by side where the agent's predictions and
+solves can share a batch (lanechange.harness.run_episodes_together): the same K gives the same
+records, which can differ from those of one at a time in the last bits of a prediction or a plan."""
 
 
 def _task(args: tuple[str, str, str, tuple[int, ...], str | None, str]) -> list[dict[str, Any]]:
@@ -132,8 +133,8 @@ def _episode(agent_name: str, scenario: str, config_json: str, seed: int, checkp
 
 def _agents_envs(key: tuple[str, str, str, str | None, str], n: int) -> list[tuple[Any, Any]]:
     """``n`` (agent, env) pairs of the key (agent, scenario, config, checkpoint, device), built once
-    per worker process and kept for its later episodes."""
-    from lanechange.harness import make_agent_env
+    per worker process and kept for its later episodes, the agents sharing one copy of their model."""
+    from lanechange.harness import make_agent_env, share_models
 
     pairs = _CACHE.setdefault(key, [])
     if not pairs:
@@ -141,8 +142,10 @@ def _agents_envs(key: tuple[str, str, str, str | None, str], n: int) -> list[tup
 
         torch.set_num_threads(1)  # batch-1 inference: threads only add contention
     agent_name, scenario, config_json, checkpoint, device = key
-    while len(pairs) < n:
-        pairs.append(make_agent_env(agent_name, scenario, json.loads(config_json), checkpoint=checkpoint, device=device))
+    if len(pairs) < n:
+        while len(pairs) < n:
+            pairs.append(make_agent_env(agent_name, scenario, json.loads(config_json), checkpoint=checkpoint, device=device))
+        share_models([a for a, _ in pairs])
     return pairs[:n]
 
 
@@ -153,8 +156,8 @@ def add_together_argument(p: argparse.ArgumentParser) -> None:
         type=positive_int,
         default=EPISODES_TOGETHER,
         metavar="K",
-        help="episodes of one agent a worker steps side by side, so that the solves of difflane, its "
-        "variants and dipp are made as one batch (faster; the same results for the same K; 1: one at a time)",
+        help="episodes of one agent a worker steps side by side, so that the predictions and solves of "
+        "difflane, its variants and dipp are made in one batch each (faster; the same results for the same K; 1: one at a time)",
     )
 
 
@@ -331,8 +334,8 @@ def run_closed_loop(
     built in this process (``validate`` builds them), whose settings results.json records under
     ``agent_sources``. ``reference``: the report's reference agent, recorded when given. ``device``: where
     the agents that choose one run (agents.make_agent), in every worker; recorded, and part of the
-    journal's key. ``together``: how many episodes of an agent whose solves can share a batch
-    (``act_solves``, e.g. difflane's) a worker steps side by side (lanechange.harness.run_episodes_together,
+    journal's key. ``together``: how many episodes of an agent whose predictions and solves
+    can share a batch (``act_solves``, e.g. difflane's) a worker steps side by side (lanechange.harness.run_episodes_together,
     in the fixed blocks of :func:`episode_tasks`; 1: one at a time); recorded, and part of the
     journal's key. A failing episode does not
     stop the run: it is returned under ``errors`` with its agent and seed, and every other episode

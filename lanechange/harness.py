@@ -5,8 +5,11 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import torch
+
 from agents import make_agent
 from envs import make_env
+from lanechange.batching import answer_together, same_weights
 
 
 def make_agent_env(
@@ -71,9 +74,9 @@ def run_episodes_together(agents: list, envs: list, seeds: list[int]) -> list[di
 def drive_together(agents: list, envs: list, seeds: list[int]) -> Iterator[list[dict | None]]:
     """:func:`drive` of several episodes side by side (``agents[i]`` on ``envs[i]`` from ``seeds[i]``)
     until each has ended: yields each episode's info after the resets and after every step (None for
-    an episode that has ended). At each step the solves the agents ask for (``act_solves``, e.g.
-    difflane's) run in as few batches as they allow (lanechange.planner.requests: each plan as its
-    agent gets it alone, up to the last bits); every other agent acts as alone."""
+    an episode that has ended). At each step the predictions and solves the agents ask for
+    (``act_solves``, e.g. difflane's) run in as few batches as they allow (lanechange.batching: each
+    as its agent gets it alone, up to the last bits); every other agent acts as alone."""
     obs, first = [], []
     for agent, env, seed in zip(agents, envs, seeds, strict=True):
         o, info = env.reset(seed=seed)
@@ -94,10 +97,24 @@ def drive_together(agents: list, envs: list, seeds: list[int]) -> Iterator[list[
         yield step
 
 
-def act_together(agents: list, envs: list, obs: list) -> list:
-    """Each agent's action on its env, the solves they ask for at this step solved together."""
-    from lanechange.planner.requests import solve_requests
+def share_models(agents: list) -> None:
+    """Give agents whose predictor models (``model``) hold the same weights, e.g. copies of one model
+    file, one of those models, so that their prediction requests share a batch without comparing
+    weights at every step (an agent only reads its model in inference)."""
+    kept: list[torch.nn.Module] = []
+    for agent in agents:
+        model = getattr(agent, "model", None)
+        if not isinstance(model, torch.nn.Module):
+            continue
+        same = next((other for other in kept if same_weights(other, model)), None)
+        if same is None:
+            kept.append(model)
+        else:
+            agent.model = same
 
+
+def act_together(agents: list, envs: list, obs: list) -> list:
+    """Each agent's action on its env, the requests they make at this step answered together."""
     steps = [_acting(agent, env, o) for agent, env, o in zip(agents, envs, obs, strict=True)]
     actions: list = [None] * len(steps)
     pending: dict[int, Any] = {}
@@ -105,15 +122,15 @@ def act_together(agents: list, envs: list, obs: list) -> list:
         _advance(step, None, i, pending, actions)
     while pending:
         asking = list(pending)
-        plans = solve_requests([pending.pop(i) for i in asking])
-        for i, plan in zip(asking, plans, strict=True):
-            _advance(steps[i], plan, i, pending, actions)
+        answers = answer_together([pending.pop(i) for i in asking])
+        for i, answer in zip(asking, answers, strict=True):
+            _advance(steps[i], answer, i, pending, actions)
     return actions
 
 
 def _acting(agent, env, obs) -> Iterator:
-    """The agent's action as a generator of its solves: ``act_solves`` where it has one, else
-    ``act`` (no solve to share)."""
+    """The agent's action as a generator of its requests: ``act_solves`` where it has one, else
+    ``act`` (nothing to share)."""
     if hasattr(agent, "act_solves"):
         return agent.act_solves(env, obs)
     return _at_once(agent, env, obs)

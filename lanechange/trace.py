@@ -12,8 +12,8 @@ ended keeping the lane; the cheapest start wins). An agent without a plan (idm, 
 the plan's columns. ``--json`` prints one JSON object per step instead of the table. For finding out why an episode went wrong: the
 evaluate tools give the episode's totals, this gives the steps that made them.
 
-``--beside SEEDS`` steps the episode side by side with those seeds' episodes, its solves in one
-batch with theirs, as ``evaluate --episodes-together K`` runs the block of K seeds it lies in (the
+``--beside SEEDS`` steps the episode side by side with those seeds' episodes, its predictions and
+solves in one batch with theirs, as ``evaluate --episodes-together K`` runs the block of K seeds it lies in (the
 run's seeds SEED..SEED+K-1, then the next K): the steps of an episode whose numbers differ from its
 run one at a time.
 """
@@ -109,7 +109,7 @@ def build_parser() -> ArgumentParser:
         type=seed_list,
         default=None,
         metavar="SEEDS",
-        help="seeds of episodes stepped side by side with this one, its solves batched with theirs, e.g. 100049 "
+        help="seeds of episodes stepped side by side with this one, its predictions and solves batched with theirs, e.g. 100049 "
         "(the rest of its block in evaluate --episodes-together); without it the episode runs alone",
     )
     p.add_argument("--json", action="store_true", help="one JSON object per step instead of the table")
@@ -119,6 +119,7 @@ def build_parser() -> ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from envs import make_env
     from lanechange.agent_options import build_agents
+    from lanechange.harness import share_models
 
     args = build_parser().parse_args(argv)
     beside_seeds = args.beside or []
@@ -138,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
 
     agent, env = agent_env()
     beside = [(*agent_env(), seed) for seed in beside_seeds]
+    share_models([agent, *(b[0] for b in beside)])  # as evaluate's workers do
     if not args.json:
         print("| " + " | ".join(COLUMNS) + " |\n|" + "---|" * len(COLUMNS))
     for row in trace(agent, env, args.seed, args.from_step, args.to_step, beside):

@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> dict:
 
     from envs import make_env
     from lanechange.cli import parse_json_object
-    from lanechange.harness import make_agent_env, run_episode, run_episodes_together
+    from lanechange.harness import make_agent_env, run_episode, run_episodes_together, share_models
 
     config = parse_json_object(args.scenario_config, "--scenario-config")
     try:
@@ -56,6 +56,7 @@ def run(args: argparse.Namespace) -> dict:
     seeds = list(range(args.seed, args.seed + args.episodes))
     pairs = [make_agent_env(args.agent, args.scenario, config) for _ in seeds]
     agents, envs = [a for a, _ in pairs], [e for _, e in pairs]
+    share_models(agents)  # as evaluate's workers do
     times: dict[str, list[float]] = {"one_at_a_time": [], "side_by_side": []}
     differing: set[int] = set()
     largest = 0.0

@@ -1,10 +1,10 @@
 """Solves asked for one at a time, run one at a time or together in one batch.
 
 An agent that plans states each solve it needs as a :class:`SolveRequest` (a batch of scenes with its
-inputs, its weights and settings). :func:`solve_each` drives a generator of requests with one solve
-each (an agent acting alone); :func:`solve_requests` solves many requests, e.g. those of several
-episodes at the same step, as few batches as their settings allow, and gives each request its own
-rows. The solver plans each request's rows in a batch as it plans them alone: each row with its
+inputs, its weights and settings), a request as lanechange.batching drives them: ``answer()`` solves
+it alone; :func:`solve_requests` (``SolveRequest.answer_all``) solves many requests, e.g. those of
+several episodes at the same step, as few batches as their settings allow, and gives each request
+its own rows. The solver plans each request's rows in a batch as it plans them alone: each row with its
 own steering in effect (``ControlBounds.of_rows``), each request's rows tested together by the map
 into the bounds and multiplied by the steering-rate Hessian together (``ControlBounds.coupling``).
 Only the rounding can differ, so a plan can differ from its plan alone in the last bits: a
@@ -16,19 +16,15 @@ by other kernels than those of a larger batch.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Generator
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any
 
 import torch
 
+from lanechange.batching import batch_groups, same_weights
+
 from .config import ControlBounds, SolverSettings
 from .solver import PlanResult, solve, solve_lane_starts
-
-T = TypeVar("T")
-
-Solves = Generator["SolveRequest", PlanResult, T]
-"""A computation that yields each SolveRequest it needs and is sent its PlanResult; returns T."""
 
 
 @dataclass(frozen=True)
@@ -49,30 +45,21 @@ class SolveRequest:
         plan = solve_lane_starts if self.lane_starts else solve
         return plan(self.scene, self.predictions, self.u_init, self.b_init, self.weights, settings=self.settings)
 
+    def answer(self) -> PlanResult:
+        """The plan of this request alone (lanechange.batching's request)."""
+        return self.solve()
 
-def solve_each(steps: Solves[T]) -> T:
-    """The value of ``steps``, each of its requests solved alone as it comes."""
-    try:
-        request = next(steps)
-        while True:
-            request = steps.send(request.solve())
-    except StopIteration as done:
-        return done.value
+    @classmethod
+    def answer_all(cls, requests: list[SolveRequest]) -> list[PlanResult]:
+        """Each request's plan, solved together where they allow (:func:`solve_requests`)."""
+        return solve_requests(requests)
 
 
 def solve_requests(requests: list[SolveRequest]) -> list[PlanResult]:
     """Each request's plan, the requests that can share a batch (the same kind of solve, settings
     apart from the steering in effect, and equal weights) solved in one."""
-    batched: list[list[int]] = []
-    for i, request in enumerate(requests):
-        for group in batched:
-            if _batchable(requests[group[0]], request):
-                group.append(i)
-                break
-        else:
-            batched.append([i])
     plans: list[PlanResult | None] = [None] * len(requests)
-    for group in batched:
+    for group in batch_groups(requests, _batchable):
         if len(group) == 1:
             plans[group[0]] = requests[group[0]].solve()
             continue
@@ -142,22 +129,3 @@ def _without_steering(settings: SolverSettings) -> SolverSettings:
     if settings.bounds is None:
         return settings
     return dataclasses.replace(settings, bounds=dataclasses.replace(settings.bounds, steering_now=None))
-
-
-def same_weights(a: Any, b: Any) -> bool:
-    """The two cost weights are the same: one object, equal name->value maps, or modules of one type
-    with equal tensors (e.g. two agents' copies of one model file's weights)."""
-    if a is b:
-        return True
-    if isinstance(a, torch.nn.Module) and type(a) is type(b):
-        sa, sb = a.state_dict(), b.state_dict()
-        same_tensors = sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
-        return same_tensors and _module_settings(a) == _module_settings(b)
-    if isinstance(a, dict) and isinstance(b, dict):
-        return a == b
-    return False
-
-
-def _module_settings(weights: torch.nn.Module) -> dict[str, Any]:
-    """The plain (non-tensor, non-module) attributes of a weights module, e.g. its objective."""
-    return {k: v for k, v in vars(weights).items() if not k.startswith("_") and not isinstance(v, (torch.Tensor, torch.nn.Module))}

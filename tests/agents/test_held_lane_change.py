@@ -44,14 +44,14 @@ def _second_start(agent_name: str) -> tuple[torch.Tensor, torch.Tensor, int, int
     what ``bench agent`` re-solves from)."""
     agent, env = make_agent_env(agent_name, "slow-leader", {"duration": 1.0})
     seen = []
-    real_predict = agent.predict
+    real = agent.from_most_likely
 
-    def predict(scene):
-        out = real_predict(scene)
-        seen.append((agent.model(scene).most_likely().decision_probs[0], out[2][0]))
+    def from_most_likely(scene, ml):
+        out = real(scene, ml)
+        seen.append((ml.decision_probs[0], out[2][0]))
         return out
 
-    agent.predict = predict
+    agent.from_most_likely = from_most_likely
     try:
         obs, _ = env.reset(seed=3)
         agent.reset(env)

@@ -1,6 +1,6 @@
-"""Episodes stepped side by side (lanechange.harness.run_episodes_together), their solves in one
-batch: the records are those of one episode at a time (up to rounding where one row is batched),
-and evaluate's chunks keep that."""
+"""Episodes stepped side by side (lanechange.harness.run_episodes_together), their predictions and
+solves in one batch each: the records are those of one episode at a time (up to rounding: a batch's
+matrix products round otherwise), and evaluate's chunks keep that."""
 
 import json
 
@@ -9,6 +9,7 @@ import torch
 
 from lanechange import evaluate, harness
 from lanechange.harness import make_agent_env, run_episode, run_episodes_together
+from lanechange.model.prediction_requests import PredictRequest
 from lanechange.planner import requests
 
 SHORT = {"duration": 3.0}
@@ -26,8 +27,9 @@ def one_thread():
 
 @pytest.mark.parametrize("name", ["difflane", "difflane-replan-1s", "dipp", "difflane-single-start", "idm"])
 def test_episodes_side_by_side_give_the_records_of_one_at_a_time(name, monkeypatch):
-    asked, solved = [], []
+    asked, solved, predicted = [], [], []
     solve_requests, solve = requests.solve_requests, requests.SolveRequest.solve
+    predict = PredictRequest.answer
 
     def counted_requests(these):
         asked.append(len(these))
@@ -37,26 +39,30 @@ def test_episodes_side_by_side_give_the_records_of_one_at_a_time(name, monkeypat
         solved.append(request.scene.batch_size)
         return solve(request)
 
+    def counted_prediction(request):
+        predicted.append(request.scene.batch_size)
+        return predict(request)
+
     monkeypatch.setattr(requests, "solve_requests", counted_requests)
     monkeypatch.setattr(requests.SolveRequest, "solve", counted_solve)
+    monkeypatch.setattr(PredictRequest, "answer", counted_prediction)
     pairs = [make_agent_env(name, "interactive", SHORT) for _ in SEEDS]
     together = run_episodes_together([a for a, _ in pairs], [e for _, e in pairs], SEEDS)
     asked_together, solved_together = sum(asked), len(solved)
+    predicted_together, predictions_together = len(predicted), sum(predicted)
     agent, env = make_agent_env(name, "interactive", SHORT)
     alone = [run_episode(agent, env, seed)[0] for seed in SEEDS]
     assert [r["seed"] for r in together] == SEEDS
     if name == "idm":
-        assert not asked and not solved  # an agent without act_solves acts on its own
+        assert not asked and not solved and not predicted  # an agent without act_solves acts on its own
         assert together == alone
-    elif name in ("dipp", "difflane-single-start"):  # one row each: a batch of the episodes' rows
-        assert max(asked) == len(SEEDS) and solved_together < asked_together and max(solved) == len(SEEDS)
-        for row_together, row_alone in zip(together, alone, strict=True):  # a batch of one rounds otherwise
-            assert _exact(row_together) == _exact(row_alone)
-            assert _numbers(row_together) == pytest.approx(_numbers(row_alone), rel=1e-6, abs=1e-6)
-    else:  # the episodes' lane starts of a step solved as one batch
-        assert together == alone
-        assert max(asked) == len(SEEDS) and solved_together < asked_together and max(solved) == len(SEEDS)
-        assert (name == "difflane-replan-1s") == (asked_together < 30)  # it solves once a second
+        return
+    assert max(asked) == len(SEEDS) and solved_together < asked_together and max(solved) == len(SEEDS)
+    assert max(predicted) == len(SEEDS) and predicted_together < predictions_together  # one forward pass a step
+    assert (name == "difflane-replan-1s") == (asked_together < 30)  # it solves once a second
+    for row_together, row_alone in zip(together, alone, strict=True):  # a batch rounds otherwise, and the
+        assert _exact(row_together) == _exact(row_alone)  # closed loop carries it on: the same decisions...
+        assert _numbers(row_together) == pytest.approx(_numbers(row_alone), rel=1e-4, abs=1e-3)  # ...and numbers
 
 
 def _numbers(record: dict) -> dict:

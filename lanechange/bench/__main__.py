@@ -11,7 +11,7 @@ SUBCOMMANDS = {
     "env": ("lanechange.bench.env", "policy steps per second of every scenario, with highway-fast-v0 as reference"),
     "planner": ("lanechange.bench.planner", "wall time of the optimizer: inference b1, training b32, scipy reference"),
     "agent": ("lanechange.bench.agent", "closed-loop step time of difflane (predictor + optimizer, batch 1)"),
-    "episodes": ("lanechange.bench.episodes", "closed-loop throughput: episodes one at a time against side by side, solves batched"),
+    "episodes": ("lanechange.bench.episodes", "closed-loop throughput: episodes one at a time against side by side, batched"),
     "dataset": ("lanechange.bench.dataset", "opening a dataset with and without its content-hash check, and the hash alone"),
     "waymo": ("lanechange.bench.waymo", "WOMD scenarios converted per second by one worker, on synthetic scenario files"),
 }

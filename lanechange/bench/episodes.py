@@ -7,6 +7,11 @@ median milliseconds per policy step, the median of the rounds' ratios (side by s
 time), how many episodes' records differ between the two ways (a batched plan can differ from its
 plan alone in the last bits, and a closed loop can carry that on) and the largest difference in
 progress.
+
+``--profile`` adds, after the timed rounds, one more side-by-side run under cProfile and the share
+of its time spent in each part of a step (:data:`PARTS`: the predictor's forward passes, the
+solves, the env's step, the Scene extraction, the plan checks); cProfile slows Python code more
+than torch's kernels, so the shares, not its seconds, are what it gives.
 """
 
 from __future__ import annotations
@@ -18,6 +23,15 @@ import time
 from lanechange.bench.agent import scenario_name
 from lanechange.cli import positive_int, seed_value
 from lanechange.errors import ConfigError
+
+PARTS = {
+    "predictions": ("lanechange/model/prediction_requests.py", "answer"),
+    "solves": ("lanechange/planner/requests.py", "solve"),
+    "env_step": ("envs/lanechange_env.py", "step"),
+    "scene_extraction": ("envs/scene_extraction.py", "scene_from_env"),
+    "plan_checks": ("lanechange/plan_checks.py", "plan_violations"),
+}
+"""The parts of a side-by-side step ``--profile`` reports: (file, function) whose calls it sums."""
 
 
 def agent_name(text: str) -> str:
@@ -38,6 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=positive_int, default=8, help="episodes stepped side by side (seeds SEED ..)")
     p.add_argument("--seed", type=seed_value, default=5000, help="first seed (5000 and up are tuning seeds)")
     p.add_argument("--rounds", type=positive_int, default=3, help="rounds of both ways (medians reported)")
+    p.add_argument("--profile", action="store_true", help="also give each part's share of a side-by-side run's time (cProfile)")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -76,6 +91,7 @@ def run(args: argparse.Namespace) -> dict:
                 differing.add(one["seed"])
                 largest = max(largest, abs(one["progress_m"] - side["progress_m"]))
         steps = sum(int(r["steps"]) for r in records["one_at_a_time"])
+    profile = {"profile": profile_side_by_side(agents, envs, seeds)} if args.profile else {}
     for env in envs:
         env.close()
     ratios = [b / a for a, b in zip(times["one_at_a_time"], times["side_by_side"], strict=True)]
@@ -91,4 +107,26 @@ def run(args: argparse.Namespace) -> dict:
         "episodes_differing": len(differing),
         "largest_progress_difference_m": largest,
         "rounds": args.rounds,
+        **profile,
     }
+
+
+def profile_side_by_side(agents: list, envs: list, seeds: list[int]) -> dict:
+    """One side-by-side run of the episodes under cProfile: its seconds, and each of :data:`PARTS`'
+    seconds (cumulative, summed over its calls) and share of them."""
+    import cProfile
+    import pstats
+
+    from lanechange.harness import run_episodes_together
+
+    profiler = cProfile.Profile()
+    profiler.enable()
+    run_episodes_together(agents, envs, seeds)
+    profiler.disable()
+    stats = pstats.Stats(profiler).stats  # type: ignore[attr-defined]
+    total = max(cumulative for (_, _, name), (_, _, _, cumulative, _) in stats.items() if name == "run_episodes_together")
+    parts = {}
+    for part, (path, function) in PARTS.items():
+        seconds = sum(v[3] for (file, _, name), v in stats.items() if name == function and file.replace("\\", "/").endswith(path))
+        parts[part] = {"seconds": round(seconds, 3), "share": round(seconds / total, 3)}
+    return {"profiled_seconds": round(total, 3), "parts": parts}

@@ -310,3 +310,14 @@ def test_episodes_side_by_side_are_timed_against_one_at_a_time_with_records_equa
     assert out["steps_per_round"] == 20 and out["seeds"] == "5000..5001"
     assert out["ratio_side_by_side"] > 0 and out["one_at_a_time_ms_per_step"] > 0 and out["side_by_side_ms_per_step"] > 0
     assert "unknown agent 'nosuch'" in refusal(bench_main, ["episodes", "--agent", "nosuch"])
+
+
+def test_the_episodes_profile_gives_each_part_its_share_of_a_side_by_side_run(capsys):
+    short = ["--scenario-config", '{"duration": 0.5}']
+    assert bench_main(["episodes", "--episodes", "2", "--rounds", "1", *short, "--profile", "--json"]) == 0
+    profile = json.loads(capsys.readouterr().out)["profile"]
+    parts = profile["parts"]
+    assert set(parts) == {"predictions", "solves", "env_step", "scene_extraction", "plan_checks"}
+    assert all(p["seconds"] > 0 and 0 < p["share"] < 1 for p in parts.values())  # difflane predicts, solves, steps, checks
+    assert sum(p["share"] for p in parts.values()) <= 1.0  # parts that do not overlap, within the run
+    assert parts["solves"]["share"] > parts["scene_extraction"]["share"]

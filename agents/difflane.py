@@ -413,7 +413,7 @@ class DiffLaneAgent:
         return (yield from self.solve_and_act(env))
 
     def solve_and_act(self, env) -> Asks[np.ndarray]:
-        """A solve at the env's current step, yielded; returns its action (the plan's first control,
+        """A prediction and a solve at the env's current step, yielded; returns its action (the plan's first control,
         or the fallback braking where it failed), and keeps the next ``replan_every - 1`` controls."""
         from envs.scene_extraction import scene_from_env
         from lanechange.plan_checks import plan_violations

@@ -54,7 +54,7 @@ class ReferenceLaneAgent(DiffLaneAgent):
         return self.plan(only_lane(scene, alpha.to(scene.lane_mask.device)))
 
     def plan_step_solves(self, env, scene: Scene) -> Asks[StepPlan]:
-        """The plan along the expert's lane at this step, its solve yielded; that lane is both
+        """The plan along the expert's lane at this step, its prediction and solve yielded; that lane is both
         decisions logged."""
         from lanechange.scene import only_lane
 

@@ -10,7 +10,7 @@ each class's requests batched by that class.
 
 from __future__ import annotations
 
-from collections.abc import Generator
+from collections.abc import Callable, Generator
 from typing import Any, TypeVar
 
 import torch
@@ -43,7 +43,7 @@ def answer_together(requests: list[Any]) -> list[Any]:
     return answers
 
 
-def batch_groups(items: list[Any], together: Any) -> list[list[int]]:
+def _batch_groups(items: list[Any], together: Callable[[Any, Any], bool]) -> list[list[int]]:
     """The indices of ``items`` in groups, each item in the first group whose first item it can
     share a batch with (``together(first, item)``), in order."""
     groups: list[list[int]] = []
@@ -55,6 +55,31 @@ def batch_groups(items: list[Any], together: Any) -> list[list[int]]:
         else:
             groups.append([i])
     return groups
+
+
+def answer_in_batches(
+    requests: list[Any],
+    together: Callable[[Any, Any], bool],
+    alone: Callable[[Any], Any],
+    stacked: Callable[[list[Any]], Any],
+    rows_of: Callable[[Any, slice], Any],
+) -> list[Any]:
+    """Each request's answer, in order: the requests that can share a batch with a group's first
+    (``together``) answered as one (``stacked(group)``), each given its own rows of that answer
+    (``rows_of(answer, rows)``, by its scene's batch size); a request with no other in its group
+    answered alone (``alone``)."""
+    answers: list[Any] = [None] * len(requests)
+    for group in _batch_groups(requests, together):
+        if len(group) == 1:
+            answers[group[0]] = alone(requests[group[0]])
+            continue
+        answer = stacked([requests[i] for i in group])
+        start = 0
+        for i in group:
+            rows = requests[i].scene.batch_size
+            answers[i] = rows_of(answer, slice(start, start + rows))
+            start += rows
+    return answers
 
 
 def same_weights(a: Any, b: Any) -> bool:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
-from lanechange.batching import batch_groups, same_weights
+from lanechange.batching import answer_in_batches, same_weights
 from lanechange.scene import Scene
 
 from .predictor import MostLikely, Predictor
@@ -35,18 +35,12 @@ class PredictRequest:
     def answer_all(cls, requests: list[PredictRequest]) -> list[MostLikely]:
         """Each request's most likely future, the requests with the same weights and scene layout
         predicted in one forward pass, each given its own rows."""
-        answers: list[MostLikely | None] = [None] * len(requests)
-        for group in batch_groups(requests, _batchable):
-            if len(group) == 1:
-                answers[group[0]] = requests[group[0]].answer()
-                continue
-            together = PredictRequest(requests[group[0]].model, Scene.stack([requests[i].scene for i in group])).answer()
-            start = 0
-            for i in group:
-                rows = requests[i].scene.batch_size
-                answers[i] = most_likely_rows(together, slice(start, start + rows))
-                start += rows
-        return answers  # type: ignore[return-value]
+        return answer_in_batches(requests, _batchable, lambda r: r.answer(), _predicted_together, most_likely_rows)
+
+
+def _predicted_together(requests: list[PredictRequest]) -> MostLikely:
+    """The most likely future of the requests' scenes in one forward pass of the first's model."""
+    return PredictRequest(requests[0].model, Scene.stack([r.scene for r in requests])).answer()
 
 
 def most_likely_rows(most_likely: MostLikely, rows: slice) -> MostLikely:

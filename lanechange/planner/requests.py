@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from lanechange.batching import batch_groups, same_weights
+from lanechange.batching import answer_in_batches, same_weights
 
 from .config import ControlBounds, SolverSettings
 from .solver import PlanResult, solve, solve_lane_starts
@@ -58,18 +58,7 @@ class SolveRequest:
 def solve_requests(requests: list[SolveRequest]) -> list[PlanResult]:
     """Each request's plan, the requests that can share a batch (the same kind of solve, settings
     apart from the steering in effect, and equal weights) solved in one."""
-    plans: list[PlanResult | None] = [None] * len(requests)
-    for group in batch_groups(requests, _batchable):
-        if len(group) == 1:
-            plans[group[0]] = requests[group[0]].solve()
-            continue
-        together = _stacked([requests[i] for i in group]).solve()
-        start = 0
-        for i in group:
-            rows = requests[i].scene.batch_size
-            plans[i] = plan_rows(together, slice(start, start + rows))
-            start += rows
-    return plans  # type: ignore[return-value]
+    return answer_in_batches(requests, _batchable, lambda r: r.solve(), lambda group: _stacked(group).solve(), plan_rows)
 
 
 def plan_rows(result: PlanResult, rows: slice) -> PlanResult:

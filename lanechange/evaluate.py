@@ -142,10 +142,9 @@ def _agents_envs(key: tuple[str, str, str, str | None, str], n: int) -> list[tup
 
         torch.set_num_threads(1)  # batch-1 inference: threads only add contention
     agent_name, scenario, config_json, checkpoint, device = key
-    if len(pairs) < n:
-        while len(pairs) < n:
-            pairs.append(make_agent_env(agent_name, scenario, json.loads(config_json), checkpoint=checkpoint, device=device))
-        share_models([a for a, _ in pairs])
+    while len(pairs) < n:
+        pairs.append(make_agent_env(agent_name, scenario, json.loads(config_json), checkpoint=checkpoint, device=device))
+    share_models([a for a, _ in pairs])  # at once where they already share it
     return pairs[:n]
 
 

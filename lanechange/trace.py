@@ -13,9 +13,9 @@ the plan's columns. ``--json`` prints one JSON object per step instead of the ta
 evaluate tools give the episode's totals, this gives the steps that made them.
 
 ``--beside SEEDS`` steps the episode side by side with those seeds' episodes, its predictions and
-solves in one batch with theirs, as ``evaluate --episodes-together K`` runs the block of K seeds it lies in (the
-run's seeds SEED..SEED+K-1, then the next K): the steps of an episode whose numbers differ from its
-run one at a time.
+solves in one batch with theirs, as ``evaluate --episodes-together K`` runs the block of K seeds it
+lies in (the run's seeds SEED..SEED+K-1, then the next K): the steps of an episode whose numbers
+differ from its run one at a time.
 """
 
 from __future__ import annotations

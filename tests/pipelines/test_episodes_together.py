@@ -49,7 +49,7 @@ def test_episodes_side_by_side_give_the_records_of_one_at_a_time(name, monkeypat
     pairs = [make_agent_env(name, "interactive", SHORT) for _ in SEEDS]
     together = run_episodes_together([a for a, _ in pairs], [e for _, e in pairs], SEEDS)
     asked_together, solved_together = sum(asked), len(solved)
-    predicted_together, predictions_together = len(predicted), sum(predicted)
+    passes, scenes_predicted = len(predicted), sum(predicted)
     agent, env = make_agent_env(name, "interactive", SHORT)
     alone = [run_episode(agent, env, seed)[0] for seed in SEEDS]
     assert [r["seed"] for r in together] == SEEDS
@@ -58,7 +58,7 @@ def test_episodes_side_by_side_give_the_records_of_one_at_a_time(name, monkeypat
         assert together == alone
         return
     assert max(asked) == len(SEEDS) and solved_together < asked_together and max(solved) == len(SEEDS)
-    assert max(predicted) == len(SEEDS) and predicted_together < predictions_together  # one forward pass a step
+    assert max(predicted) == len(SEEDS) and passes < scenes_predicted  # one forward pass a step
     assert (name == "difflane-replan-1s") == (asked_together < 30)  # it solves once a second
     for row_together, row_alone in zip(together, alone, strict=True):  # a batch rounds otherwise, and the
         assert _exact(row_together) == _exact(row_alone)  # closed loop carries it on: the same decisions...

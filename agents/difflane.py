@@ -317,9 +317,9 @@ class DiffLaneAgent:
         """The predictor's most likely future: (neighbour predictions, initial controls, initial
         decision), with this variant's changes (:meth:`from_most_likely`). Runs on the agent's
         device, and returns its tensors there."""
-        return answer_each(self.predict_solves(scene))
+        return answer_each(self.predict_requests(scene))
 
-    def predict_solves(self, scene) -> Asks[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    def predict_requests(self, scene) -> Asks[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         """:meth:`predict`, yielding its prediction as a request (lanechange.model.prediction_requests)."""
         from lanechange.model.prediction_requests import PredictRequest
 
@@ -367,11 +367,11 @@ class DiffLaneAgent:
         device (where its inputs are moved)."""
         return self.solve_request(scene, preds, u0, d0).solve()
 
-    def plan_solves(self, scene) -> Asks[tuple[PlanResult, torch.Tensor, torch.Tensor]]:
+    def plan_requests(self, scene) -> Asks[tuple[PlanResult, torch.Tensor, torch.Tensor]]:
         """:meth:`plan`, yielding its prediction and its solve (lanechange.batching's requests)."""
         home = scene.ego_state.device
         on_device = scene_on(scene, self.device)
-        preds, u0, d0 = yield from self.predict_solves(on_device)
+        preds, u0, d0 = yield from self.predict_requests(on_device)
         result = yield self.solve_request(on_device, preds, u0, d0)
         self.head_decision = self.head_decision.to(home)
         return plan_result_on(result, home), preds.to(home), d0.to(home)
@@ -379,18 +379,18 @@ class DiffLaneAgent:
     def plan(self, scene):
         """Predict and optimize for a Scene batch; returns (plan result, predictions, initial decision),
         and the decision head's proposal in ``self.head_decision``, on the device ``scene`` is on."""
-        return answer_each(self.plan_solves(scene))
+        return answer_each(self.plan_requests(scene))
 
-    def plan_step_solves(self, env, scene: Scene) -> Asks[StepPlan]:
+    def plan_step_requests(self, env, scene: Scene) -> Asks[StepPlan]:
         """:meth:`plan_step`, yielding its requests (its prediction and its solve)."""
-        result, preds, d0 = yield from self.plan_solves(scene)
+        result, preds, d0 = yield from self.plan_requests(scene)
         head = int(self.head_decision[0])
         return StepPlan(result, preds, d0, alpha_init=int(d0[0].argmax()) - 1, alpha=int(result.alpha_star[0]), alpha_head=head)
 
     def plan_step(self, env, scene: Scene) -> StepPlan:
         """The closed-loop plan for the env's current step (``scene``: its Scene): the optimized
         decision is the one executed."""
-        return answer_each(self.plan_step_solves(env, scene))
+        return answer_each(self.plan_step_requests(env, scene))
 
     def plan_batch(self, batch: Batch) -> PlanResult:
         """The plan (a PlanResult) for a data Batch, open loop."""
@@ -402,9 +402,9 @@ class DiffLaneAgent:
         return result, preds
 
     def act(self, env, obs) -> np.ndarray:
-        return answer_each(self.act_solves(env, obs))
+        return answer_each(self.act_requests(env, obs))
 
-    def act_solves(self, env, obs) -> Asks[np.ndarray]:
+    def act_requests(self, env, obs) -> Asks[np.ndarray]:
         """:meth:`act`, yielding the requests it needs: its prediction and its solve (none while it
         executes a kept plan)."""
         if self.planned:  # settings.replan_every > 1: the last plan's next control
@@ -427,7 +427,7 @@ class DiffLaneAgent:
             self.held = held_lane_change(self.solves[-1] if self.solves else None, ego.lane_index[2], scene.lane_mask[0])
         self.last_held = self.held
         try:
-            step = yield from self.plan_step_solves(env, scene)
+            step = yield from self.plan_step_requests(env, scene)
         finally:
             bounds, self.bounds, self.held = self.bounds, self.env_bounds, None
         result, preds, d0, alpha = step.result, step.predictions, step.decision_init, step.alpha

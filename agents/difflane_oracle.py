@@ -35,7 +35,7 @@ class OracleFuturesAgent(DiffLaneAgent):
         self.futures: torch.Tensor | None = None  # (1, N, T, 3): what predict hands the planner this step
         self.last_controls: list[tuple[float, float]] = []  # the last plan's controls (a, delta)
 
-    def plan_step_solves(self, env, scene) -> Asks[StepPlan]:
+    def plan_step_requests(self, env, scene) -> Asks[StepPlan]:
         from envs.scene_extraction import neighbor_vehicles
         from envs.simulated_futures import simulated_futures
 
@@ -49,7 +49,7 @@ class OracleFuturesAgent(DiffLaneAgent):
             futures[0, : len(vehicles)] = torch.as_tensor(simulated_futures(env, vehicles, actions), dtype=futures.dtype)
         self.futures = futures
         try:
-            step = yield from super().plan_step_solves(env, scene)
+            step = yield from super().plan_step_requests(env, scene)
         finally:
             self.futures = None
         self.last_controls = [tuple(c) for c in step.result.controls[0].tolist()]

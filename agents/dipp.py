@@ -53,14 +53,14 @@ class ReferenceLaneAgent(DiffLaneAgent):
 
         return self.plan(only_lane(scene, alpha.to(scene.lane_mask.device)))
 
-    def plan_step_solves(self, env, scene: Scene) -> Asks[StepPlan]:
+    def plan_step_requests(self, env, scene: Scene) -> Asks[StepPlan]:
         """The plan along the expert's lane at this step, its prediction and solve yielded; that lane is both
         decisions logged."""
         from lanechange.scene import only_lane
 
         reference = expert_lane(env)
         alpha = torch.tensor([reference], device=scene.lane_mask.device)
-        result, preds, d0 = yield from self.plan_solves(only_lane(scene, alpha))
+        result, preds, d0 = yield from self.plan_requests(only_lane(scene, alpha))
         return StepPlan(result, preds, d0, alpha_init=reference, alpha=reference)
 
     def plan_batch_with_predictions(self, batch: Batch) -> tuple[PlanResult, torch.Tensor]:

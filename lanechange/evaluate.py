@@ -334,7 +334,7 @@ def run_closed_loop(
     ``agent_sources``. ``reference``: the report's reference agent, recorded when given. ``device``: where
     the agents that choose one run (agents.make_agent), in every worker; recorded, and part of the
     journal's key. ``together``: how many episodes of an agent whose predictions and solves
-    can share a batch (``act_solves``, e.g. difflane's) a worker steps side by side (lanechange.harness.run_episodes_together,
+    can share a batch (``act_requests``, e.g. difflane's) a worker steps side by side (lanechange.harness.run_episodes_together,
     in the fixed blocks of :func:`episode_tasks`; 1: one at a time); recorded, and part of the
     journal's key. A failing episode does not
     stop the run: it is returned under ``errors`` with its agent and seed, and every other episode
@@ -366,7 +366,7 @@ def run_closed_loop(
     if reference is not None:
         meta["reference"] = choose_reference(agents, reference)
     # the agents whose episodes are stepped side by side, and how many at a time
-    meta["episodes_together"] = {a: together for a in agents if together > 1 and hasattr((built or {}).get(a), "act_solves")}
+    meta["episodes_together"] = {a: together for a in agents if together > 1 and hasattr((built or {}).get(a), "act_requests")}
     # the code's commit is part of the key: episodes driven by other code are never mixed in
     keys = ("scenario", "scenario_config", "seed", "episodes", "agents", "checkpoint", "device", "git_commit", "episodes_together")
     run_key = {k: meta[k] for k in keys}

@@ -75,7 +75,7 @@ def drive_together(agents: list, envs: list, seeds: list[int]) -> Iterator[list[
     """:func:`drive` of several episodes side by side (``agents[i]`` on ``envs[i]`` from ``seeds[i]``)
     until each has ended: yields each episode's info after the resets and after every step (None for
     an episode that has ended). At each step the predictions and solves the agents ask for
-    (``act_solves``, e.g. difflane's) run in as few batches as they allow (lanechange.batching: each
+    (``act_requests``, e.g. difflane's) run in as few batches as they allow (lanechange.batching: each
     as its agent gets it alone, up to the last bits); every other agent acts as alone."""
     obs, first = [], []
     for agent, env, seed in zip(agents, envs, seeds, strict=True):
@@ -129,10 +129,10 @@ def act_together(agents: list, envs: list, obs: list) -> list:
 
 
 def _acting(agent, env, obs) -> Iterator:
-    """The agent's action as a generator of its requests: ``act_solves`` where it has one, else
+    """The agent's action as a generator of its requests: ``act_requests`` where it has one, else
     ``act`` (nothing to share)."""
-    if hasattr(agent, "act_solves"):
-        return agent.act_solves(env, obs)
+    if hasattr(agent, "act_requests"):
+        return agent.act_requests(env, obs)
     return _at_once(agent, env, obs)
 
 

@@ -17,14 +17,14 @@ SHIPPED = ROOT / "models" / "difflane-small.pt"
 
 def _recording_plans(agent) -> list[torch.Tensor]:
     """The list that every plan's controls are appended to from now on."""
-    plans, real_plan = [], agent.plan_solves
+    plans, real_plan = [], agent.plan_requests
 
-    def plan_solves(scene):
+    def plan_requests(scene):
         out = yield from real_plan(scene)
         plans.append(out[0].controls.clone())
         return out
 
-    agent.plan_solves = plan_solves
+    agent.plan_requests = plan_requests
     return plans
 
 

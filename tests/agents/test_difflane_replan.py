@@ -23,14 +23,14 @@ def test_between_solves_the_agent_executes_the_last_plans_controls_in_order(monk
     monkeypatch.setattr(difflane, "normalize_continuous", recording)
     spec = 'agents.difflane:DiffLaneAgent{"replan_every": 3}'
     agent, env = make_agent_env(spec, "slow-leader", {"duration": 0.7}, checkpoint=SHIPPED)
-    real_plan = agent.plan_solves
+    real_plan = agent.plan_requests
 
-    def plan_solves(scene):
+    def plan_requests(scene):
         out = yield from real_plan(scene)
         plans.append(out[0].controls[0].tolist())
         return out
 
-    agent.plan_solves = plan_solves
+    agent.plan_requests = plan_requests
     try:
         record, _ = run_episode(agent, env, seed=7)
     finally:

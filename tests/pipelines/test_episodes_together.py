@@ -54,7 +54,7 @@ def test_episodes_side_by_side_give_the_records_of_one_at_a_time(name, monkeypat
     alone = [run_episode(agent, env, seed)[0] for seed in SEEDS]
     assert [r["seed"] for r in together] == SEEDS
     if name == "idm":
-        assert not asked and not solved and not predicted  # an agent without act_solves acts on its own
+        assert not asked and not solved and not predicted  # an agent without act_requests acts on its own
         assert together == alone
         return
     assert max(asked) == len(SEEDS) and solved_together < asked_together and max(solved) == len(SEEDS)

@@ -135,14 +135,14 @@ def test_solver_failure_falls_back_to_braking_and_is_counted(run, monkeypatch):
     agent, env = make_agent_env("difflane", "dense", {"duration": 1.0, "traffic_density": 0.0}, checkpoint=str(run / "export.pt"))
     env.reset(seed=0)
     agent.reset(env)
-    real = agent.plan_solves
+    real = agent.plan_requests
 
     def failing(scene):
         result, preds, d0 = yield from real(scene)
         result.failed[:] = True
         return result, preds, d0
 
-    monkeypatch.setattr(agent, "plan_solves", failing)
+    monkeypatch.setattr(agent, "plan_requests", failing)
     action = agent.act(env, None)
     assert env.action_type.get_action(action)["acceleration"] == pytest.approx(-3.0, abs=1e-5)
     assert agent.episode_metrics()["solver_failures"] == 1

@@ -198,9 +198,10 @@ def hold_at_bounds(A: torch.Tensor, g: torch.Tensor, u: torch.Tensor, bounds: Co
     held = (((u <= lo) & (gu > 0)) | ((u >= hi) & (gu < 0))).reshape(B, 2 * T)
     if not bool(held.any()):
         return A, g
-    free = (~held).to(A.dtype)
-    A = A * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1 - free)
-    return A, g * free
+    free = ~held
+    A = torch.where(free[:, :, None] & free[:, None, :], A, 0.0)
+    A.diagonal(dim1=-2, dim2=-1).add_(held.to(A.dtype))  # a fresh tensor: the held diagonal 0 -> 1, the rest + 0
+    return A, g * free.to(g.dtype)
 
 
 def control_extremes(*controls: torch.Tensor) -> dict[str, float]:

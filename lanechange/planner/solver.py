@@ -205,11 +205,11 @@ def _upper_ones(T: int, dtype: torch.dtype, device: torch.device) -> torch.Tenso
 
 
 @functools.lru_cache(maxsize=16)
-def _block_masks(T: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """The (2T, 2T) masks of the 2 x 2 blocks (j, k) with j <= k and with j < k."""
+def _upper_blocks(T: int, device: torch.device) -> torch.Tensor:
+    """(2T, 2T) bool: True in the 2 x 2 blocks (j, k) with j <= k."""
     with torch.inference_mode(False):
-        blocks, ones = torch.ones(T, T, dtype=dtype, device=device), torch.ones(2, 2, dtype=dtype, device=device)
-        return torch.kron(blocks.triu(), ones), torch.kron(blocks.triu(1), ones)
+        blocks = torch.ones(T, T, dtype=torch.bool, device=device).triu()
+        return blocks.repeat_interleave(2, 0).repeat_interleave(2, 1)
 
 
 # ---------------------------------------------------------------------- linear algebra
@@ -237,7 +237,7 @@ def normal_equations(
     """
     U, V = factors
     T = U.shape[1]
-    masks = _upper_ones(T, U.dtype, U.device), *_block_masks(T, U.dtype, U.device)
+    masks = _upper_ones(T, U.dtype, U.device), _upper_blocks(T, U.device)
     args = (U, V, st.J, st.r, b, u, sc.state_ones, sc.control_diag, sc.w_control2, masks, st.lane_rows, sc.rate_hessian, groups)
     return (compiled(_normal_equations) if compile_enabled() else _normal_equations)(*args)
 
@@ -255,7 +255,7 @@ def _by_group(x: torch.Tensor, H: torch.Tensor, groups: tuple[int, ...]) -> torc
 def _normal_equations(U, V, J, r, b, u, state_ones, control_diag, w_control2, masks, lane_rows: int, rate_hessian=None, groups=None):
     """:func:`normal_equations` from tensors (J (B,T,27,4) the step terms' state Jacobian, r their residuals)."""
     B, T = U.shape[:2]
-    upper_ones, upper, strict = masks
+    upper_ones, upper = masks
     w = torch.cat((b[..., None].expand(B, T, 3, lane_rows).reshape(B, T, -1), state_ones), -1)  # row weights
     Jw = (J * w[..., None]).mT
     Hg = Jw @ torch.cat((J, r[..., None]), -1)  # (B,T,4,5): J_x^T J_x | J_x^T r
@@ -265,7 +265,7 @@ def _normal_equations(U, V, J, r, b, u, state_ones, control_diag, w_control2, ma
     P = Cc[..., :4] @ V  # C(k) V(k), (B,T,4,2)
     Vf = V.transpose(1, 2).reshape(B, 4, 2 * T)
     X = Vf.mT @ P.transpose(1, 2).reshape(B, 4, 2 * T)  # block (j, k): V(j)^T C(k) V(k), right for j <= k
-    A = X * upper + (X * strict).mT + control_diag  # A is symmetric
+    A = torch.where(upper, X, X.mT) + control_diag  # A is symmetric: the blocks j > k mirror those above
     g = (V.mT @ Cc[..., 4:]).reshape(B, 2 * T) + (u * w_control2).reshape(B, 2 * T)
     if rate_hessian is not None:
         flat = u.reshape(B, 2 * T)
@@ -277,7 +277,8 @@ def damped_step(A: torch.Tensor, g: torch.Tensor, lam: torch.Tensor):
     """Solve (A + lam (diag(A) + 1e-6)) du = -g by Cholesky (Levenberg-Marquardt, scale-free).
     Returns du (B, 2T) and ok (B,): the factorisation succeeded and du is finite."""
     n = g.shape[1]
-    S = A + torch.diag_embed(lam[:, None] * (torch.diagonal(A, dim1=-2, dim2=-1) + 1e-6))
+    d = torch.diagonal(A, dim1=-2, dim2=-1)
+    S = torch.diagonal_scatter(A, d + lam[:, None] * (d + 1e-6), dim1=-2, dim2=-1)
     L, info = torch.linalg.cholesky_ex(S)
     ok = info == 0
     if not bool(ok.all()):

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lanechange.allocator import keep_freed_memory
 from lanechange.cli import cap_workers, worker_pool
 from lanechange.errors import UsageError
 
@@ -160,7 +161,9 @@ def runtime_env() -> dict[str, Any]:
 
 
 def _call(fn: Callable[[Any], Any], cwd: str, task: Any) -> Any:
-    """A Ray task: ``fn(task)`` in the driver's working directory where this machine has it."""
+    """A Ray task: ``fn(task)`` in the driver's working directory where this machine has it, the C
+    allocator keeping freed memory as in a local worker (:func:`lanechange.allocator.keep_freed_memory`)."""
+    keep_freed_memory()
     if os.path.isdir(cwd) and os.getcwd() != cwd:
         os.chdir(cwd)
     return fn(task)

@@ -11,6 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
+from lanechange.allocator import keep_freed_memory
 from lanechange.errors import CleanFailure, UsageError, UserError
 
 
@@ -166,7 +167,9 @@ def progress_bar(**kwargs):
 
 def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> None:
     """Run ``main``; turn user errors into 'error: ...' on stderr with exit code 2, and a stdout
-    closed by its reader into a quiet exit with code 1."""
+    closed by its reader into a quiet exit with code 1. The C allocator keeps freed memory
+    (:func:`lanechange.allocator.keep_freed_memory`)."""
+    keep_freed_memory()
     try:
         code = main(argv)
         sys.stdout.flush()  # a closed pipe shows here, not at the interpreter's exit
@@ -245,7 +248,8 @@ def git_commit(path: str | Path | None = None) -> str | None:
 
 
 def _exit_with_parent(parent_pid: int, poll_s: float) -> None:
-    """Pool initializer: a daemon thread ends this worker once its parent has gone."""
+    """Pool initializer: a daemon thread ends this worker once its parent has gone; the C allocator
+    keeps freed memory, as in the parent (:func:`lanechange.allocator.keep_freed_memory`)."""
     import threading
     import time
 
@@ -255,6 +259,7 @@ def _exit_with_parent(parent_pid: int, poll_s: float) -> None:
         os._exit(1)
 
     threading.Thread(target=watch, daemon=True).start()
+    keep_freed_memory()
 
 
 def worker_pool(workers: int, poll_s: float = 1.0):

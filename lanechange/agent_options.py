@@ -85,5 +85,3 @@ def agent_sources(agents: list[str], built: dict[str, Any] | None = None) -> dic
             source = {**source, "device": str(agent.device)}
         out[name] = source
     return out
-
-

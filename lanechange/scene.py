@@ -37,8 +37,6 @@ STATE_DIM = len(STATE_FEATURES)
 ALPHAS = (-1, 0, 1)
 
 
-
-
 @dataclass
 class Scene:
     """A batch of B scenes in the ego frame. Shapes use B batch, H history, N neighbours, P points,

@@ -157,8 +157,14 @@ class DecisionDecoder(nn.Module):
         self.head = mlp(3 * d + 2 + (LANE_END_FEATURES if self.lane_end else 0), d, 1, cfg.dropout)
 
     def forward(
-        self, ego_traj: torch.Tensor, ego_token: torch.Tensor, lanes: torch.Tensor, score_probs: torch.Tensor, lateral: torch.Tensor,
-        lane_mask: torch.Tensor, lane_end: torch.Tensor | None = None,
+        self,
+        ego_traj: torch.Tensor,
+        ego_token: torch.Tensor,
+        lanes: torch.Tensor,
+        score_probs: torch.Tensor,
+        lateral: torch.Tensor,
+        lane_mask: torch.Tensor,
+        lane_end: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``lane_end`` (B, 3, LANE_END_FEATURES): :func:`lane_end_features`, read where the config asks for them."""
         b, k, _ = ego_traj.shape

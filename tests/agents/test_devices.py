@@ -332,6 +332,7 @@ def test_bench_planner_makes_the_inputs_of_its_solves_on_the_device_and_scipys_o
         return SimpleNamespace(final_cost=cost, trajectory=trajectory, controls=torch.zeros(B, 50, 2))
 
     monkeypatch.setattr(planner, "solve", solve)
+
     def least_squares(ctx, u, s0, weights, bounds=None):
         scipy.append(_devices(ctx.x0, u, s0, weights))
         return SimpleNamespace(cost=0.5, nfev=3)
@@ -358,7 +359,6 @@ def test_bench_agent_records_its_device(capsys):
     assert bench_main(["agent", "--json", "--steps", "1", "--seed", "5000", "--device", "cpu"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["device"] == "cpu" and result["steps"] == 1
-
 
 
 def test_evaluate_open_loop_builds_its_agents_on_the_device(cuda_present, monkeypatch, tmp_path):

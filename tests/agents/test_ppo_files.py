@@ -381,11 +381,7 @@ def test_seed_past_numpys_limit_is_refused(tmp_path):
 
 
 def test_train_command_is_the_makefiles():
-    recipe = next(
-        line.strip()
-        for line in (ROOT / "Makefile").read_text().splitlines()
-        if "lanechange.train_ppo" in line
-    )
+    recipe = next(line.strip() for line in (ROOT / "Makefile").read_text().splitlines() if "lanechange.train_ppo" in line)
     assert recipe.replace("$(PY)", "python") == TRAIN_COMMAND == SHIPPED.command()
     assert "--timesteps 400000" in TRAIN_COMMAND
     root = ROOT

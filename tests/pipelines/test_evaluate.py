@@ -233,8 +233,20 @@ def test_safety_index_scores_the_nearest_relevant_agent_without_rewarding_an_emp
     assert step_safety_index([-1.0], speed_mps=10.0) == 0.0  # overlapping bumpers
     assert safety_index([None, 1.0, 3.0, None]) == pytest.approx(2.0)
     assert safety_index([None, None]) is None
-    crash = [{"x": 0.0, "speed": 10.0, "lon_acc": 0.0, "lat_acc": 0.0, "lane_index": 1, "speeding": False, "crashed": False,
-              "offroad": False, "red_light_violation": False, "relevant_gaps_m": [40.0]}]
+    crash = [
+        {
+            "x": 0.0,
+            "speed": 10.0,
+            "lon_acc": 0.0,
+            "lat_acc": 0.0,
+            "lane_index": 1,
+            "speeding": False,
+            "crashed": False,
+            "offroad": False,
+            "red_light_violation": False,
+            "relevant_gaps_m": [40.0],
+        }
+    ]
     crash.append({**crash[0], "x": 1.0})
     crash.append({**crash[0], "x": 2.0, "crashed": True, "relevant_gaps_m": [0.0]})
     assert episode_metrics(crash)["safety_index"] == pytest.approx(2.0)  # (4 + 0) / 2: the collision counts

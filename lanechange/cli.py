@@ -247,7 +247,7 @@ def git_commit(path: str | Path | None = None) -> str | None:
         return None
 
 
-def _exit_with_parent(parent_pid: int, poll_s: float) -> None:
+def _start_worker(parent_pid: int, poll_s: float) -> None:
     """Pool initializer: a daemon thread ends this worker once its parent has gone; the C allocator
     keeps freed memory, as in the parent (:func:`lanechange.allocator.keep_freed_memory`)."""
     import threading
@@ -263,9 +263,10 @@ def _exit_with_parent(parent_pid: int, poll_s: float) -> None:
 
 
 def worker_pool(workers: int, poll_s: float = 1.0):
-    """A spawn-context ``multiprocessing.Pool`` whose workers exit within ``poll_s`` seconds of
-    their parent's death. A parent killed by a signal (SIGTERM, SIGKILL) never closes its pool, and
-    the plain pool's workers went on running the episodes already queued to them."""
+    """A spawn-context ``multiprocessing.Pool`` whose workers keep the memory they free, as the
+    parent does, and exit within ``poll_s`` seconds of their parent's death. A parent killed by a
+    signal (SIGTERM, SIGKILL) never closes its pool, and the plain pool's workers went on running the
+    episodes already queued to them."""
     import multiprocessing as mp
 
-    return mp.get_context("spawn").Pool(workers, initializer=_exit_with_parent, initargs=(os.getpid(), poll_s))
+    return mp.get_context("spawn").Pool(workers, initializer=_start_worker, initargs=(os.getpid(), poll_s))

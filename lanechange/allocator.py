@@ -12,6 +12,7 @@ has freed. Elsewhere than on glibc (macOS, musl), and with the environment varia
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import sys
 
@@ -22,8 +23,10 @@ TRIM_THRESHOLD = 256 * 1024 * 1024
 ENV = "LANECHANGE_KEEP_FREED_MEMORY"
 
 
+@functools.cache
 def keep_freed_memory() -> bool:
-    """Set this process's glibc ``mmap`` and trim thresholds (see the module); True where they were set."""
+    """Set this process's glibc ``mmap`` and trim thresholds (see the module), once per process; True
+    where they were set."""
     if os.environ.get(ENV, "") == "0" or not sys.platform.startswith("linux"):
         return False
     try:

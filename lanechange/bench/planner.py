@@ -5,8 +5,8 @@
 ``--threads``); (b) training, batch 32, 2 iterations, forward and
 backward (gradients to u_init, b_init, the predictions and the learnable weights); ``infer_b1_first_ms``
 is the process's first solve (with ``LANECHANGE_PLANNER_COMPILE=1``, see
-:mod:`lanechange.planner.compiled`, it includes the compile; ``compiled_stages`` says whether it was on; ``keeps_freed_memory`` whether
-the C allocator keeps freed memory, :mod:`lanechange.allocator`); (c)
+:mod:`lanechange.planner.compiled`, it includes the compile; ``compiled_stages`` says whether it
+was on; ``keeps_freed_memory`` whether the C allocator keeps freed memory, :mod:`lanechange.allocator`); (c)
 ``scipy.optimize.least_squares`` (trf, the project's analytic Jacobian) on the batch-1 problem of (a), from
 the same initial point, in the same run. Medians over ``--repeats``. ``--device`` (default cpu)
 is where (a) and (b) run: their scenes, predictions, initial points and weights are made there, and
@@ -343,7 +343,7 @@ def run_here(args, device: torch.device | None = None) -> dict:
             **{f"infer_b{n}_ms": round(ms, 3) for n, ms in infer_ms.items()},
             "infer_b1_first_ms": round(first_ms, 3),
             "compiled_stages": compile_requested(),
-            "keeps_freed_memory": keep_freed_memory(),  # run_cli set it already, unless LANECHANGE_KEEP_FREED_MEMORY=0
+            "keeps_freed_memory": keep_freed_memory(),  # run_cli's call, remembered
             "train_b32_ms": round(train_ms, 3),
             "scipy_b1_ms": round(scipy_ms, 3),
             "infer_iterations": infer.iterations,

@@ -200,6 +200,7 @@ class SolveRecord:
     proposed: int | None = None
     plan_collision: bool = False
     plan_red_light: bool = False
+    plan_red_light_out_of_reach: bool = False
     plan_road_edge: bool = False
     within_bounds: bool = True
 
@@ -432,7 +433,7 @@ class DiffLaneAgent:
             bounds, self.bounds, self.held = self.bounds, self.env_bounds, None
         result, preds, d0, alpha = step.result, step.predictions, step.decision_init, step.alpha
         failed = bool(result.failed[0]) or not bool(torch.isfinite(result.controls).all())
-        violations = plan_violations(scene, result.trajectory, preds)
+        violations = plan_violations(scene, result.trajectory, preds, max_braking=-bounds.acceleration[0])
         self.solves.append(
             SolveRecord(
                 lane=ego.lane_index[2],
@@ -444,6 +445,7 @@ class DiffLaneAgent:
                 proposed=step.alpha_head,
                 plan_collision=bool(violations["collision"][0]),
                 plan_red_light=bool(violations["red_light"][0]),
+                plan_red_light_out_of_reach=bool(violations["red_light_out_of_reach"][0]),
                 plan_road_edge=bool(violations["road_edge"][0]),
                 within_bounds=bool(within_bounds(result.controls, bounds)[0]),
             )
@@ -489,6 +491,7 @@ class DiffLaneAgent:
             "solver_failures": float(sum(r.failed for r in solves)),
             "plan_collision_rate": float(np.mean([r.plan_collision for r in solves])),
             "plan_red_light_rate": float(np.mean([r.plan_red_light for r in solves])),
+            "plan_red_light_out_of_reach_rate": float(np.mean([r.plan_red_light_out_of_reach for r in solves])),
             "plan_road_edge_rate": float(np.mean([r.plan_road_edge for r in solves])),
             "plan_bound_violation_rate": float(np.mean([not r.within_bounds for r in solves])),
         }

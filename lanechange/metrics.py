@@ -66,6 +66,10 @@ AGGREGATE_KEYS: dict[str, tuple[str, str]] = {
     # violations of the plans themselves (lanechange.plan_checks)
     "plan_collision_rate": ("plan_collision_rate", "share of solves whose plan overlaps a predicted neighbour's footprint"),
     "plan_red_light_rate": ("plan_red_light_rate", "share of solves whose plan crosses a red stop line ahead"),
+    "plan_red_light_out_of_reach_rate": (
+        "plan_red_light_out_of_reach_rate",
+        "share of solves whose plan crosses a red stop line that no braking within the bounds stops before",
+    ),
     "plan_road_edge_rate": ("plan_road_edge_rate", "share of solves whose plan puts an ego corner beyond the road's outer edge"),
     "plan_bound_violation_rate": (
         "plan_bound_violation_rate",
@@ -82,6 +86,7 @@ OPTIMIZER_KEYS = (
     "solver_failures",
     "plan_collision_rate",
     "plan_red_light_rate",
+    "plan_red_light_out_of_reach_rate",
     "plan_road_edge_rate",
     "plan_bound_violation_rate",
 )

@@ -9,6 +9,9 @@ predicted futures (B, N, T, >= 3) in the ego frame and flags, per plan (B,):
 * ``red_light``: the signal is red, the stop line lies ahead of the ego's front bumper now, and at
   some step the planned front bumper (the midpoint of the box's front edge) is past it (for a line
   that holds the current lane only, the end of a lane: past it with the ego's centre in that lane);
+* ``red_light_out_of_reach``: a ``red_light`` crossing of a line that no plan within the braking bound
+  stops before (the stop from the current speed needs more than ``max_braking`` over the room between
+  the front bumper and the line): a violation no planner could avoid;
 * ``road_edge``: at some step an ego corner lies beyond the outer edge of the outermost candidate
   lane (the leftmost lane's left edge, the rightmost lane's right edge; offsets along the nearest
   centreline segment's normal, as the planner measures them).
@@ -23,24 +26,11 @@ from __future__ import annotations
 import torch
 
 from lanechange.planner.context import lateral_offsets
-from lanechange.planner.terms.base import const_tensor
+from lanechange.planner.footprint import box_corners
 from lanechange.scene import Scene
 
 VIOLATIONS = ("collision", "red_light", "road_edge")
 OVERLAP_TOL = 1e-6  # m: boxes that only touch do not overlap
-
-
-def box_corners(pose: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
-    """The four corners (..., 4, 2) of boxes at ``pose`` (..., >= 3: x, y, heading) of ``size`` (..., 2: length, width),
-    in the order front-left, front-right, rear-right, rear-left."""
-    c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
-    hl, hw = size[..., 0] / 2, size[..., 1] / 2
-    signs = const_tensor(((1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0)), pose.dtype, pose.device)
-    lon = signs[:, 0] * hl[..., None]  # (..., 4)
-    lat = signs[:, 1] * hw[..., None]
-    x = pose[..., 0, None] + lon * c[..., None] - lat * s[..., None]
-    y = pose[..., 1, None] + lon * s[..., None] + lat * c[..., None]
-    return torch.stack((x, y), -1)
 
 
 def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -59,8 +49,9 @@ def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (gap < -OVERLAP_TOL).all(-1)
 
 
-def plan_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Per plan (B,) bool, for each of ``VIOLATIONS`` (the module's docstring says what each is)."""
+def plan_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor, max_braking: float = 6.0) -> dict[str, torch.Tensor]:
+    """Per plan (B,) bool, for each of ``VIOLATIONS`` and ``red_light_out_of_reach`` (the module's
+    docstring says what each is); ``max_braking`` (m/s^2, > 0) is the braking bound the plans were made within."""
     B, T = trajectory.shape[:2]
     ego_size = scene.ego_size[:, None].expand(B, T, 2)
     ego_box = box_corners(trajectory, ego_size)  # (B,T,4,2)
@@ -82,6 +73,9 @@ def plan_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.T
         in_lane = lateral_offsets(trajectory[..., :2], lanes)[:, 1].abs() <= scene.lane_width[:, 1:2] / 2
         crossing = crossing & (in_lane | ~lane_only[:, None])
     out["red_light"] = red_ahead & crossing.any(-1)
+    v0 = scene.ego_state[:, 3].clamp_min(0.0)
+    room = stop_x - (scene.ego_state[:, 0] + half)
+    out["red_light_out_of_reach"] = out["red_light"] & (v0 * v0 > 2 * max_braking * room)
     offsets = lateral_offsets(ego_box.reshape(B, T * 4, 2), lanes)  # (B,3,T*4)
     mask = scene.lane_mask
     left = torch.where(mask[:, 0], 0, 1)

@@ -4,12 +4,12 @@ The paper's hard terms are soft hinges of a fixed weight (200): a large enough g
 comfort buys a violation. Here three of them are inequality constraints ``c(x(t)) <= 0`` per step,
 each in metres:
 
-* ``collision``: ``(L_x / 2) (1 - rho^2)`` of the nearest interacting agent (the collision hinge's
-  ellipse, :mod:`lanechange.planner.terms.collision`);
+* ``collision``: ``(L_x / 2) (1 - rho^2)`` of the nearest interacting agent, on an ellipse that holds
+  the two footprints apart as they turn (:mod:`lanechange.planner.terms.collision`);
 * ``red_light``: the point where the ego would stop braking at ``red_decel`` beyond the stop target
   (:mod:`lanechange.planner.terms.red_light`), where the light is red;
-* ``road_edge``: the ego's side beyond the outer edge of the outermost lane, the larger of the two
-  sides (:mod:`lanechange.planner.terms.road_edge`).
+* ``road_edge``: the ego's outermost corner beyond the outer edge of the outermost lane
+  (:mod:`lanechange.planner.terms.road_edge`).
 
 A constrained term declares ``constraint(g, c) -> (c (B, T), saved)`` and
 ``constraint_jacobian(g, c, saved) -> dc/dx (B, T, 4)``; its constants carry ``al``, None in the
@@ -18,10 +18,12 @@ With multiplier lambda (B, T) and penalty rho (B,) the augmented-Lagrangian cost
 ``(rho / 2) max(0, c + lambda / rho)^2`` (the classic form for inequalities, less a constant
 ``lambda^2 / (2 rho)``), i.e. the least-squares residual ``sqrt(rho / 2) max(0, c + lambda / rho)``:
 the hinge row with a per-step shift and weight, so the Gauss-Newton inner loop runs unchanged.
+Each constraint is asked for with the margin ``al_margin`` (``c + al_margin <= 0``, the shift carries
+it), so that a plan accepted within ``al_tol`` of that still has ``c <= 0`` at the defaults.
 
 The loop (:func:`lanechange.planner.solver._solve`): ``outer_iterations`` rounds, each of
 ``inner_iterations`` Gauss-Newton iterations at fixed (lambda, rho); after each round
-``lambda <- max(0, lambda + rho c)`` and, where the largest violation ``max(0, c)`` of an element did
+``lambda <- max(0, lambda + rho (c + al_margin))`` and, where the largest violation of an element did
 not shrink below ``VIOLATION_SHRINK`` of the previous round's, ``rho <- growth * rho`` (capped at
 ``MAX_PENALTY``). Inference stops once every element's violation is within ``tol`` and its inner
 loop converged; training (``mode="train"``) runs every round, and the multiplier updates are part of
@@ -31,11 +33,12 @@ those terms are their augmented-Lagrangian costs at the final multipliers (what
 :func:`lanechange.planner.solve_lane_starts` compares across its starts, each with its own
 multipliers and penalty).
 
-What the constraints do not cover, by the terms' design: a vehicle behind the ego in its path now
-is not in the collision constraint (it follows the ego and brakes for it), and the road-edge
-constraint is on the ego's sides at its centre, not on its corners, so a plan that satisfies them
-can still overlap a follower's predicted footprint or put a corner over the edge when it is turned
-(:mod:`lanechange.plan_checks` counts both).
+The constraints hold the footprints that :mod:`lanechange.plan_checks` tests: the collision
+constraint's ellipse holds the two boxes apart at the ego's heading and the agent's predicted one,
+and the road-edge constraint is on the ego's corners. What they leave out, by the terms' design: a
+vehicle behind the ego in its path now is not in the collision constraint (it follows the ego and
+brakes for it), and a red line out of braking reach cannot be kept (``plan_red_light_out_of_reach_rate``
+counts those crossings). The reasons and the measurements: docs/design-notes.md.
 """
 
 from __future__ import annotations
@@ -122,16 +125,17 @@ class AugmentedLagrangian:
     def constants(self, sc):
         """``sc`` with every constrained term's constants carrying this round's :class:`ConstraintShift`."""
         w = torch.sqrt(self.rho / 2)[:, None]
+        margin = self.settings.al_margin
         state = tuple(
-            c._replace(al=ConstraintShift(self.lam[t.rows[0].term] / self.rho[:, None], w)) if is_constraint(t) else c
+            c._replace(al=ConstraintShift(self.lam[t.rows[0].term] / self.rho[:, None] + margin, w)) if is_constraint(t) else c
             for t, c in zip(sc.objective.state_terms, sc.state, strict=True)
         )
         return sc._replace(state=state)
 
     def update(self, states: torch.Tensor, sc) -> torch.Tensor:
         """One outer update at the round's final states: the multipliers, then the penalty where the
-        violation did not shrink enough. Returns the round's largest violation (B,)."""
-        values = constraint_values(states, sc)
+        violation did not shrink enough. Returns the round's largest violation of ``c + al_margin <= 0`` (B,)."""
+        values = {n: v + self.settings.al_margin for n, v in constraint_values(states, sc).items()}
         rho = self.rho[:, None]
         self.lam = {n: (self.lam[n] + rho * v).clamp_min(0.0) for n, v in values.items()}
         violation = max_violation(values)
@@ -142,5 +146,5 @@ class AugmentedLagrangian:
         return violation
 
     def feasible(self, violation: torch.Tensor) -> torch.Tensor:
-        """(B,) bool: every constraint holds within the tolerance."""
+        """(B,) bool: every constraint holds within the tolerance (of c <= -al_margin)."""
         return violation <= self.settings.al_tol

@@ -176,11 +176,14 @@ class SolverSettings:
     al_growth: float = 10.0
     """Augmented Lagrangian: rho is multiplied by this after a round whose largest violation did not shrink enough."""
     al_outer_iterations: int = 4
-    """Augmented Lagrangian: rounds of multiplier (and penalty) updates at most."""
+    """Augmented Lagrangian: rounds of multiplier (and penalty) updates at most (inference stops at the first feasible one)."""
     al_inner_iterations: int = 5
     """Augmented Lagrangian: Gauss-Newton iterations per round (at fixed multipliers and penalty)."""
     al_tol: float = 0.05
-    """Augmented Lagrangian, m: every constraint within this of c <= 0 is feasible (inference stops early there)."""
+    """Augmented Lagrangian, m: every constraint within this of c <= -al_margin is feasible (inference stops early there)."""
+    al_margin: float = 0.05
+    """Augmented Lagrangian, m: the constraints are asked for as c <= -al_margin, so that a plan feasible
+    within ``al_tol`` keeps c <= al_tol - al_margin (0 at the defaults: no corner over the edge, no overlap)."""
     bounds: ControlBounds | None = ControlBounds()
     """The ranges every planned control lies in (:mod:`lanechange.planner.bounds`); None: unbounded."""
     stop_beaten_starts: bool = False
@@ -212,9 +215,10 @@ class SolverSettings:
             raise PlannerInputError(f"backtracks must be >= 0, got {self.backtracks}")
         if self.constraints not in CONSTRAINT_MODES:
             raise PlannerInputError(f"constraints must be one of {', '.join(CONSTRAINT_MODES)}, got {self.constraints!r}")
-        if not self.al_penalty > 0 or not self.al_growth >= 1 or not self.al_tol >= 0:
+        if not self.al_penalty > 0 or not self.al_growth >= 1 or not self.al_tol >= 0 or not self.al_margin >= 0:
             raise PlannerInputError(
-                f"al_penalty must be > 0, al_growth >= 1 and al_tol >= 0, got {self.al_penalty}, {self.al_growth}, {self.al_tol}"
+                "al_penalty must be > 0, al_growth >= 1 and al_tol, al_margin >= 0, got "
+                f"{self.al_penalty}, {self.al_growth}, {self.al_tol}, {self.al_margin}"
             )
         if self.al_outer_iterations < 1 or self.al_inner_iterations < 0:
             raise PlannerInputError(

@@ -102,7 +102,7 @@ class PlanResult:
                            the cost by at most ftol (relative) or its control step was rejected where
                            the Gauss-Newton model promised no more than that
                            (with constraints="augmented-lagrangian": in the last round run, and every
-                           constraint within al_tol; cost_terms and final_cost are then those of the
+                           constraint within al_tol of c <= -al_margin; cost_terms and final_cost are then those of the
                            augmented-Lagrangian rows at the final multipliers)
                            (False for a lane start stopped because another beat it,
                            ``SolverSettings.stop_beaten_starts``)

@@ -9,7 +9,7 @@ from agents.difflane import DiffLaneAgent, SolveRecord
 from lanechange.metrics import AGGREGATE_KEYS, CORE_KEYS, OPTIMIZER_KEYS
 
 SHIPPED = ROOT / "models" / "difflane-small.pt"
-PLAN_KEYS = ("plan_collision_rate", "plan_red_light_rate", "plan_road_edge_rate")
+PLAN_KEYS = ("plan_collision_rate", "plan_red_light_rate", "plan_red_light_out_of_reach_rate", "plan_road_edge_rate")
 
 
 def test_episode_metrics_count_the_plans_with_each_violation():
@@ -19,9 +19,11 @@ def test_episode_metrics_count_the_plans_with_each_violation():
         SolveRecord(1, 0, 0, True, True, False, plan_collision=True, plan_road_edge=True),
         SolveRecord(1, 0, 0, True, True, False),
         SolveRecord(1, 0, 0, True, True, False, plan_red_light=True),
+        SolveRecord(1, 0, 0, True, True, False, plan_red_light=True, plan_red_light_out_of_reach=True),
     ]
     m = agent.episode_metrics()
-    assert (m["plan_collision_rate"], m["plan_red_light_rate"], m["plan_road_edge_rate"]) == (0.5, 0.25, 0.25)
+    assert (m["plan_collision_rate"], m["plan_red_light_rate"], m["plan_road_edge_rate"]) == (0.4, 0.4, 0.2)
+    assert m["plan_red_light_out_of_reach_rate"] == 0.2
 
 
 def test_the_keys_are_optimizer_keys_not_core_keys():

@@ -60,6 +60,18 @@ def test_a_red_line_crossing_is_flagged():
     assert not flags(make_straight_scene(10.0, stop_line_x=1.0, signal_red=True), straight_plan(20.0))["red_light"]
 
 
+def test_a_red_line_crossing_is_out_of_reach_where_no_braking_within_the_bound_stops_before_it():
+    # at 20 m/s a stop needs 400 / (2 a) m: 33.3 m at 6 m/s^2, 50 m at 4 m/s^2; the front bumper is at 2.5 m
+    for stop_x, braking, out in [(30.0, 6.0, True), (40.0, 6.0, False), (40.0, 4.0, True), (60.0, 4.0, False)]:
+        scene = make_straight_scene(20.0, stop_line_x=stop_x, signal_red=True)
+        pred = constant_velocity_prediction(scene)
+        got = {k: bool(v[0]) for k, v in plan_violations(scene, straight_plan(stop_x + 10), pred, max_braking=braking).items()}
+        assert got["red_light"] and got["red_light_out_of_reach"] is out, (stop_x, braking)
+    # only a crossing counts: a plan that stops short of an unreachable line is no violation at all
+    scene = make_straight_scene(20.0, stop_line_x=30.0, signal_red=True)
+    assert not any(flags(scene, straight_plan(20.0)).values())
+
+
 def test_a_road_edge_exit_is_flagged_at_the_corners():
     # lanes: current (centre y 0) and right (y -4), 4 m wide: the edges at y 2 and y -6
     scene = make_straight_scene(20.0, lanes_available=(False, True, True))

@@ -25,7 +25,7 @@ from lanechange.scene import Scene, constant_velocity_prediction, make_straight_
 T = 50
 AL = SolverSettings.inference(beta=1.0, constraints="augmented-lagrangian")
 PENALTY = SolverSettings.inference(beta=1.0)
-TOL = AL.al_tol + 1e-3
+TOL = AL.al_tol - AL.al_margin + 1e-3  # a feasible plan keeps c <= 0
 
 
 def _cut_in_from_the_right() -> tuple[Scene, torch.Tensor]:
@@ -72,7 +72,7 @@ def test_al_satisfies_every_constraint_where_the_penalty_violates_one(name):
     soft = _constraints(scene, pred, weights, _solve(scene, pred, weights, PENALTY).trajectory)
     hard_res = _solve(scene, pred, weights, AL)
     strict = _constraints(scene, pred, weights, hard_res.trajectory)
-    assert max(soft.values()) > 2 * TOL, soft  # the soft hinge trades a violation for progress
+    assert max(soft.values()) > 0.1, soft  # the soft hinge trades a violation for progress
     assert all(v <= TOL for v in strict.values()), strict
     assert not bool(hard_res.failed[0])
 
@@ -156,7 +156,7 @@ def test_al_residual_is_the_shifted_hinge_and_its_jacobian_matches_autograd(lane
         name = term.rows[0].term
         if name not in values:
             continue
-        expect = (values[name] + state.lam[name] / 100.0).clamp_min(0) * (100.0 / 2) ** 0.5
+        expect = (values[name] + state.lam[name] / 100.0 + AL.al_margin).clamp_min(0) * (100.0 / 2) ** 0.5  # asked with the margin
         (row,), saved = term.residual(StepGeometry(states, sca), c)
         assert torch.allclose(row, expect), name
         (jac,) = term.jacobian(StepGeometry(states, sca), c, saved)
@@ -174,7 +174,7 @@ def test_multiplier_and_penalty_updates():
     states = torch.stack((torch.linspace(1.5, 75, T), torch.zeros(T), torch.zeros(T), torch.full((T,), 15.0)), -1)[None]
     c = al.constraint_values(states, sc)["red_light"]
     first = state.update(states, sc)
-    assert torch.allclose(state.lam["red_light"], (100.0 * c).clamp_min(0))
+    assert torch.allclose(state.lam["red_light"], (100.0 * (c + AL.al_margin)).clamp_min(0))
     assert state.rho.item() == 100.0  # the first round has nothing to compare with
     second = state.update(states, sc)  # the same violation again: not shrunk, the penalty grows
     assert torch.equal(first, second) and state.rho.item() == 1000.0
@@ -183,7 +183,12 @@ def test_multiplier_and_penalty_updates():
 
 @pytest.mark.parametrize(
     "change, word",
-    [({"constraints": "hard"}, "constraints"), ({"al_penalty": 0.0}, "al_penalty"), ({"al_outer_iterations": 0}, "al_outer_iterations")],
+    [
+        ({"constraints": "hard"}, "constraints"),
+        ({"al_penalty": 0.0}, "al_penalty"),
+        ({"al_margin": -0.1}, "al_margin"),
+        ({"al_outer_iterations": 0}, "al_outer_iterations"),
+    ],
 )
 def test_al_settings_are_validated(change, word):
     with pytest.raises(PlannerInputError, match=word):

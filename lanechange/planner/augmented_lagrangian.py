@@ -4,8 +4,8 @@ The paper's hard terms are soft hinges of a fixed weight (200): a large enough g
 comfort buys a violation. Here three of them are inequality constraints ``c(x(t)) <= 0`` per step,
 each in metres:
 
-* ``collision``: ``(L_x / 2) (1 - rho^2)`` of the nearest interacting agent, on an ellipse that holds
-  the two footprints apart as they turn (:mod:`lanechange.planner.terms.collision`);
+* ``collision``: ``(L_x / 2) (1 - rho^2)`` of the nearest interacting agent (the collision hinge's
+  ellipse, :mod:`lanechange.planner.terms.collision`);
 * ``red_light``: the point where the ego would stop braking at ``red_decel`` beyond the stop target
   (:mod:`lanechange.planner.terms.red_light`), where the light is red;
 * ``road_edge``: the ego's outermost corner beyond the outer edge of the outermost lane
@@ -33,12 +33,13 @@ those terms are their augmented-Lagrangian costs at the final multipliers (what
 :func:`lanechange.planner.solve_lane_starts` compares across its starts, each with its own
 multipliers and penalty).
 
-The constraints hold the footprints that :mod:`lanechange.plan_checks` tests: the collision
-constraint's ellipse holds the two boxes apart at the ego's heading and the agent's predicted one,
-and the road-edge constraint is on the ego's corners. What they leave out, by the terms' design: a
-vehicle behind the ego in its path now is not in the collision constraint (it follows the ego and
-brakes for it), and a red line out of braking reach cannot be kept (``plan_red_light_out_of_reach_rate``
-counts those crossings). The reasons and the measurements: docs/design-notes.md.
+What the constraints do not cover, by the terms' design: a vehicle behind the ego in its path now
+is not in the collision constraint (it follows the ego and brakes for it); the collision ellipse is
+around the centres, along the ego frame's axes, so a plan that satisfies it can still overlap a
+predicted footprint when either box is turned; and a red line out of braking reach cannot be kept
+(:mod:`lanechange.plan_checks` counts all three, the last as ``plan_red_light_out_of_reach_rate``).
+The road-edge constraint is on the ego's corners, as the checks test them. The reasons and the
+measurements: docs/design-notes.md.
 """
 
 from __future__ import annotations

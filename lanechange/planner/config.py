@@ -183,7 +183,7 @@ class SolverSettings:
     """Augmented Lagrangian, m: every constraint within this of c <= -al_margin is feasible (inference stops early there)."""
     al_margin: float = 0.05
     """Augmented Lagrangian, m: the constraints are asked for as c <= -al_margin, so that a plan feasible
-    within ``al_tol`` keeps c <= al_tol - al_margin (0 at the defaults: no corner over the edge, no overlap)."""
+    within ``al_tol`` keeps c <= al_tol - al_margin (0 at the defaults)."""
     bounds: ControlBounds | None = ControlBounds()
     """The ranges every planned control lies in (:mod:`lanechange.planner.bounds`); None: unbounded."""
     stop_beaten_starts: bool = False

@@ -65,7 +65,8 @@ def plan_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.T
     half = scene.ego_size[:, 0] / 2
     front = trajectory[..., 0] + half[:, None] * torch.cos(trajectory[..., 2])  # (B,T)
     stop_x = scene.stop_line[:, 0]
-    red_ahead = scene.stop_line_mask & scene.signal_red & (stop_x > scene.ego_state[:, 0] + half)
+    front_now = scene.ego_state[:, 0] + half
+    red_ahead = scene.stop_line_mask & scene.signal_red & (stop_x > front_now)
     lanes = scene.lanes
     crossing = front > stop_x[:, None]  # (B,T)
     lane_only = scene.lane_only_stop_line
@@ -74,7 +75,7 @@ def plan_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.T
         crossing = crossing & (in_lane | ~lane_only[:, None])
     out["red_light"] = red_ahead & crossing.any(-1)
     v0 = scene.ego_state[:, 3].clamp_min(0.0)
-    room = stop_x - (scene.ego_state[:, 0] + half)
+    room = stop_x - front_now
     out["red_light_out_of_reach"] = out["red_light"] & (v0 * v0 > 2 * max_braking * room)
     offsets = lateral_offsets(ego_box.reshape(B, T * 4, 2), lanes)  # (B,3,T*4)
     mask = scene.lane_mask

@@ -40,12 +40,12 @@ class RoadEdge(StateTerm):
     def constants(self, ctx, shared, geometry) -> RoadEdgeConstants:
         B, dtype, dev = shared.B, shared.dtype, shared.device
         edge_lanes = torch.stack((torch.where(ctx.lane_mask[:, 0], 0, 1), torch.where(ctx.lane_mask[:, 2], 2, 1)), -1)  # (B,2)
-        edge_offset = (ctx.ego_width / 2)[:, None] - torch.gather(ctx.lane_width, 1, edge_lanes) / 2  # (B,2)
+        half_width = torch.gather(ctx.lane_width, 1, edge_lanes) / 2  # (B,2) of the edge lanes
+        edge_offset = (ctx.ego_width / 2)[:, None] - half_width
         edge_sign = const_tensor((1.0, -1.0), dtype, dev)
+        half_size = torch.stack((ctx.ego_length, ctx.ego_width), -1) / 2  # (B,2)
         # as far beyond an edge as the ego is now is allowed (usually 0): the edge term at the ego's
         # current position, so a DIPP reference lane next to the ego does not put it off the road
-        half_size = torch.stack((ctx.ego_length, ctx.ego_width), -1) / 2  # (B,2)
-        half_width = torch.gather(ctx.lane_width, 1, edge_lanes) / 2
         with torch.no_grad():
             ego_off = lateral_offsets(torch.zeros(B, 1, 2, dtype=dtype, device=dev), shared.segments)[..., 0]  # (B,3)
             edge_slack = (torch.gather(ego_off, 1, edge_lanes) * edge_sign + edge_offset).clamp_min(0.0)
@@ -82,7 +82,7 @@ class RoadEdge(StateTerm):
         edge_idx = c.edge_lanes.expand(B, T, 2)
         n = torch.gather(g.n, 2, edge_idx[..., None].expand(-1, -1, -1, 2))  # (B,T,2,2) the edge lanes' normals
         sin_psi = g.cos[..., None] * n[..., 0] + g.sin[..., None] * n[..., 1]  # (B,T,2): heading . n
-        cos_psi = g.cos[..., None] * n[..., 1] - g.sin[..., None] * n[..., 0]  # heading . tangent
+        cos_psi = torch.gather(g.along, 2, edge_idx)  # heading . tangent
         half_l, half_w = c.half_size.unbind(-1)
         side = torch.gather(g.off, 2, edge_idx) * c.edge_sign + half_w * cos_psi + c.corner_offset  # (B,T,2)
         e = torch.stack((side + half_l * sin_psi, side - half_l * sin_psi), -1)  # (B,T,2 edges,2 ends)

@@ -204,6 +204,17 @@ class SolveRecord:
     plan_road_edge: bool = False
     within_bounds: bool = True
 
+    def plan_flags(self) -> list[str]:
+        """The plan checks that flag this solve's plan, by name (empty: none)."""
+        flags = {
+            "overlap": self.plan_collision,
+            "red line": self.plan_red_light and not self.plan_red_light_out_of_reach,
+            "red line out of reach": self.plan_red_light_out_of_reach,
+            "road edge": self.plan_road_edge,
+            "bounds": not self.within_bounds,
+        }
+        return [name for name, flagged in flags.items() if flagged]
+
 
 @dataclass
 class StepPlan:
@@ -417,7 +428,7 @@ class DiffLaneAgent:
         """A prediction and a solve at the env's current step, yielded; returns its action (the plan's first control,
         or the fallback braking where it failed), and keeps the next ``replan_every - 1`` controls."""
         from envs.scene_extraction import scene_from_env
-        from lanechange.plan_checks import plan_violations
+        from lanechange.plan_checks import overlap_details, plan_violations
         from lanechange.planner import within_bounds
 
         scene = scene_from_env(env)
@@ -463,6 +474,7 @@ class DiffLaneAgent:
                 "failed": failed,
                 "cost": float(result.final_cost[0]),
                 **({"starts": lane_start_outcomes(result)} if result.start_costs is not None else {}),
+                **({"overlaps": overlap_details(scene, result.trajectory, preds)[0]} if violations["collision"][0] else {}),
             },
         )
         if failed:  # brake along the current lane

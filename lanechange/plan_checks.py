@@ -16,12 +16,17 @@ predicted futures (B, N, T, >= 3) in the ego frame and flags, per plan (B,):
   lane (the leftmost lane's left edge, the rightmost lane's right edge; offsets along the nearest
   centreline segment's normal, as the planner measures them).
 
+:func:`overlap_details` says, for each neighbour a plan overlaps, where and how: the step, the offset and
+the neighbour's predicted heading against the planned ego's (the trace tool's ``overlaps`` column).
+
 The closed-loop share of solves whose plan has each violation is the per-episode key
 ``plan_<violation>_rate`` (lanechange.metrics.AGGREGATE_KEYS, from
 agents.difflane.DiffLaneAgent.episode_metrics).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -49,19 +54,59 @@ def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (gap < -OVERLAP_TOL).all(-1)
 
 
+def _ego_boxes(scene: Scene, trajectory: torch.Tensor) -> torch.Tensor:
+    """(B, T, 4, 2) the ego's footprint at each planned pose."""
+    B, T = trajectory.shape[:2]
+    return box_corners(trajectory, scene.ego_size[:, None].expand(B, T, 2))
+
+
+def planned_overlaps(
+    scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor, ego_box: torch.Tensor | None = None
+) -> torch.Tensor:
+    """(B, N, T) bool: at planned step t the ego's footprint overlaps valid neighbour n's predicted footprint
+    (``ego_box``: the ego's footprints, if already computed)."""
+    B, T = trajectory.shape[:2]
+    if not predictions.shape[1]:
+        return torch.zeros(B, 0, T, dtype=torch.bool, device=trajectory.device)
+    ego_box = _ego_boxes(scene, trajectory) if ego_box is None else ego_box
+    obs_box = box_corners(predictions[..., :T, :3], scene.neighbor_size[:, :, None].expand(-1, -1, T, -1))  # (B,N,T,4,2)
+    return boxes_overlap(ego_box[:, None], obs_box) & scene.neighbor_mask[:, :, None]
+
+
+def overlap_details(scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor) -> list[list[dict]]:
+    """Per plan, one entry per neighbour whose predicted footprint the plan overlaps: its ``slot``, the first
+    overlapping ``step`` (1 = the first planned state), the ``offset`` (m, x forward, y left in the ego frame) of
+    its predicted centre from the planned ego's there, its predicted heading against the planned ego's there
+    (``turned``, rad in [-pi/2, pi/2): a box turned by pi is the same box) and its ``speed`` now (m/s)."""
+    hit = planned_overlaps(scene, trajectory, predictions)
+    first = torch.where(hit.any(-1), hit.int().argmax(-1), -1)  # (B, N) the first overlapping step, -1: none
+    speed = torch.linalg.vector_norm(scene.neighbor_history[:, :, -1, 3:5], dim=-1)
+    details = []
+    for b in range(trajectory.shape[0]):
+        rows = []
+        for n in torch.nonzero(first[b] >= 0).flatten().tolist():
+            t = int(first[b, n])
+            turned = float(predictions[b, n, t, 2] - trajectory[b, t, 2])
+            offset = predictions[b, n, t, :2] - trajectory[b, t, :2]
+            rows.append(
+                {
+                    "slot": n,
+                    "step": t + 1,
+                    "offset": [round(float(v), 3) for v in offset],
+                    "turned": round((turned + math.pi / 2) % math.pi - math.pi / 2, 3),
+                    "speed": round(float(speed[b, n]), 2),
+                }
+            )
+        details.append(rows)
+    return details
+
+
 def plan_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor, max_braking: float = 6.0) -> dict[str, torch.Tensor]:
     """Per plan (B,) bool, for each of ``VIOLATIONS`` and ``red_light_out_of_reach`` (the module's
     docstring says what each is); ``max_braking`` (m/s^2, > 0) is the braking bound the plans were made within."""
     B, T = trajectory.shape[:2]
-    ego_size = scene.ego_size[:, None].expand(B, T, 2)
-    ego_box = box_corners(trajectory, ego_size)  # (B,T,4,2)
-    out = {}
-    if predictions.shape[1]:
-        obs_box = box_corners(predictions[..., :T, :3], scene.neighbor_size[:, :, None].expand(-1, -1, T, -1))  # (B,N,T,4,2)
-        hit = boxes_overlap(ego_box[:, None], obs_box) & scene.neighbor_mask[:, :, None]
-        out["collision"] = hit.flatten(1).any(-1)
-    else:
-        out["collision"] = torch.zeros(B, dtype=torch.bool, device=trajectory.device)
+    ego_box = _ego_boxes(scene, trajectory)
+    out = {"collision": planned_overlaps(scene, trajectory, predictions, ego_box).flatten(1).any(-1)}
     half = scene.ego_size[:, 0] / 2
     front = trajectory[..., 0] + half[:, None] * torch.cos(trajectory[..., 2])  # (B,T)
     stop_x = scene.stop_line[:, 0]

@@ -8,7 +8,11 @@ variant replaced it: lane keeping, a held lane change) with its probability, and
 decision (-1 left, 0 keep, +1 right), whether the solve converged and in how many iterations, and
 whether the ego crashed; for an agent with one start per lane (difflane), each lane start's final
 cost and the decision it ended with ("starts": "-1: 455.6 > 0" is the left lane's start, which
-ended keeping the lane; the cheapest start wins). An agent without a plan (idm, ppo) shows '-' for
+ended keeping the lane; the cheapest start wins); and where the plan overlaps a neighbour's predicted
+footprint (lanechange.plan_checks), each such neighbour ("n2 at 26: -0.2, -2.4 m, turned +0.24" is slot 2,
+first overlapped at planned step 26 with its predicted centre 0.2 m behind and 2.4 m right of the planned ego
+there, its predicted heading 0.24 rad left of the ego's); "flags" names the plan checks that flag the
+plan (``--flagged`` shows only those steps). An agent without a plan (idm, ppo) shows '-' for
 the plan's columns. ``--json`` prints one JSON object per step instead of the table. For finding out why an episode went wrong: the
 evaluate tools give the episode's totals, this gives the steps that made them.
 
@@ -29,12 +33,28 @@ from typing import Any
 
 from lanechange.cli import ArgumentParser, UsageError, nonnegative_int, parse_json_object, run_cli, seed_list, seed_value
 
-COLUMNS = ("step", "lane", "speed", "gap", "proposed", "start", "p", "alpha", "converged", "iterations", "starts", "crashed")
+COLUMNS = (
+    "step",
+    "lane",
+    "speed",
+    "gap",
+    "proposed",
+    "start",
+    "p",
+    "alpha",
+    "converged",
+    "iterations",
+    "starts",
+    "flags",
+    "overlaps",
+    "crashed",
+)
 
 
-def step_row(step: int, info: dict[str, Any], plan_info, proposed: int | None = None) -> dict[str, Any]:
-    """The trace's row of one step from the env's ``info``, the agent's ``plan_info`` (None: no plan)
-    and the decision head's ``proposed`` decision (None: the agent has no head)."""
+def step_row(step: int, info: dict[str, Any], plan_info, proposed: int | None = None, flags: list[str] | None = None) -> dict[str, Any]:
+    """The trace's row of one step from the env's ``info``, the agent's ``plan_info`` (None: no plan),
+    the decision head's ``proposed`` decision (None: the agent has no head) and the plan checks that
+    flag the plan (``flags``; None: the agent records no checks)."""
     row: dict[str, Any] = {
         "step": step,
         "lane": info.get("lane_index"),
@@ -54,8 +74,11 @@ def step_row(step: int, info: dict[str, Any], plan_info, proposed: int | None = 
             converged=solver.get("converged"),
             iterations=solver.get("iterations"),
         )
-        if "starts" in solver:
-            row["starts"] = solver["starts"]
+        for key in ("starts", "overlaps"):
+            if key in solver:
+                row[key] = solver[key]
+        if flags is not None:
+            row["flags"] = flags
     return row
 
 
@@ -66,15 +89,24 @@ def _cell(value: Any) -> str:
         return "yes" if value else "no"
     if isinstance(value, float):
         return f"{value:.2f}"
+    if isinstance(value, list) and all(isinstance(v, str) for v in value):  # the plan's flags
+        return ", ".join(value) or "-"
+    if isinstance(value, list):  # the plan's overlaps: one dict per neighbour
+        return "; ".join(
+            f"n{o['slot']} at {o['step']}: {o['offset'][0]:+.1f}, {o['offset'][1]:+.1f} m, turned {o['turned']:+.2f}" for o in value
+        )
     if isinstance(value, dict):  # the lane starts: lane -> {"cost", "alpha"}
         cells = (f"{lane:+d}: {'failed' if o['cost'] is None else format(o['cost'], '.1f')} > {o['alpha']}" for lane, o in value.items())
         return "; ".join(cells)
     return str(value)
 
 
-def trace(agent, env, seed: int, first: int = 0, last: int | None = None, beside: Sequence[tuple[Any, Any, int]] = ()):
+def trace(
+    agent, env, seed: int, first: int = 0, last: int | None = None, beside: Sequence[tuple[Any, Any, int]] = (), flagged: bool = False
+):
     """Yield the rows of steps ``first`` to ``last`` (inclusive; None: to the end) of one episode,
-    stepped alone or side by side with the episodes ``beside`` ((agent, env, seed) each)."""
+    stepped alone or side by side with the episodes ``beside`` ((agent, env, seed) each); ``flagged``:
+    only the steps whose plan a plan check flags."""
     from lanechange.harness import drive, drive_together
 
     if beside:
@@ -88,8 +120,10 @@ def trace(agent, env, seed: int, first: int = 0, last: int | None = None, beside
         if last is not None and step > last:
             break
         if step >= first:
-            solves = getattr(agent, "solves", None)  # difflane's records hold the head's own proposal
-            yield step_row(step, info, agent.plan_info, solves[-1].proposed if solves else None)
+            solves = getattr(agent, "solves", None)  # difflane's records hold the head's own proposal and the plan checks
+            flags = solves[-1].plan_flags() if solves else None
+            if not flagged or flags:
+                yield step_row(step, info, agent.plan_info, solves[-1].proposed if solves else None, flags)
 
 
 def build_parser() -> ArgumentParser:
@@ -111,6 +145,11 @@ def build_parser() -> ArgumentParser:
         metavar="SEEDS",
         help="seeds of episodes stepped side by side with this one, its predictions and solves batched with theirs, e.g. 100049 "
         "(the rest of its block in evaluate --episodes-together); without it the episode runs alone",
+    )
+    p.add_argument(
+        "--flagged",
+        action="store_true",
+        help="only the steps whose plan a plan check flags (an overlap, a red line, the road edge, the bounds)",
     )
     p.add_argument("--json", action="store_true", help="one JSON object per step instead of the table")
     return p
@@ -142,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     share_models([agent, *(b[0] for b in beside)])  # as evaluate's workers do
     if not args.json:
         print("| " + " | ".join(COLUMNS) + " |\n|" + "---|" * len(COLUMNS))
-    for row in trace(agent, env, args.seed, args.from_step, args.to_step, beside):
+    for row in trace(agent, env, args.seed, args.from_step, args.to_step, beside, args.flagged):
         if args.json:
             print(json.dumps(row))
         else:

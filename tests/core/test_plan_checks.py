@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from lanechange.plan_checks import box_corners, boxes_overlap, plan_violations
+from lanechange.plan_checks import box_corners, boxes_overlap, overlap_details, plan_violations, planned_overlaps
 from lanechange.scene import constant_velocity_prediction, make_straight_scene
 
 T = 50
@@ -104,3 +104,23 @@ def test_passing_a_lane_only_line_beside_its_lane_is_no_planned_violation():
             12.0, lanes_available=(False, True, True), stop_line_x=40.0, signal_red=True, stop_line_lane_only=lane_only
         )
         assert flags(scene, path)["red_light"] is expected, (lane_only, expected)
+
+
+def test_the_details_of_an_overlap_name_the_neighbour_its_first_step_and_its_turn_modulo_pi():
+    # a stopped 5 x 2 m vehicle 2.6 m to the right of the plan at x = 20 m, predicted turned by pi - 0.4 rad:
+    # aligned the boxes would clear (2.6 > 1 + 1), turned its corner reaches 2.5 sin 0.4 + cos 0.4 = 1.89 m
+    # toward the plan, past the ego's right side (2.6 - 1.89 < 1)
+    scene = make_straight_scene(10.0, neighbors=[(20.0, -2.6, 0.0), (60.0, 0.0, 0.0)])
+    pred = constant_velocity_prediction(scene)
+    pred[0, 0, :, 2] = math.pi - 0.4
+    plan = straight_plan(30.0)
+    hit = planned_overlaps(scene, plan, pred)
+    assert hit.shape == (1, scene.neighbor_mask.shape[1], T) and not hit[0, 1:].any()  # the plan ends 30 m short of the second
+    first = int(torch.nonzero(hit[0, 0])[0])
+    (detail,) = overlap_details(scene, plan, pred)[0]
+    assert detail["slot"] == 0 and detail["step"] == first + 1 and detail["speed"] == 0.0
+    assert detail["turned"] == -0.4  # pi - 0.4 is the same box as -0.4
+    assert detail["offset"][1] == -2.6 and detail["offset"][0] == round(20.0 - float(plan[0, first, 0]), 3)
+    assert flags(scene, plan, pred)["collision"]
+    pred[0, 0, :, 2] = 0.0
+    assert overlap_details(scene, plan, pred) == [[]] and not flags(scene, plan, pred)["collision"]

@@ -2,6 +2,7 @@
 
 import io
 import json
+import math
 from contextlib import redirect_stdout
 
 import numpy as np
@@ -124,3 +125,40 @@ def test_a_difflane_step_records_its_lane_starts_with_the_winner_among_them():
     solver = agent.plan_info.solver
     costs = [o["cost"] for o in solver["starts"].values()]
     assert 0 in solver["starts"] and min(costs) == pytest.approx(solver["cost"])
+
+
+def test_a_plans_flags_and_overlaps_are_shown_in_their_columns():
+    overlaps = [{"slot": 2, "step": 27, "offset": [-0.2, -2.4], "turned": 0.23, "speed": 0.0}]
+    plan = PlanInfo(decision_init=np.array([0.0, 1.0, 0.0]), alpha=0, solver={"converged": False, "iterations": 20, "overlaps": overlaps})
+    row = trace.step_row(4, {"lane_index": 0}, plan, proposed=0, flags=["overlap", "road edge"])
+    assert row["flags"] == ["overlap", "road edge"] and row["overlaps"] == overlaps
+    assert trace._cell(row["flags"]) == "overlap, road edge" and trace._cell([]) == "-"
+    assert trace._cell(row["overlaps"]) == "n2 at 27: -0.2, -2.4 m, turned +0.23"
+    assert "flags" not in trace.step_row(4, {"lane_index": 0}, plan, proposed=0)  # an agent that records no checks
+
+
+def test_a_solve_records_plan_flags_by_the_checks_names():
+    from agents.difflane import SolveRecord
+
+    record = SolveRecord(lane=1, alpha_init=0, alpha=0, converged=True, compliant=True, failed=False)
+    assert record.plan_flags() == []
+    record = SolveRecord(
+        1, 0, 0, True, True, False, plan_collision=True, plan_red_light=True, plan_red_light_out_of_reach=True, within_bounds=False
+    )
+    assert record.plan_flags() == ["overlap", "red line out of reach", "bounds"]  # an unreachable line is not also a plain one
+
+
+def test_flagged_shows_only_the_steps_whose_plan_a_check_flags_with_each_overlap():
+    # tuning seed 5003 of mixed: the first plans of difflane-al pass a queue whose predicted headings are turned
+    out = io.StringIO()
+    with redirect_stdout(out):
+        assert trace.main(["--agent", "difflane-al", "--seed", "5003", "--to-step", "6", "--flagged", "--json"]) == 0
+    rows = [json.loads(line) for line in out.getvalue().splitlines()]
+    assert rows and all(r["flags"] for r in rows)
+    for r in rows:
+        assert ("overlap" in r["flags"]) == bool(r.get("overlaps"))
+        assert all(1 <= o["step"] <= 50 and -math.pi / 2 <= o["turned"] < math.pi / 2 for o in r.get("overlaps", []))
+    out = io.StringIO()
+    with redirect_stdout(out):
+        assert trace.main(["--agent", "idm", "--seed", "3", "--to-step", "3", "--flagged"]) == 0
+    assert len(out.getvalue().splitlines()) == 2  # no plan, nothing flagged: the header alone

@@ -92,6 +92,7 @@ COMPLIANCE_TOL_SUM = 0.01
 
 EXECUTE_MODES = ("first-control", "track")
 START_MODES = ("lanes", "predicted")
+FALLBACK_MODES = ("none", "penalty")
 TRACK_LOOKAHEAD_S = 1.5  # pure pursuit of the planned path at this preview time...
 TRACK_MIN_LOOKAHEAD_M = 10.0  # ...but at least this far ahead
 TRACK_SPEED_S = 0.5  # acceleration: reach the planned speed at this preview time
@@ -142,6 +143,10 @@ class DiffLaneSettings:
     stop_beaten_starts: bool = False
     """starts="lanes": a lane start stops once another has converged at a lower cost
     (``SolverSettings.stop_beaten_starts``)."""
+    fallback: str = "none"
+    """constraints="augmented-lagrangian": "penalty" solves a plan whose constrained solve did not converge
+    (its constraints not met within ``al_tol``, or its rounds run out) again with the penalty hinges and
+    uses that plan; "none" keeps the constrained plan."""
 
     def solver(self, bounds: ControlBounds | None = None) -> SolverSettings:
         """The solver's settings: inference, with this agent's beta and iterations where given, and the
@@ -152,6 +157,10 @@ class DiffLaneSettings:
         if bounds is not None:
             changes["bounds"] = bounds
         return SolverSettings.inference(**changes, constraints=self.constraints, stop_beaten_starts=self.stop_beaten_starts)
+
+    def fallback_solver(self, bounds: ControlBounds | None = None) -> SolverSettings:
+        """The settings of the fallback solve: :meth:`solver`'s with the penalty hinges."""
+        return dataclasses.replace(self.solver(bounds), constraints="penalty")
 
     def record(self) -> dict:
         """These settings and the solver's they give, as a JSON-ready dict."""
@@ -203,6 +212,7 @@ class SolveRecord:
     plan_red_light_out_of_reach: bool = False
     plan_road_edge: bool = False
     within_bounds: bool = True
+    penalty_fallback: bool = False
 
     def plan_flags(self) -> list[str]:
         """The plan checks that flag this solve's plan, by name (empty: none)."""
@@ -255,6 +265,7 @@ class DiffLaneAgent:
         headway_s: float = DEFAULT_SETTINGS.headway_s,
         replan_every: int = DEFAULT_SETTINGS.replan_every,
         stop_beaten_starts: bool = DEFAULT_SETTINGS.stop_beaten_starts,
+        fallback: str = DEFAULT_SETTINGS.fallback,
         name: str | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
@@ -285,6 +296,10 @@ class DiffLaneAgent:
             raise ValueError(f"replan_every={replan_every} executes planned controls; it needs execute='first-control', got {execute!r}")
         if not isinstance(stop_beaten_starts, bool):
             raise ValueError(f"stop_beaten_starts must be true or false, got {stop_beaten_starts!r}")
+        if fallback not in FALLBACK_MODES:
+            raise ValueError(f"fallback must be one of {FALLBACK_MODES}, got {fallback!r}")
+        if fallback != "none" and constraints != "augmented-lagrangian":
+            raise ValueError(f"fallback={fallback!r} replaces unconverged constrained plans; it needs constraints='augmented-lagrangian'")
         if headway_s:
             self.weights.geometry = dataclasses.replace(self.weights.geometry, headway_s=float(headway_s))
         self.device = torch.device(device)
@@ -301,6 +316,7 @@ class DiffLaneAgent:
             headway_s=headway_s,
             replan_every=replan_every,
             stop_beaten_starts=stop_beaten_starts,
+            fallback=fallback,
         )
         self.settings.solver().validated()  # an unknown constraints mode is refused here
         self.iterations, self.beta, self.execute, self.starts = iterations, beta, execute, starts
@@ -363,15 +379,15 @@ class DiffLaneAgent:
             d0 = torch.nn.functional.one_hot(torch.full_like(self.head_decision, self.held + 1), 3).to(d0)
         return preds, u0, d0
 
-    def solve_request(self, scene, preds, u0, d0) -> SolveRequest:
+    def solve_request(self, scene, preds, u0, d0, fallback: bool = False) -> SolveRequest:
         """The optimizer's solve in inference mode from this variant's starts, as a request (on the
         agent's device, where its inputs are moved): :meth:`optimize` solves it at once, an episode
-        run beside others (lanechange.harness) with theirs."""
+        run beside others (lanechange.harness) with theirs. ``fallback``: with the fallback's settings."""
         from lanechange.planner.requests import SolveRequest
 
         scene = scene_on(scene, self.device)
         preds, u0, d0 = preds.to(self.device), u0.to(self.device), d0.to(self.device)
-        settings = self.settings.solver(self.bounds)
+        settings = (self.settings.fallback_solver if fallback else self.settings.solver)(self.bounds)
         return SolveRequest(scene, preds, u0, d0, self.weights, settings, lane_starts=self.starts == "lanes")
 
     def optimize(self, scene, preds, u0, d0):
@@ -380,11 +396,19 @@ class DiffLaneAgent:
         return self.solve_request(scene, preds, u0, d0).solve()
 
     def plan_requests(self, scene) -> Asks[tuple[PlanResult, torch.Tensor, torch.Tensor]]:
-        """:meth:`plan`, yielding its prediction and its solve (lanechange.batching's requests)."""
+        """:meth:`plan`, yielding its prediction and its solve (lanechange.batching's requests), and the
+        fallback's solve where ``settings.fallback`` asks for it (the rows replaced: ``self.fell_back``)."""
+        from lanechange.planner.requests import plan_rows_where
+
         home = scene.ego_state.device
         on_device = scene_on(scene, self.device)
         preds, u0, d0 = yield from self.predict_requests(on_device)
         result = yield self.solve_request(on_device, preds, u0, d0)
+        replaced = torch.zeros_like(result.converged)
+        if self.settings.fallback == "penalty" and not bool(result.converged.all()):
+            replaced = ~result.converged
+            result = plan_rows_where(replaced, (yield self.solve_request(on_device, preds, u0, d0, fallback=True)), result)
+        self.fell_back = replaced.to(home)  # the rows whose plan is the fallback's
         self.head_decision = self.head_decision.to(home)
         return plan_result_on(result, home), preds.to(home), d0.to(home)
 
@@ -438,6 +462,7 @@ class DiffLaneAgent:
         if self.settings.hold:
             self.held = held_lane_change(self.solves[-1] if self.solves else None, ego.lane_index[2], scene.lane_mask[0])
         self.last_held = self.held
+        self.fell_back = torch.zeros(1, dtype=torch.bool)  # a variant that plans otherwise never falls back
         try:
             step = yield from self.plan_step_requests(env, scene)
         finally:
@@ -459,6 +484,7 @@ class DiffLaneAgent:
                 plan_red_light_out_of_reach=bool(violations["red_light_out_of_reach"][0]),
                 plan_road_edge=bool(violations["road_edge"][0]),
                 within_bounds=bool(within_bounds(result.controls, bounds)[0]),
+                penalty_fallback=bool(self.fell_back[0]),
             )
         )
         valid = scene.neighbor_mask[0].numpy()
@@ -501,6 +527,7 @@ class DiffLaneAgent:
             "convergence_rate": float(np.mean([r.converged for r in solves])),
             "compliance_rate": float(np.mean([r.compliant for r in solves])),
             "solver_failures": float(sum(r.failed for r in solves)),
+            "penalty_fallback_rate": float(np.mean([r.penalty_fallback for r in solves])),
             "plan_collision_rate": float(np.mean([r.plan_collision for r in solves])),
             "plan_red_light_rate": float(np.mean([r.plan_red_light for r in solves])),
             "plan_red_light_out_of_reach_rate": float(np.mean([r.plan_red_light_out_of_reach for r in solves])),

@@ -63,6 +63,10 @@ AGGREGATE_KEYS: dict[str, tuple[str, str]] = {
         "share of executed lane changes whose optimized decision differs from the initial one (episodes with lane changes)",
     ),
     "solver_failures": ("solver_failures", "solves per episode that failed and fell back to braking"),
+    "penalty_fallback_rate": (
+        "penalty_fallback_rate",
+        "share of solves whose constrained plan did not converge and was replaced by the penalty hinges' plan",
+    ),
     # violations of the plans themselves (lanechange.plan_checks)
     "plan_collision_rate": ("plan_collision_rate", "share of solves whose plan overlaps a predicted neighbour's footprint"),
     "plan_red_light_rate": ("plan_red_light_rate", "share of solves whose plan crosses a red stop line ahead"),
@@ -84,6 +88,7 @@ OPTIMIZER_KEYS = (
     "compliance_rate",
     "olc_rate",
     "solver_failures",
+    "penalty_fallback_rate",
     "plan_collision_rate",
     "plan_red_light_rate",
     "plan_red_light_out_of_reach_rate",

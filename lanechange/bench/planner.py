@@ -191,8 +191,28 @@ def _count_torch_calls(fn) -> int:
     return Count.calls
 
 
-def profile_inference(solve_once, repeats: int) -> dict:
-    """Per-solve wall time of each solver stage (ms), the rest of the solve, and the torch calls."""
+TARGETS_MS = {"infer_b1_ms": 5.0, "train_b32_ms": 50.0}
+"""The issue's targets: inference at batch 1 and training at batch 32, per solve."""
+
+
+def bare_call_us(calls: int = 20000) -> float:
+    """Median time (us) of one trivial torch call made from Python (``x.add(1.0)`` on a (1, 50) float32
+    tensor under inference mode), over five loops of ``calls``: the least any torch call costs here."""
+    x = torch.zeros(1, 50)
+    loops = []
+    with torch.inference_mode():
+        for _ in range(5):
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                x.add(1.0)
+            loops.append((time.perf_counter() - t0) / calls * 1e6)
+    return statistics.median(loops)
+
+
+def profile_inference(solve_once, repeats: int, target_ms: float = TARGETS_MS["infer_b1_ms"]) -> dict:
+    """Per-solve wall time of each solver stage (ms), the rest of the solve, and the torch calls: how many,
+    what each costs on average, what a bare call costs here (:func:`bare_call_us`), the time the solve's calls
+    would take if each were bare, and how many bare calls fit in ``target_ms``."""
     totals: dict = collections.defaultdict(float)
     solve_once()
     with _stage_timer(totals):
@@ -204,11 +224,15 @@ def profile_inference(solve_once, repeats: int) -> dict:
     stages["iteration bookkeeping (the rest)"] = round(wall - sum(stages.values()), 3)
     calls = _count_torch_calls(solve_once)
     plain = _median_ms(solve_once, repeats)
+    bare = bare_call_us()
     return {
         "stages_ms": stages,
         "profiled_solve_ms": round(wall, 3),
         "torch_calls_per_solve": calls,
         "us_per_torch_call": round(plain * 1e3 / calls, 2),
+        "us_per_bare_call": round(bare, 2),
+        "calls_as_bare_ms": round(calls * bare / 1e3, 2),
+        "bare_calls_in_target": int(target_ms * 1e3 / bare),
     }
 
 
@@ -360,7 +384,7 @@ def run_here(args, device: torch.device | None = None) -> dict:
             "threads_train": args.threads,
             "threads_infer": args.infer_threads,
             "device": str(device),
-            "targets_ms": {"infer_b1_ms": 5.0, "train_b32_ms": 50.0},
+            "targets_ms": dict(TARGETS_MS),
             **profile,
         }
     finally:

@@ -68,6 +68,19 @@ def plan_rows(result: PlanResult, rows: slice) -> PlanResult:
     return dataclasses.replace(result, **picked, cost_terms={k: v[rows] for k, v in result.cost_terms.items()})
 
 
+def plan_rows_where(mask: torch.Tensor, a: PlanResult, b: PlanResult) -> PlanResult:
+    """The PlanResult of ``a``'s rows where ``mask`` (B,) holds and ``b``'s elsewhere (``b``'s per-term costs
+    and optional fields where only it has them)."""
+    def pick(x, y):
+        if not isinstance(x, torch.Tensor) or not isinstance(y, torch.Tensor):
+            return y
+        return torch.where(mask.reshape(-1, *([1] * (y.dim() - 1))), x, y)
+
+    fields = {f.name: pick(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(b) if f.name != "cost_terms"}
+    costs = {k: pick(a.cost_terms.get(k), v) for k, v in b.cost_terms.items()}
+    return dataclasses.replace(b, **fields, cost_terms=costs)
+
+
 def _stacked(requests: list[SolveRequest]) -> SolveRequest:
     """One request of all the requests' rows, each row with its own steering in effect, each
     request's rows one group of the bounds (``ControlBounds.coupling``: mapped as that request alone)."""

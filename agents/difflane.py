@@ -527,13 +527,14 @@ class DiffLaneAgent:
             "convergence_rate": float(np.mean([r.converged for r in solves])),
             "compliance_rate": float(np.mean([r.compliant for r in solves])),
             "solver_failures": float(sum(r.failed for r in solves)),
-            "penalty_fallback_rate": float(np.mean([r.penalty_fallback for r in solves])),
             "plan_collision_rate": float(np.mean([r.plan_collision for r in solves])),
             "plan_red_light_rate": float(np.mean([r.plan_red_light for r in solves])),
             "plan_red_light_out_of_reach_rate": float(np.mean([r.plan_red_light_out_of_reach for r in solves])),
             "plan_road_edge_rate": float(np.mean([r.plan_road_edge for r in solves])),
             "plan_bound_violation_rate": float(np.mean([not r.within_bounds for r in solves])),
         }
+        if self.settings.fallback != "none":
+            out["penalty_fallback_rate"] = float(np.mean([r.penalty_fallback for r in solves]))
         if starts and self.decides_lane:
             out["olc_rate"] = sum(int(solves[s].alpha_init != solves[s].alpha) for s, _ in starts) / len(starts)
         if all(r.proposed is not None for r in solves):

@@ -65,7 +65,7 @@ AGGREGATE_KEYS: dict[str, tuple[str, str]] = {
     "solver_failures": ("solver_failures", "solves per episode that failed and fell back to braking"),
     "penalty_fallback_rate": (
         "penalty_fallback_rate",
-        "share of solves whose constrained plan did not converge and was replaced by the penalty hinges' plan",
+        "share of solves whose constrained plan did not converge and was replaced by the penalty hinges' plan (agents with the fallback)",
     ),
     # violations of the plans themselves (lanechange.plan_checks)
     "plan_collision_rate": ("plan_collision_rate", "share of solves whose plan overlaps a predicted neighbour's footprint"),

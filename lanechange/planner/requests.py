@@ -71,6 +71,7 @@ def plan_rows(result: PlanResult, rows: slice) -> PlanResult:
 def plan_rows_where(mask: torch.Tensor, a: PlanResult, b: PlanResult) -> PlanResult:
     """The PlanResult of ``a``'s rows where ``mask`` (B,) holds and ``b``'s elsewhere (``b``'s per-term costs
     and optional fields where only it has them)."""
+
     def pick(x, y):
         if not isinstance(x, torch.Tensor) or not isinstance(y, torch.Tensor):
             return y

@@ -63,3 +63,13 @@ def test_a_fallback_without_constraints_or_of_an_unknown_kind_is_refused():
         _agent(fallback="penalty")
     with pytest.raises(ValueError, match="fallback must be one of"):
         _agent(constraints="augmented-lagrangian", fallback="brake")
+
+
+def test_the_fallbacks_share_is_recorded_by_the_agents_with_one():
+    from agents.difflane import SolveRecord
+
+    records = [SolveRecord(1, 0, 0, True, True, False, penalty_fallback=flag) for flag in (True, False, False, False)]
+    with_fallback, without = _agent(constraints="augmented-lagrangian", fallback="penalty"), _agent(constraints="augmented-lagrangian")
+    with_fallback.solves = without.solves = records
+    assert with_fallback.episode_metrics()["penalty_fallback_rate"] == 0.25
+    assert "penalty_fallback_rate" not in without.episode_metrics()

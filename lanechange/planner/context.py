@@ -161,6 +161,7 @@ class PlannerContext:
     nv_pos, nv_vel, nv_mask, nv_length, nv_index: the same for the vehicle approaching from behind
                                  (slot 1 is always masked: only adjacent lanes have one)
     obs_pos         (B, N, T, 2) every neighbour's predicted position (collision hinge)
+    obs_heading     (B, N, T)    every neighbour's predicted heading (the constraints' footprints)
     obs_size        (B, N, 2)    length, width
     obs_mask        (B, N)       bool
     obs_side        (B, N)       +1 / -1: the neighbour is in the ego's path now (laterally within
@@ -190,6 +191,7 @@ class PlannerContext:
     nv_length: torch.Tensor
     nv_index: torch.Tensor
     obs_pos: torch.Tensor
+    obs_heading: torch.Tensor
     obs_size: torch.Tensor
     obs_mask: torch.Tensor
     obs_side: torch.Tensor
@@ -303,6 +305,7 @@ class PlannerContext:
             nv_length=nv_len,
             nv_index=nv_idx,
             obs_pos=predictions[..., :2],
+            obs_heading=predictions[..., 2],
             obs_size=scene.neighbor_size,
             obs_mask=present,
             obs_side=obs_side,

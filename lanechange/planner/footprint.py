@@ -1,4 +1,4 @@
-"""A vehicle's footprint, an oriented box, and its corners."""
+"""A vehicle's footprint, an oriented box: its corners, and the axis-aligned box that bounds it."""
 
 from __future__ import annotations
 
@@ -18,3 +18,11 @@ def box_corners(pose: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
     x = pose[..., 0, None] + lon * c[..., None] - lat * s[..., None]
     y = pose[..., 1, None] + lon * s[..., None] + lat * c[..., None]
     return torch.stack((x, y), -1)
+
+
+def bounding_half_sides(heading: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+    """(..., 2) the half-sides along x and y of the axis-aligned box that bounds a footprint of
+    half-length and half-width ``half`` (..., 2) turned by ``heading`` (...)."""
+    cos, sin = torch.cos(heading).abs(), torch.sin(heading).abs()
+    hl, hw = half[..., 0], half[..., 1]
+    return torch.stack((hl * cos + hw * sin, hl * sin + hw * cos), -1)

@@ -29,7 +29,11 @@ Variants (the paper's ablations and baselines share this loop):
                          learned soft weights kept (the rows of the paper's Table V)
     constraints="augmented-lagrangian"  not in the paper (its future work): collision, red light and
                          road edge as hard constraints by augmented Lagrangian instead of soft
-                         hinges (lanechange.planner.augmented_lagrangian; registered as ``difflane-al``)
+                         hinges (lanechange.planner.augmented_lagrangian; registered as ``difflane-al``,
+                         with the fallback below)
+    fallback="penalty"   with constraints="augmented-lagrangian": a step whose constrained solve does not
+                         converge (no plan met the constraints, or the rounds ran out) is solved again with
+                         the penalty hinges and that plan is used (``penalty_fallback_rate``)
     replan_every=N       not in the paper: a solve every N policy steps, its planned controls executed one
                          per step in between (1, the default: a solve at every step); a test of how much
                          the re-planning at 10 Hz hides prediction errors (docs/experiments.md)

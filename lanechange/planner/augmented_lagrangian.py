@@ -34,12 +34,14 @@ those terms are their augmented-Lagrangian costs at the final multipliers (what
 multipliers and penalty).
 
 What the constraints do not cover, by the terms' design: a vehicle behind the ego in its path now
-is not in the collision constraint (it follows the ego and brakes for it); the collision ellipse is
-around the centres, along the ego frame's axes, so a plan that satisfies it can still overlap a
-predicted footprint when either box is turned; and a red line out of braking reach cannot be kept
-(:mod:`lanechange.plan_checks` counts all three, the last as ``plan_red_light_out_of_reach_rate``).
-The road-edge constraint is on the ego's corners, as the checks test them. The reasons and the
-measurements: docs/design-notes.md.
+is not in the collision constraint (it follows the ego and brakes for it), and a red line out of
+braking reach cannot be kept (:mod:`lanechange.plan_checks` counts both, the last as
+``plan_red_light_out_of_reach_rate``). The collision constraint is on an ellipse that holds the two
+footprints apart at the ego's heading and the neighbour's predicted one, and the road-edge
+constraint is on the ego's corners, as the checks test them. Where no plan meets the constraints
+the multipliers and the penalty grow round by round and the plan is no compromise between them
+(agents.difflane's ``fallback`` plans such a step with the penalty hinges instead). The reasons and
+the measurements: docs/design-notes.md.
 """
 
 from __future__ import annotations

@@ -149,12 +149,13 @@ def test_a_solve_records_plan_flags_by_the_checks_names():
 
 
 def test_flagged_shows_only_the_steps_whose_plan_a_check_flags_with_each_overlap():
-    # tuning seed 5003 of mixed: the first plans of difflane-al pass a queue whose predicted headings are turned
+    # tuning seed 5021 of mixed: difflane's plan at step 3 overlaps a neighbour predicted turned beside it,
+    # its next plans leave the road
     out = io.StringIO()
     with redirect_stdout(out):
-        assert trace.main(["--agent", "difflane-al", "--seed", "5003", "--to-step", "6", "--flagged", "--json"]) == 0
+        assert trace.main(["--agent", "difflane", "--seed", "5021", "--to-step", "5", "--flagged", "--json"]) == 0
     rows = [json.loads(line) for line in out.getvalue().splitlines()]
-    assert rows and all(r["flags"] for r in rows)
+    assert rows and all(r["flags"] for r in rows) and any(r.get("overlaps") for r in rows)
     for r in rows:
         assert ("overlap" in r["flags"]) == bool(r.get("overlaps"))
         assert all(1 <= o["step"] <= 50 and -math.pi / 2 <= o["turned"] < math.pi / 2 for o in r.get("overlaps", []))

@@ -466,7 +466,7 @@ class DiffLaneAgent:
         if self.settings.hold:
             self.held = held_lane_change(self.solves[-1] if self.solves else None, ego.lane_index[2], scene.lane_mask[0])
         self.last_held = self.held
-        self.fell_back = torch.zeros(1, dtype=torch.bool)  # a variant that plans otherwise never falls back
+        self.fell_back = torch.zeros(1, dtype=torch.bool, device=scene.ego_state.device)  # a variant that plans otherwise never falls back
         try:
             step = yield from self.plan_step_requests(env, scene)
         finally:

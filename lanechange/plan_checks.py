@@ -75,8 +75,8 @@ def planned_overlaps(
 
 def overlap_details(scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor) -> list[list[dict]]:
     """Per plan, one entry per neighbour whose predicted footprint the plan overlaps: its ``slot``, the first
-    overlapping ``step`` (1 = the first planned state), the ``offset`` (m, x forward, y left in the ego frame) of
-    its predicted centre from the planned ego's there, its predicted heading against the planned ego's there
+    overlapping ``step`` (1 = the first planned state), the ``offset`` (m, in the scene's frame: x forward, y left)
+    of its predicted centre from the planned ego's there, its predicted heading against the planned ego's there
     (``turned``, rad in [-pi/2, pi/2): a box turned by pi is the same box) and its ``speed`` now (m/s)."""
     hit = planned_overlaps(scene, trajectory, predictions)
     first = torch.where(hit.any(-1), hit.int().argmax(-1), -1)  # (B, N) the first overlapping step, -1: none

@@ -4,8 +4,8 @@ The paper's hard terms are soft hinges of a fixed weight (200): a large enough g
 comfort buys a violation. Here three of them are inequality constraints ``c(x(t)) <= 0`` per step,
 each in metres:
 
-* ``collision``: ``(L_x / 2) (1 - rho^2)`` of the nearest interacting agent (the collision hinge's
-  ellipse, :mod:`lanechange.planner.terms.collision`);
+* ``collision``: ``(L_x / 2) (1 - rho^2)`` of the nearest interacting agent, on an ellipse that holds
+  the two footprints apart as they turn (:mod:`lanechange.planner.terms.collision`);
 * ``red_light``: the point where the ego would stop braking at ``red_decel`` beyond the stop target
   (:mod:`lanechange.planner.terms.red_light`), where the light is red;
 * ``road_edge``: the ego's outermost corner beyond the outer edge of the outermost lane

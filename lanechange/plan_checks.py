@@ -26,12 +26,10 @@ agents.difflane.DiffLaneAgent.episode_metrics).
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 from lanechange.planner.context import lateral_offsets
-from lanechange.planner.footprint import box_corners
+from lanechange.planner.footprint import box_corners, box_turn
 from lanechange.scene import Scene
 
 VIOLATIONS = ("collision", "red_light", "road_edge")
@@ -86,14 +84,14 @@ def overlap_details(scene: Scene, trajectory: torch.Tensor, predictions: torch.T
         rows = []
         for n in torch.nonzero(first[b] >= 0).flatten().tolist():
             t = int(first[b, n])
-            turned = float(predictions[b, n, t, 2] - trajectory[b, t, 2])
+            turned = float(box_turn((predictions[b, n, t, 2] - trajectory[b, t, 2]).double()))
             offset = predictions[b, n, t, :2] - trajectory[b, t, :2]
             rows.append(
                 {
                     "slot": n,
                     "step": t + 1,
                     "offset": [round(float(v), 3) for v in offset],
-                    "turned": round((turned + math.pi / 2) % math.pi - math.pi / 2, 3),
+                    "turned": round(turned, 3),
                     "speed": round(float(speed[b, n]), 2),
                 }
             )

@@ -2,21 +2,24 @@
 
 Per sample of a dataset with ground-truth futures, the errors of two predictions of the same
 neighbours, each averaged over the sample's neighbours: ADE (the mean displacement over a
-neighbour's valid future steps), FDE (the displacement at its last valid step) and x bias (the
+neighbour's valid future steps), FDE (the displacement at its last valid step), x bias (the
 signed longitudinal error at that step, predicted minus true in the ego frame: negative where the
-prediction ends behind the vehicle, i.e. too slow). The two predictions:
+prediction ends behind the vehicle, i.e. too slow) and heading (the mean over the valid steps of how
+far the predicted footprint is turned against the true one, in rad, modulo pi: the footprints the
+plan checks and the hard collision constraint use). The two predictions:
 
 * ``predicted``: the futures the agent hands its planner (difflane: the predictor's most likely
   future, anchored; the constant-velocity variant: constant velocity);
 * ``cv``: constant velocity from the neighbours' current states (lanechange.scene), the
   ``difflane-cv-prediction`` ablation's;
 
-and the paired difference ``predicted - cv``, sample by sample. Two groups of neighbours:
+and the paired difference ``predicted - cv``, sample by sample. Three groups of neighbours:
 
 * ``all``: every present neighbour with a ground-truth future;
 * ``lane``: the vehicles the planner's lane terms read (lanechange.planner.context): each lane's
   leading vehicle within reach and the vehicle approaching from behind in each adjacent lane,
-  picked on the sample's scene (dipp's plan sees the expert's lane only; its group is the same).
+  picked on the sample's scene (dipp's plan sees the expert's lane only; its group is the same);
+* ``slow``: every present neighbour moving slower than ``SLOW_SPEED`` now.
 
 A sample without a neighbour of a group has no value for that group (NaN, left out of the means).
 :func:`prediction_results` aggregates them with bootstrap intervals; :func:`prediction_report_lines`
@@ -34,14 +37,17 @@ from lanechange.metrics import summary
 from lanechange.model.losses import agent_ade, agent_fde
 from lanechange.paired import difference_cell, paired_difference
 from lanechange.planner.context import PlannerContext
+from lanechange.planner.footprint import box_turn
 from lanechange.report import format_cell
 from lanechange.scene import Scene, constant_velocity_prediction
 
+SLOW_SPEED = 2.0  # m/s
 GROUPS = {
     "all": "every present neighbour with a ground-truth future",
     "lane": "the planner's lane vehicles: each lane's leader within reach, the vehicle approaching from behind in each adjacent lane",
+    "slow": f"every present neighbour moving slower than {SLOW_SPEED:g} m/s now",
 }
-ERRORS = ("ade", "fde", "x_bias")
+ERRORS = ("ade", "fde", "x_bias", "heading")
 
 
 def lane_vehicles(ctx: PlannerContext, neighbours: int) -> torch.Tensor:
@@ -55,19 +61,25 @@ def lane_vehicles(ctx: PlannerContext, neighbours: int) -> torch.Tensor:
 
 
 def sample_errors(predictions: torch.Tensor, scene: Scene, select: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Per sample (B,): ``ade``, ``fde`` and ``x_bias`` of ``predictions`` (B, N, T, >=2) against the scene's
-    neighbour futures, averaged over the neighbours in ``select`` (B, N) that have a valid future
-    step within T; NaN where there is none."""
+    """Per sample (B,): ``ade``, ``fde``, ``x_bias`` and ``heading`` of ``predictions`` (B, N, T, 3) against the
+    scene's neighbour futures, averaged over the neighbours in ``select`` (B, N) that have a valid
+    future step within T; NaN where there is none."""
     steps = min(predictions.shape[2], scene.neighbor_future.shape[2])
-    truth = scene.neighbor_future[:, :, :steps, :2].to(predictions.dtype)
+    truth = scene.neighbor_future[:, :, :steps, :3].to(predictions.dtype)
     valid = scene.neighbor_future_mask[:, :, :steps] & scene.neighbor_mask[..., None]
-    diff = predictions[:, :, :steps, :2] - truth
+    diff = predictions[:, :, :steps, :2] - truth[..., :2]
+    turned = box_turn(predictions[:, :, :steps, 2] - truth[..., 2]).abs()
     err = torch.linalg.vector_norm(diff, dim=-1)  # (B, N, T)
     mask = valid.to(err.dtype)
     counted = (select & valid.any(-1)).to(err.dtype)  # (B, N)
     n = counted.sum(-1)
     out = {}
-    per_agent_errors = {"ade": agent_ade(err, mask), "fde": agent_fde(err, mask), "x_bias": agent_fde(diff[..., 0], mask)}
+    per_agent_errors = {
+        "ade": agent_ade(err, mask),
+        "fde": agent_fde(err, mask),
+        "x_bias": agent_fde(diff[..., 0], mask),
+        "heading": agent_ade(turned, mask),
+    }
     for name, per_agent in per_agent_errors.items():
         total = (per_agent * counted).sum(-1)
         out[name] = torch.where(n > 0, total / n.clamp(min=1.0), torch.full_like(total, float("nan")))
@@ -83,7 +95,8 @@ def prediction_errors(predictions: torch.Tensor, scene: Scene) -> dict[str, torc
     predictions = predictions.to(scene.ego_history.device, scene.ego_history.dtype)
     ctx = PlannerContext.from_scene(scene, predictions[..., :3])
     everyone = scene.neighbor_mask
-    groups = {"all": everyone, "lane": lane_vehicles(ctx, everyone.shape[1]) & everyone}
+    slow = torch.linalg.vector_norm(scene.neighbor_history[:, :, -1, 3:5], dim=-1) < SLOW_SPEED
+    groups = {"all": everyone, "lane": lane_vehicles(ctx, everyone.shape[1]) & everyone, "slow": slow & everyone}
     cv = constant_velocity_prediction(scene, steps=predictions.shape[2])
     out: dict[str, torch.Tensor] = {}
     for group, select in groups.items():
@@ -136,11 +149,14 @@ def prediction_report_lines(results: dict[str, Any]) -> list[str]:
         "and of constant velocity from the same current states; the difference (the agent's minus constant "
         "velocity's; negative: the agent's are closer) is paired sample by sample, **bold** with † where its 95% "
         "interval excludes 0. x bias: the signed longitudinal error at the last valid step (predicted minus true; "
-        "negative: the prediction ends behind the vehicle). Neighbours: " + "; ".join(f"`{k}` {v}" for k, v in GROUPS.items()) + ".",
+        "negative: the prediction ends behind the vehicle). Heading (rad): how far the predicted footprint is turned "
+        "against the true one, modulo pi, averaged over the valid steps. Neighbours: "
+        + "; ".join(f"`{k}` {v}" for k, v in GROUPS.items())
+        + ".",
         "",
         "| agent | neighbours | samples | ADE | constant-velocity ADE | ADE difference | FDE | constant-velocity FDE | FDE difference "
-        "| x bias | constant-velocity x bias | x bias difference |",
-        "|---" * 12 + "|",
+        "| x bias | constant-velocity x bias | x bias difference | heading | constant-velocity heading | heading difference |",
+        "|---" * 15 + "|",
     ]
     for name, p in agents.items():
         for group in GROUPS:

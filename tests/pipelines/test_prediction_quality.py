@@ -10,7 +10,7 @@ from agents.dipp import DIPPAgent
 from agents.imitation import ILAgent
 from lanechange import openloop
 from lanechange.data import SceneDataset
-from lanechange.prediction_quality import prediction_errors, prediction_report_lines, prediction_results
+from lanechange.prediction_quality import ERRORS, GROUPS, prediction_errors, prediction_report_lines, prediction_results
 from lanechange.scene import constant_velocity_prediction, make_straight_scene
 
 SHIPPED = ROOT / "models" / "difflane-small.pt"
@@ -72,8 +72,24 @@ def test_a_sample_without_lane_vehicles_has_no_lane_value_and_is_left_out():
     assert out["lane_ade"] is None and out["all_ade"]["predicted"]["n"] == 1
 
 
+def test_heading_error_is_the_footprints_turn_modulo_pi_and_the_slow_group_is_the_slow_neighbours():
+    scene = scene_with_futures([(25.0, 0.0, 0.0), (-12.0, 4.0, 24.0), (40.0, -4.0, 1.5)])  # stopped, moving, slow
+    cv = constant_velocity_prediction(scene, steps=50)
+    turned = cv.clone()
+    turned[0, 0, :, 2] += 0.3
+    turned[0, 1, :, 2] += math.pi  # the same footprint
+    turned[0, 2, :, 2] -= math.pi - 0.1  # turned by +0.1 modulo pi
+    e = prediction_errors(turned, scene)
+    assert float(e["cv_all_heading"]) == 0.0 and float(e["cv_slow_heading"]) == 0.0
+    assert math.isclose(float(e["predicted_all_heading"]), (0.3 + 0.0 + 0.1) / 3, abs_tol=1e-5)
+    assert math.isclose(float(e["predicted_slow_heading"]), (0.3 + 0.1) / 2, abs_tol=1e-5)  # the moving one is not slow
+    assert float(e["predicted_all_ade"]) == 0.0  # a turn moves no centre
+    fast = scene_with_futures([(25.0, 0.0, 20.0)])
+    assert math.isnan(float(prediction_errors(constant_velocity_prediction(fast, steps=50), fast)["cv_slow_heading"]))
+
+
 def test_paired_difference_is_predicted_minus_constant_velocity_over_the_same_samples():
-    per_sample = {f"{s}_{g}_{m}": [] for s in ("predicted", "cv") for g in ("all", "lane") for m in ("ade", "fde", "x_bias")}
+    per_sample = {f"{s}_{g}_{m}": [] for s in ("predicted", "cv") for g in GROUPS for m in ERRORS}
     for k in per_sample:
         per_sample[k] = [1.0, 2.0, 3.0, float("nan")] if k.startswith("predicted") else [2.0, 2.5, 4.0, 1.0]
     out = prediction_results(per_sample)["all_ade"]
@@ -108,12 +124,10 @@ def test_open_loop_scores_the_predictions_each_agent_hands_its_planner(tiny_data
     assert results["difflane"]["decision"]["predicted"]["expert_alpha"]["n"] == 6  # the decision scores are kept
     lines = prediction_report_lines(results)
     assert "## Predictions against constant velocity" in lines
-    assert sum(line.startswith("| difflane |") for line in lines) == 2 and not any(line.startswith("| il |") for line in lines)
+    assert sum(line.startswith("| difflane |") for line in lines) == len(GROUPS) and not any(line.startswith("| il |") for line in lines)
 
 
 def test_agents_with_the_same_futures_share_their_rows_of_the_report():
-    from lanechange.prediction_quality import ERRORS, GROUPS
-
     def entry(offset):
         values = {}
         for group in GROUPS:

@@ -37,6 +37,10 @@ Variants (the paper's ablations and baselines share this loop):
     replan_every=N       not in the paper: a solve every N policy steps, its planned controls executed one
                          per step in between (1, the default: a solve at every step); a test of how much
                          the re-planning at 10 Hz hides prediction errors (docs/experiments.md)
+    neighbor_headings="turn-bounded"  not in the paper: the neighbours' predicted headings turn at most
+                         ``lanechange.headings.MAX_CURVATURE`` per metre of their predicted paths (the
+                         predictor's own follow each step's direction, which for a slow vehicle can
+                         point anywhere); read by the hard collision constraint and the plan checks
     stop_beaten_starts=True  not in the paper: a lane start stops once another has converged at a lower
                          cost than its current one (faster; it can change the winner: docs/performance.md)
     execute="track"      not in the paper: instead of the first planned control, pure pursuit of the
@@ -97,6 +101,7 @@ COMPLIANCE_TOL_SUM = 0.01
 EXECUTE_MODES = ("first-control", "track")
 START_MODES = ("lanes", "predicted")
 FALLBACK_MODES = ("none", "penalty")
+NEIGHBOR_HEADING_MODES = ("predicted", "turn-bounded")
 TRACK_LOOKAHEAD_S = 1.5  # pure pursuit of the planned path at this preview time...
 TRACK_MIN_LOOKAHEAD_M = 10.0  # ...but at least this far ahead
 TRACK_SPEED_S = 0.5  # acceleration: reach the planned speed at this preview time
@@ -151,6 +156,10 @@ class DiffLaneSettings:
     """constraints="augmented-lagrangian": "penalty" solves a plan whose constrained solve did not converge
     (its constraints not met within ``al_tol``, or its rounds run out) again with the penalty hinges and
     uses that plan; "none" keeps the constrained plan."""
+    neighbor_headings: str = "predicted"
+    """The neighbours' headings the planner and the plan checks read: "predicted" (the predictor's, the
+    direction of each predicted step) or "turn-bounded" (along the same predicted paths, turning at most
+    ``lanechange.headings.MAX_CURVATURE`` per metre travelled: :func:`lanechange.headings.turn_bounded_headings`)."""
 
     def solver(self, bounds: ControlBounds | None = None) -> SolverSettings:
         """The solver's settings: inference, with this agent's beta and iterations where given, and the
@@ -270,6 +279,7 @@ class DiffLaneAgent:
         replan_every: int = DEFAULT_SETTINGS.replan_every,
         stop_beaten_starts: bool = DEFAULT_SETTINGS.stop_beaten_starts,
         fallback: str = DEFAULT_SETTINGS.fallback,
+        neighbor_headings: str = DEFAULT_SETTINGS.neighbor_headings,
         name: str | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
@@ -304,6 +314,8 @@ class DiffLaneAgent:
             raise ValueError(f"fallback must be one of {FALLBACK_MODES}, got {fallback!r}")
         if fallback != "none" and constraints != "augmented-lagrangian":
             raise ValueError(f"fallback={fallback!r} replaces unconverged constrained plans; it needs constraints='augmented-lagrangian'")
+        if neighbor_headings not in NEIGHBOR_HEADING_MODES:
+            raise ValueError(f"neighbor_headings must be one of {NEIGHBOR_HEADING_MODES}, got {neighbor_headings!r}")
         if headway_s:
             self.weights.geometry = dataclasses.replace(self.weights.geometry, headway_s=float(headway_s))
         self.device = torch.device(device)
@@ -321,6 +333,7 @@ class DiffLaneAgent:
             replan_every=replan_every,
             stop_beaten_starts=stop_beaten_starts,
             fallback=fallback,
+            neighbor_headings=neighbor_headings,
         )
         self.settings.solver().validated()  # an unknown constraints mode is refused here
         self.iterations, self.beta, self.execute, self.starts = iterations, beta, execute, starts
@@ -363,8 +376,9 @@ class DiffLaneAgent:
     def from_most_likely(self, scene, ml: MostLikely):
         """(neighbour predictions, initial controls, initial decision) from the predictor's most
         likely future ``ml`` on ``scene``, with this variant's changes (anchoring, constant
-        velocity, zeroed inits). Keeps the decision head's own proposal, (B,) in {-1, 0, 1} before
-        those changes, in ``self.head_decision``."""
+        velocity, turn-bounded headings, zeroed inits). Keeps the decision head's own proposal, (B,)
+        in {-1, 0, 1} before those changes, in ``self.head_decision``."""
+        from lanechange.headings import turn_bounded_headings
         from lanechange.planner import decision_from_b
         from lanechange.scene import anchor_predictions, constant_velocity_prediction
 
@@ -374,6 +388,10 @@ class DiffLaneAgent:
             preds = constant_velocity_prediction(scene, steps=preds.shape[2])
         else:
             preds = anchor_predictions(scene, preds)
+        if self.settings.neighbor_headings == "turn-bounded":
+            now = scene.neighbor_history[:, :, -1]
+            headings = turn_bounded_headings(preds[..., :2], now[..., :2], now[..., 2])
+            preds = torch.cat((preds[..., :2], headings[..., None], preds[..., 3:]), -1)
         if not self.action_init:
             u0 = torch.zeros_like(u0)
         if not self.decision_init:

@@ -28,8 +28,9 @@ from __future__ import annotations
 
 import torch
 
+from lanechange.headings import box_turn
 from lanechange.planner.context import lateral_offsets
-from lanechange.planner.footprint import box_corners, box_turn
+from lanechange.planner.footprint import box_corners
 from lanechange.scene import Scene
 
 VIOLATIONS = ("collision", "red_light", "road_edge")

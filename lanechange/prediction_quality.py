@@ -33,11 +33,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from lanechange.headings import box_turn
 from lanechange.metrics import summary
 from lanechange.model.losses import agent_ade, agent_fde
 from lanechange.paired import difference_cell, paired_difference
 from lanechange.planner.context import PlannerContext
-from lanechange.planner.footprint import box_turn
 from lanechange.report import format_cell
 from lanechange.scene import Scene, constant_velocity_prediction
 

@@ -1,9 +1,6 @@
-"""A vehicle's footprint, an oriented box: its corners, the axis-aligned box that bounds it, and the
-angle between two footprints' axes."""
+"""A vehicle's footprint, an oriented box: its corners, and the axis-aligned box that bounds it."""
 
 from __future__ import annotations
-
-import math
 
 import torch
 
@@ -29,9 +26,3 @@ def bounding_half_sides(heading: torch.Tensor, half: torch.Tensor) -> torch.Tens
     cos, sin = torch.cos(heading).abs(), torch.sin(heading).abs()
     hl, hw = half[..., 0], half[..., 1]
     return torch.stack((hl * cos + hw * sin, hl * sin + hw * cos), -1)
-
-
-def box_turn(delta: torch.Tensor) -> torch.Tensor:
-    """The heading difference ``delta`` (rad) wrapped to [-pi/2, pi/2): how far one footprint is turned
-    against another (a box turned by pi is the same box)."""
-    return torch.remainder(delta + math.pi / 2, math.pi) - math.pi / 2

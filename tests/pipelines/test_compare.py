@@ -13,6 +13,7 @@ from tiny_runs import QUICK_TRAIN_ARGS as QUICK
 
 from lanechange import compare, harness, train
 from lanechange.cli import UsageError
+from lanechange.prediction_quality import GROUPS
 from lanechange.recipes import RECIPES
 from lanechange.report import HIGHER, LOWER, best_rows, render_table
 
@@ -138,7 +139,7 @@ def test_tables_contain_every_row_and_bold_marks_the_best_cell(report):
     assert set(doc["open_loop"]["results"]["difflane"]["aggregate"]) >= {"plan_err_1s", "plan_err_5s", "collision_rate"}
     predictions = [r for r in _table(md, "Predictions against constant velocity") if r[0] != "agent"]
     assert sorted({r[0] for r in predictions}) == ["difflane", "dipp", "il-opt"]  # il's own plan reads no predictions
-    assert {r[1] for r in predictions} == {"all", "lane"}
+    assert {r[1] for r in predictions} == set(GROUPS)
     table4 = _table(md, "Table IV")
     assert {r[0] for r in table4} == {"dipp", "difflane", "il-opt"}
     table5 = _table(md, "Table V")  # the w_eq row, equal to difflane by construction, is not run but shown with the reason

@@ -5,9 +5,9 @@
 One row per policy step (0.1 s): the ego's lane, speed and gap to its leader (the env's info), the
 decision head's proposal (its argmax), the decision the solve started from (the proposal, unless a
 variant replaced it: lane keeping, a held lane change) with its probability, and the executed
-decision (-1 left, 0 keep, +1 right), whether the solve converged and in how many iterations, for an
-agent with a penalty fallback (difflane-al) whether the executed plan is the fallback's, and whether
-the ego crashed; for an agent with one start per lane (difflane), each lane start's final
+decision (-1 left, 0 keep, +1 right), whether the solve converged and in how many iterations (the
+executed plan's solve), for an agent with a penalty fallback (difflane-al) whether the executed plan
+is the fallback's, and whether the ego crashed; for an agent with one start per lane (difflane), each lane start's final
 cost and the decision it ended with ("starts": "-1: 455.6 > 0" is the left lane's start, which
 ended keeping the lane; the cheapest start wins); and where the plan overlaps a neighbour's predicted
 footprint (lanechange.plan_checks), each such neighbour ("n2 at 26: -0.2, -2.4 m, turned +0.24" is slot 2,

@@ -33,8 +33,7 @@ Variants (the paper's ablations and baselines share this loop):
                          with the fallback below)
     fallback="penalty"   with constraints="augmented-lagrangian": a step whose constrained solve does not
                          converge (no plan met the constraints, or the rounds ran out) is solved again with
-                         the penalty hinges and that plan is used (``penalty_fallback_rate``);
-                         "penalty-no-acceleration": the same, the fallback's plan never speeding up
+                         the penalty hinges and that plan is used (``penalty_fallback_rate``)
     replan_every=N       not in the paper: a solve every N policy steps, its planned controls executed one
                          per step in between (1, the default: a solve at every step); a test of how much
                          the re-planning at 10 Hz hides prediction errors (docs/experiments.md)
@@ -101,7 +100,7 @@ COMPLIANCE_TOL_SUM = 0.01
 
 EXECUTE_MODES = ("first-control", "track")
 START_MODES = ("lanes", "predicted")
-FALLBACK_MODES = ("none", "penalty", "penalty-no-acceleration")
+FALLBACK_MODES = ("none", "penalty")
 NEIGHBOR_HEADING_MODES = ("predicted", "turn-bounded")
 TRACK_LOOKAHEAD_S = 1.5  # pure pursuit of the planned path at this preview time...
 TRACK_MIN_LOOKAHEAD_M = 10.0  # ...but at least this far ahead
@@ -156,8 +155,7 @@ class DiffLaneSettings:
     fallback: str = "none"
     """constraints="augmented-lagrangian": "penalty" solves a plan whose constrained solve did not converge
     (its constraints not met within ``al_tol``, or its rounds run out) again with the penalty hinges and
-    uses that plan; "penalty-no-acceleration" does the same within an acceleration bound of 0 (the
-    fallback's plan may brake or hold its speed, never speed up); "none" keeps the constrained plan."""
+    uses that plan; "none" keeps the constrained plan."""
     neighbor_headings: str = "predicted"
     """The neighbours' headings the planner and the plan checks read: "predicted" (the predictor's, the
     direction of each predicted step) or "turn-bounded" (along the same predicted paths, turning at most
@@ -174,16 +172,8 @@ class DiffLaneSettings:
         return SolverSettings.inference(**changes, constraints=self.constraints, stop_beaten_starts=self.stop_beaten_starts)
 
     def fallback_solver(self, bounds: ControlBounds | None = None) -> SolverSettings:
-        """The settings of the fallback solve: :meth:`solver`'s with the penalty hinges (and for
-        "penalty-no-acceleration", the highest acceleration 0)."""
-        settings = dataclasses.replace(self.solver(bounds), constraints="penalty")
-        if self.fallback == "penalty-no-acceleration":
-            from lanechange.planner import ControlBounds
-
-            box = settings.bounds or ControlBounds()
-            box = dataclasses.replace(box, acceleration=(box.acceleration[0], min(box.acceleration[1], 0.0)))
-            settings = dataclasses.replace(settings, bounds=box)
-        return settings
+        """The settings of the fallback solve: :meth:`solver`'s with the penalty hinges."""
+        return dataclasses.replace(self.solver(bounds), constraints="penalty")
 
     def record(self) -> dict:
         """These settings and the solver's they give, as a JSON-ready dict."""
@@ -437,7 +427,7 @@ class DiffLaneAgent:
         preds, u0, d0 = yield from self.predict_requests(on_device)
         result = yield self.solve_request(on_device, preds, u0, d0)
         replaced = torch.zeros_like(result.converged)
-        if self.settings.fallback != "none" and not bool(result.converged.all()):
+        if self.settings.fallback == "penalty" and not bool(result.converged.all()):
             replaced = ~result.converged
             result = plan_rows_where(replaced, (yield self.solve_request(on_device, preds, u0, d0, fallback=True)), result)
         self.fell_back = replaced.to(home)  # the rows whose plan is the fallback's

@@ -73,23 +73,3 @@ def test_the_fallbacks_share_is_recorded_by_the_agents_with_one():
     with_fallback.solves = without.solves = records
     assert with_fallback.episode_metrics()["penalty_fallback_rate"] == 0.25
     assert "penalty_fallback_rate" not in without.episode_metrics()
-
-
-def test_the_no_acceleration_fallback_plans_with_the_penalty_hinges_and_never_speeds_up():
-    # a free road: the constrained plan is kept; a stopped car 12 m ahead in the only lane at 20 m/s: no
-    # plan stops short of it, and the fallback's penalty plan is made within an acceleration bound of 0
-    scenes = Scene.stack(
-        [
-            make_straight_scene(20.0, neighbors=[(60.0, 0.0, 20.0)]),
-            make_straight_scene(20.0, neighbors=[(12.0, 0.0, 0.0)], lanes_available=(False, True, False)),
-        ]
-    )
-    agent = _agent(constraints="augmented-lagrangian", fallback="penalty-no-acceleration")
-    got = agent.plan(scenes)[0]
-    assert agent.fell_back.tolist() == [False, True]
-    assert torch.equal(got.controls[0], _agent(constraints="augmented-lagrangian").plan(scenes)[0].controls[0])
-    assert float(got.controls[1, :, 0].max()) <= 0.0  # the fallback's plan never speeds up
-    settings = agent.settings.fallback_solver()
-    assert settings.constraints == "penalty" and settings.bounds.acceleration == (-6.0, 0.0)
-    assert settings.bounds.steering == agent.settings.solver().bounds.steering
-    assert agent.episode_metrics() == {} and agent.settings.record()["fallback"] == "penalty-no-acceleration"

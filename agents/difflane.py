@@ -100,7 +100,7 @@ COMPLIANCE_TOL_SUM = 0.01
 
 EXECUTE_MODES = ("first-control", "track")
 START_MODES = ("lanes", "predicted")
-FALLBACK_MODES = ("none", "penalty", "previous-plan")
+FALLBACK_MODES = ("none", "penalty")
 NEIGHBOR_HEADING_MODES = ("predicted", "turn-bounded")
 TRACK_LOOKAHEAD_S = 1.5  # pure pursuit of the planned path at this preview time...
 TRACK_MIN_LOOKAHEAD_M = 10.0  # ...but at least this far ahead
@@ -353,7 +353,6 @@ class DiffLaneAgent:
         self.held: int | None = None  # the lane change this step starts from (settings.hold), else None
         self.last_held: int | None = None  # the one the last act started from
         self.planned: list[tuple[float, float]] = []  # the last plan's controls not yet executed (settings.replan_every)
-        self.feasible_tail: torch.Tensor | None = None  # (k, 2) the last converged plan's controls not yet executed
         config = getattr(getattr(env, "unwrapped", None), "config", None)
         ranged = isinstance(config, dict) and "acceleration_range" in config and "steering_range" in config
         self.env_bounds = ControlBounds.from_env_config(config) if ranged else ControlBounds()
@@ -428,16 +427,9 @@ class DiffLaneAgent:
         preds, u0, d0 = yield from self.predict_requests(on_device)
         result = yield self.solve_request(on_device, preds, u0, d0)
         replaced = torch.zeros_like(result.converged)
-        if self.settings.fallback != "none" and not bool(result.converged.all()):
+        if self.settings.fallback == "penalty" and not bool(result.converged.all()):
             replaced = ~result.converged
-            tail = self.feasible_tail if result.converged.shape[0] == 1 else None
-            if self.settings.fallback == "previous-plan" and tail is not None:
-                from lanechange.dynamics import rollout
-
-                controls = torch.cat((tail, tail[-1:].expand(result.controls.shape[1] - tail.shape[0], 2)))[None]
-                result = dataclasses.replace(result, controls=controls, trajectory=rollout(on_device.ego_state, controls))
-            else:
-                result = plan_rows_where(replaced, (yield self.solve_request(on_device, preds, u0, d0, fallback=True)), result)
+            result = plan_rows_where(replaced, (yield self.solve_request(on_device, preds, u0, d0, fallback=True)), result)
         self.fell_back = replaced.to(home)  # the rows whose plan is the fallback's
         self.head_decision = self.head_decision.to(home)
         return plan_result_on(result, home), preds.to(home), d0.to(home)
@@ -499,9 +491,6 @@ class DiffLaneAgent:
             bounds, self.bounds, self.held = self.bounds, self.env_bounds, None
         result, preds, d0, alpha = step.result, step.predictions, step.decision_init, step.alpha
         failed = bool(result.failed[0]) or not bool(torch.isfinite(result.controls).all())
-        if self.settings.fallback == "previous-plan":  # the executed plan's rest, while it comes from a converged one
-            kept = self.feasible_tail if bool(self.fell_back[0]) else result.controls[0]
-            self.feasible_tail = kept[1:] if kept is not None and kept.shape[0] > 1 and not failed else None
         violations = plan_violations(scene, result.trajectory, preds, max_braking=-bounds.acceleration[0])
         self.solves.append(
             SolveRecord(

@@ -79,7 +79,7 @@ def overlap_details(scene: Scene, trajectory: torch.Tensor, predictions: torch.T
     (``turned``, rad in [-pi/2, pi/2): a box turned by pi is the same box) and its ``speed`` now (m/s)."""
     hit = planned_overlaps(scene, trajectory, predictions)
     first = torch.where(hit.any(-1), hit.int().argmax(-1), -1)  # (B, N) the first overlapping step, -1: none
-    speed = torch.linalg.vector_norm(scene.neighbor_history[:, :, -1, 3:5], dim=-1)
+    speed = scene.neighbor_speed
     details = []
     for b in range(trajectory.shape[0]):
         rows = []

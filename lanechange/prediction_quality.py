@@ -95,7 +95,7 @@ def prediction_errors(predictions: torch.Tensor, scene: Scene) -> dict[str, torc
     predictions = predictions.to(scene.ego_history.device, scene.ego_history.dtype)
     ctx = PlannerContext.from_scene(scene, predictions[..., :3])
     everyone = scene.neighbor_mask
-    slow = torch.linalg.vector_norm(scene.neighbor_history[:, :, -1, 3:5], dim=-1) < SLOW_SPEED
+    slow = scene.neighbor_speed < SLOW_SPEED
     groups = {"all": everyone, "lane": lane_vehicles(ctx, everyone.shape[1]) & everyone, "slow": slow & everyone}
     cv = constant_velocity_prediction(scene, steps=predictions.shape[2])
     out: dict[str, torch.Tensor] = {}

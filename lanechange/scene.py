@@ -102,6 +102,11 @@ class Scene:
         return torch.stack((now[:, 0], now[:, 1], now[:, 2], speed), dim=-1)
 
     @property
+    def neighbor_speed(self) -> torch.Tensor:
+        """(B, N) every neighbour's current speed (m/s)."""
+        return torch.linalg.vector_norm(self.neighbor_history[:, :, -1, 3:5], dim=-1)
+
+    @property
     def lane_only_stop_line(self) -> torch.Tensor:
         """(B,) bool: the stop line holds the current lane only (``stop_line_lane_only``, False where unset)."""
         if self.stop_line_lane_only is None:

@@ -126,6 +126,7 @@ def trace(
         infos = takewhile(lambda info: info is not None, (step[0] for step in together))  # to its end
     else:
         infos = drive(agent, env, seed)
+    has_fallback = getattr(getattr(agent, "settings", None), "fallback", "none") != "none"
     for step, info in enumerate(infos):
         if step == 0:
             continue  # the reset: nothing decided yet
@@ -134,7 +135,6 @@ def trace(
         if step >= first:
             solves = getattr(agent, "solves", None)  # difflane's records hold the head's own proposal and the plan checks
             flags = solves[-1].plan_flags() if solves else None
-            has_fallback = getattr(getattr(agent, "settings", None), "fallback", "none") != "none"
             fallback = solves[-1].penalty_fallback if solves and has_fallback else None
             if not flagged or flags:
                 yield step_row(step, info, agent.plan_info, solves[-1].proposed if solves else None, flags, fallback)

@@ -34,6 +34,10 @@ Variants (the paper's ablations and baselines share this loop):
     fallback="penalty"   with constraints="augmented-lagrangian": a step whose constrained solve does not
                          converge (no plan met the constraints, or the rounds ran out) is solved again with
                          the penalty hinges and that plan is used (``penalty_fallback_rate``)
+    fallback="checked"   as "penalty", but the penalty plan competes with two plans braking along the
+                         current lane (at the bound and at 3 m/s^2): the one whose first predicted conflict
+                         (lanechange.plan_checks.first_conflict_step) comes latest is used
+                         (lanechange.fallback_plans; ``braking_fallback_rate``)
     replan_every=N       not in the paper: a solve every N policy steps, its planned controls executed one
                          per step in between (1, the default: a solve at every step); a test of how much
                          the re-planning at 10 Hz hides prediction errors (docs/experiments.md)
@@ -100,7 +104,7 @@ COMPLIANCE_TOL_SUM = 0.01
 
 EXECUTE_MODES = ("first-control", "track")
 START_MODES = ("lanes", "predicted")
-FALLBACK_MODES = ("none", "penalty")
+FALLBACK_MODES = ("none", "penalty", "checked")
 NEIGHBOR_HEADING_MODES = ("predicted", "turn-bounded")
 TRACK_LOOKAHEAD_S = 1.5  # pure pursuit of the planned path at this preview time...
 TRACK_MIN_LOOKAHEAD_M = 10.0  # ...but at least this far ahead
@@ -155,7 +159,9 @@ class DiffLaneSettings:
     fallback: str = "none"
     """constraints="augmented-lagrangian": "penalty" solves a plan whose constrained solve did not converge
     (its constraints not met within ``al_tol``, or its rounds run out) again with the penalty hinges and
-    uses that plan; "none" keeps the constrained plan."""
+    uses that plan; "checked" lets that plan compete with two plans braking along the current lane and uses
+    the one whose first predicted conflict comes latest (:func:`lanechange.fallback_plans.latest_conflict`);
+    "none" keeps the constrained plan."""
     neighbor_headings: str = "predicted"
     """The neighbours' headings the planner and the plan checks read: "predicted" (the predictor's, the
     direction of each predicted step) or "turn-bounded" (along the same predicted paths, turning at most
@@ -226,6 +232,7 @@ class SolveRecord:
     plan_road_edge: bool = False
     within_bounds: bool = True
     penalty_fallback: bool = False
+    braking_fallback: bool = False
 
     def plan_flags(self) -> list[str]:
         """The plan checks that flag this solve's plan, by name (empty: none)."""
@@ -237,6 +244,10 @@ class SolveRecord:
             "bounds": not self.within_bounds,
         }
         return [name for name, flagged in flags.items() if flagged]
+
+    def fallback_kind(self) -> str:
+        """The fallback whose plan this solve executed: "penalty", "braking" or "none"."""
+        return "braking" if self.braking_fallback else "penalty" if self.penalty_fallback else "none"
 
 
 @dataclass
@@ -419,18 +430,26 @@ class DiffLaneAgent:
 
     def plan_requests(self, scene) -> Asks[tuple[PlanResult, torch.Tensor, torch.Tensor]]:
         """:meth:`plan`, yielding its prediction and its solve (lanechange.batching's requests), and the
-        fallback's solve where ``settings.fallback`` asks for it (the rows replaced: ``self.fell_back``)."""
+        fallback's solve where ``settings.fallback`` asks for it (the rows replaced: ``self.fell_back``;
+        of those, the rows whose plan brakes along the lane: ``self.braked``)."""
+        from lanechange.fallback_plans import braking_plan, latest_conflict
         from lanechange.planner.requests import plan_rows_where
 
         home = scene.ego_state.device
         on_device = scene_on(scene, self.device)
         preds, u0, d0 = yield from self.predict_requests(on_device)
         result = yield self.solve_request(on_device, preds, u0, d0)
-        replaced = torch.zeros_like(result.converged)
-        if self.settings.fallback == "penalty" and not bool(result.converged.all()):
+        replaced = braked = torch.zeros_like(result.converged)
+        if self.settings.fallback != "none" and not bool(result.converged.all()):
             replaced = ~result.converged
-            result = plan_rows_where(replaced, (yield self.solve_request(on_device, preds, u0, d0, fallback=True)), result)
+            fallback = yield self.solve_request(on_device, preds, u0, d0, fallback=True)
+            if self.settings.fallback == "checked":
+                brakings = [braking_plan(on_device, d, self.bounds, fallback) for d in (-self.bounds.acceleration[0], -FALLBACK_DECEL)]
+                fallback, picked = latest_conflict(on_device, preds, [fallback, *brakings])
+                braked = replaced & (picked > 0)
+            result = plan_rows_where(replaced, fallback, result)
         self.fell_back = replaced.to(home)  # the rows whose plan is the fallback's
+        self.braked = braked.to(home)
         self.head_decision = self.head_decision.to(home)
         return plan_result_on(result, home), preds.to(home), d0.to(home)
 
@@ -484,7 +503,8 @@ class DiffLaneAgent:
         if self.settings.hold:
             self.held = held_lane_change(self.solves[-1] if self.solves else None, ego.lane_index[2], scene.lane_mask[0])
         self.last_held = self.held
-        self.fell_back = torch.zeros(1, dtype=torch.bool, device=scene.ego_state.device)  # a variant that plans otherwise never falls back
+        # a variant that plans otherwise never falls back
+        self.fell_back = self.braked = torch.zeros(1, dtype=torch.bool, device=scene.ego_state.device)
         try:
             step = yield from self.plan_step_requests(env, scene)
         finally:
@@ -506,7 +526,8 @@ class DiffLaneAgent:
                 plan_red_light_out_of_reach=bool(violations["red_light_out_of_reach"][0]),
                 plan_road_edge=bool(violations["road_edge"][0]),
                 within_bounds=bool(within_bounds(result.controls, bounds)[0]),
-                penalty_fallback=bool(self.fell_back[0]),
+                penalty_fallback=bool(self.fell_back[0] & ~self.braked[0]),
+                braking_fallback=bool(self.braked[0]),
             )
         )
         valid = scene.neighbor_mask[0].numpy()
@@ -557,6 +578,8 @@ class DiffLaneAgent:
         }
         if self.settings.fallback != "none":
             out["penalty_fallback_rate"] = float(np.mean([r.penalty_fallback for r in solves]))
+        if self.settings.fallback == "checked":
+            out["braking_fallback_rate"] = float(np.mean([r.braking_fallback for r in solves]))
         if starts and self.decides_lane:
             out["olc_rate"] = sum(int(solves[s].alpha_init != solves[s].alpha) for s, _ in starts) / len(starts)
         if all(r.proposed is not None for r in solves):

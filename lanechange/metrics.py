@@ -67,6 +67,10 @@ AGGREGATE_KEYS: dict[str, tuple[str, str]] = {
         "penalty_fallback_rate",
         "share of solves whose constrained plan did not converge and was replaced by the penalty hinges' plan (agents with the fallback)",
     ),
+    "braking_fallback_rate": (
+        "braking_fallback_rate",
+        "share of solves whose constrained plan did not converge and was replaced by braking along the lane (fallback='checked')",
+    ),
     # violations of the plans themselves (lanechange.plan_checks)
     "plan_collision_rate": ("plan_collision_rate", "share of solves whose plan overlaps a predicted neighbour's footprint"),
     "plan_red_light_rate": ("plan_red_light_rate", "share of solves whose plan crosses a red stop line ahead"),
@@ -89,6 +93,7 @@ OPTIMIZER_KEYS = (
     "olc_rate",
     "solver_failures",
     "penalty_fallback_rate",
+    "braking_fallback_rate",
     "plan_collision_rate",
     "plan_red_light_rate",
     "plan_red_light_out_of_reach_rate",

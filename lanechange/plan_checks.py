@@ -16,6 +16,9 @@ predicted futures (B, N, T, >= 3) in the ego frame and flags, per plan (B,):
   lane (the leftmost lane's left edge, the rightmost lane's right edge; offsets along the nearest
   centreline segment's normal, as the planner measures them).
 
+:func:`step_violations` gives the same flags per planned step, and :func:`first_conflict_step` the first
+step that any of them flags (the choice among fallback plans, lanechange.fallback_plans).
+
 :func:`overlap_details` says, for each neighbour a plan overlaps, where and how: the step, the offset and
 the neighbour's predicted heading against the planned ego's (the trace tool's ``overlaps`` column).
 
@@ -53,10 +56,10 @@ def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (gap < -OVERLAP_TOL).all(-1)
 
 
-def _ego_boxes(scene: Scene, trajectory: torch.Tensor) -> torch.Tensor:
-    """(B, T, 4, 2) the ego's footprint at each planned pose."""
+def _ego_boxes(scene: Scene, trajectory: torch.Tensor, clearance: float = 0.0) -> torch.Tensor:
+    """(B, T, 4, 2) the ego's footprint at each planned pose, ``clearance`` (m) wider on every side."""
     B, T = trajectory.shape[:2]
-    return box_corners(trajectory, scene.ego_size[:, None].expand(B, T, 2))
+    return box_corners(trajectory, (scene.ego_size + 2 * clearance)[:, None].expand(B, T, 2))
 
 
 def planned_overlaps(
@@ -103,9 +106,29 @@ def overlap_details(scene: Scene, trajectory: torch.Tensor, predictions: torch.T
 def plan_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor, max_braking: float = 6.0) -> dict[str, torch.Tensor]:
     """Per plan (B,) bool, for each of ``VIOLATIONS`` and ``red_light_out_of_reach`` (the module's
     docstring says what each is); ``max_braking`` (m/s^2, > 0) is the braking bound the plans were made within."""
+    out = {name: at_step.any(-1) for name, at_step in step_violations(scene, trajectory, predictions).items()}
+    v0 = scene.ego_state[:, 3].clamp_min(0.0)
+    room = scene.stop_line[:, 0] - (scene.ego_state[:, 0] + scene.ego_size[:, 0] / 2)
+    out["red_light_out_of_reach"] = out["red_light"] & (v0 * v0 > 2 * max_braking * room)
+    return out
+
+
+def first_conflict_step(scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor, clearance: float = 0.0) -> torch.Tensor:
+    """(B,) int: the first planned step (0 = the first planned state) at which any of ``VIOLATIONS``
+    flags the plan, overlaps checked with the ego's footprint ``clearance`` (m) wider on every side;
+    T (the horizon) where none does."""
+    flagged = torch.stack(list(step_violations(scene, trajectory, predictions, clearance).values())).any(0)  # (B, T)
+    T = trajectory.shape[1]
+    return torch.where(flagged.any(-1), flagged.int().argmax(-1), T)
+
+
+def step_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor, clearance: float = 0.0) -> dict[str, torch.Tensor]:
+    """(B, T) bool for each of ``VIOLATIONS``: the planned step at which the plan has it (the module's
+    docstring), overlaps checked with the ego's footprint ``clearance`` (m) wider on every side."""
     B, T = trajectory.shape[:2]
     ego_box = _ego_boxes(scene, trajectory)
-    out = {"collision": planned_overlaps(scene, trajectory, predictions, ego_box).flatten(1).any(-1)}
+    wide = ego_box if not clearance else _ego_boxes(scene, trajectory, clearance)
+    out = {"collision": planned_overlaps(scene, trajectory, predictions, wide).any(1)}
     half = scene.ego_size[:, 0] / 2
     front = trajectory[..., 0] + half[:, None] * torch.cos(trajectory[..., 2])  # (B,T)
     stop_x = scene.stop_line[:, 0]
@@ -117,10 +140,7 @@ def plan_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.T
     if bool(lane_only.any()):
         in_lane = lateral_offsets(trajectory[..., :2], lanes)[:, 1].abs() <= scene.lane_width[:, 1:2] / 2
         crossing = crossing & (in_lane | ~lane_only[:, None])
-    out["red_light"] = red_ahead & crossing.any(-1)
-    v0 = scene.ego_state[:, 3].clamp_min(0.0)
-    room = stop_x - front_now
-    out["red_light_out_of_reach"] = out["red_light"] & (v0 * v0 > 2 * max_braking * room)
+    out["red_light"] = red_ahead[:, None] & crossing
     offsets = lateral_offsets(ego_box.reshape(B, T * 4, 2), lanes)  # (B,3,T*4)
     mask = scene.lane_mask
     left = torch.where(mask[:, 0], 0, 1)
@@ -128,5 +148,5 @@ def plan_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.T
     idx = torch.arange(B, device=trajectory.device)
     beyond_left = offsets[idx, left] > scene.lane_width[idx, left][:, None] / 2
     beyond_right = offsets[idx, right] < -scene.lane_width[idx, right][:, None] / 2
-    out["road_edge"] = (beyond_left | beyond_right).any(-1)
+    out["road_edge"] = (beyond_left | beyond_right).reshape(B, T, 4).any(-1)
     return out

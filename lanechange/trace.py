@@ -6,8 +6,8 @@ One row per policy step (0.1 s): the ego's lane, speed and gap to its leader (th
 decision head's proposal (its argmax), the decision the solve started from (the proposal, unless a
 variant replaced it: lane keeping, a held lane change) with its probability, and the executed
 decision (-1 left, 0 keep, +1 right), whether the solve converged and in how many iterations (the
-executed plan's solve), for an agent with a penalty fallback (difflane-al) whether the executed plan
-is the fallback's, and whether the ego crashed; for an agent with one start per lane (difflane), each lane start's final
+executed plan's solve), for an agent with a fallback (difflane-al) which fallback's plan was executed
+("penalty", "braking" or "none"), and whether the ego crashed; for an agent with one start per lane (difflane), each lane start's final
 cost and the decision it ended with ("starts": "-1: 455.6 > 0" is the left lane's start, which
 ended keeping the lane; the cheapest start wins); and where the plan overlaps a neighbour's predicted
 footprint (lanechange.plan_checks), each such neighbour ("n2 at 26: -0.2, -2.4 m, turned +0.24" is slot 2,
@@ -59,12 +59,12 @@ def step_row(
     plan_info,
     proposed: int | None = None,
     flags: list[str] | None = None,
-    fallback: bool | None = None,
+    fallback: str | None = None,
 ) -> dict[str, Any]:
     """The trace's row of one step from the env's ``info``, the agent's ``plan_info`` (None: no plan),
     the decision head's ``proposed`` decision (None: the agent has no head), the plan checks that
-    flag the plan (``flags``; None: the agent records no checks) and whether the executed plan is the
-    penalty fallback's (``fallback``; None: the agent has no fallback)."""
+    flag the plan (``flags``; None: the agent records no checks) and the fallback whose plan was executed
+    (``fallback``: "penalty", "braking" or "none"; None: the agent has no fallback)."""
     row: dict[str, Any] = {
         "step": step,
         "lane": info.get("lane_index"),
@@ -135,7 +135,7 @@ def trace(
         if step >= first:
             solves = getattr(agent, "solves", None)  # difflane's records hold the head's own proposal and the plan checks
             flags = solves[-1].plan_flags() if solves else None
-            fallback = solves[-1].penalty_fallback if solves and has_fallback else None
+            fallback = solves[-1].fallback_kind() if solves and has_fallback else None
             if not flagged or flags:
                 yield step_row(step, info, agent.plan_info, solves[-1].proposed if solves else None, flags, fallback)
 

@@ -119,7 +119,8 @@ def test_existing_episode_keys_are_untouched_by_the_decision_keys(episode):
     new = {k for k in record if k in DECISION_KEYS}
     assert new and not new & {ep_key for ep_key, _ in AGGREGATE_KEYS.values()}
     expected_old = {"seed", "family", "steps", "offroad"} | {ep_key for ep_key, _ in AGGREGATE_KEYS.values()}
-    conditional = {k for k in ("olc_rate", "penalty_fallback_rate") if k not in record}  # keys some agents or episodes lack
+    optional = ("olc_rate", "penalty_fallback_rate", "braking_fallback_rate")
+    conditional = {k for k in optional if k not in record}  # keys some agents or episodes lack
     assert set(record) - new == expected_old - conditional
     # the solver statistics are what they were without any proposal recorded
     plain = [dataclasses.replace(r, proposed=None) for r in agent.solves]

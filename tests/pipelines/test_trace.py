@@ -165,9 +165,9 @@ def test_flagged_shows_only_the_steps_whose_plan_a_check_flags_with_each_overlap
     assert len(out.getvalue().splitlines()) == 2  # no plan, nothing flagged: the header alone
 
 
-def test_an_agent_with_a_penalty_fallback_shows_which_steps_executed_the_fallbacks_plan():
+def test_an_agent_with_a_fallback_shows_which_steps_executed_which_fallbacks_plan():
     plan = PlanInfo(decision_init=np.array([0.0, 1.0, 0.0]), alpha=0, solver={"converged": False, "iterations": 10})
-    assert trace.step_row(4, {"lane_index": 0}, plan, proposed=0, fallback=True)["fallback"] is True
+    assert trace.step_row(4, {"lane_index": 0}, plan, proposed=0, fallback="braking")["fallback"] == "braking"
     assert "fallback" not in trace.step_row(4, {"lane_index": 0}, plan, proposed=0)
     rows = {}
     for name in ("difflane-al", "difflane"):
@@ -178,5 +178,6 @@ def test_an_agent_with_a_penalty_fallback_shows_which_steps_executed_the_fallbac
     agent, env = make_agent_env("difflane-al", "mixed")
     for _ in zip(range(3), drive(agent, env, 3), strict=False):
         pass
-    assert [r["fallback"] for r in rows["difflane-al"]] == [s.penalty_fallback for s in agent.solves[:2]]
+    assert [r["fallback"] for r in rows["difflane-al"]] == [s.fallback_kind() for s in agent.solves[:2]]
+    assert {r["fallback"] for r in rows["difflane-al"]} <= {"penalty", "none"}
     assert not any("fallback" in r for r in rows["difflane"])

@@ -35,9 +35,10 @@ Variants (the paper's ablations and baselines share this loop):
                          converge (no plan met the constraints, or the rounds ran out) is solved again with
                          the penalty hinges and that plan is used (``penalty_fallback_rate``)
     fallback="checked"   as "penalty", but the penalty plan competes with two plans braking along the
-                         current lane (at the bound and at 3 m/s^2): the one whose first predicted conflict
-                         (lanechange.plan_checks.first_conflict_step) comes latest is used
-                         (lanechange.fallback_plans; ``braking_fallback_rate``)
+                         current lane (at the bound and at 3 m/s^2): the penalty plan is used unless it is
+                         predicted to conflict within 1.5 s (lanechange.plan_checks.first_conflict_step)
+                         and a braking plan conflicts later or not at all (lanechange.fallback_plans;
+                         ``braking_fallback_rate``)
     replan_every=N       not in the paper: a solve every N policy steps, its planned controls executed one
                          per step in between (1, the default: a solve at every step); a test of how much
                          the re-planning at 10 Hz hides prediction errors (docs/experiments.md)
@@ -160,7 +161,7 @@ class DiffLaneSettings:
     """constraints="augmented-lagrangian": "penalty" solves a plan whose constrained solve did not converge
     (its constraints not met within ``al_tol``, or its rounds run out) again with the penalty hinges and
     uses that plan; "checked" lets that plan compete with two plans braking along the current lane and uses
-    the one whose first predicted conflict comes latest (:func:`lanechange.fallback_plans.latest_conflict`);
+    the one whose first predicted conflict within 1.5 s comes latest (:func:`lanechange.fallback_plans.latest_conflict`);
     "none" keeps the constrained plan."""
     neighbor_headings: str = "predicted"
     """The neighbours' headings the planner and the plan checks read: "predicted" (the predictor's, the

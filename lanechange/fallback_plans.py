@@ -5,11 +5,12 @@ deceleration to a stop and stays there, and the steering is pure pursuit of the 
 (slot 1 of ``Scene.lanes``), every control within the solver's :class:`ControlBounds` (the first
 steering within the rate bound of the steering in effect).
 
-:func:`latest_conflict` picks, per row, the candidate plan whose first conflict (a step flagged by
-:func:`lanechange.plan_checks.first_conflict_step`: an overlap of the ego's footprint,
-``CONFLICT_CLEARANCE_M`` wider on every side, with a predicted one, a red-line crossing or a
-road-edge exit) comes latest; a plan without one beats every plan with one, and a tie
-goes to the earlier candidate.
+:func:`latest_conflict` picks, per row, the candidate plan whose first imminent conflict comes
+latest: a step flagged by :func:`lanechange.plan_checks.first_conflict_step` (an overlap of the
+ego's footprint, ``CONFLICT_CLEARANCE_M`` wider on every side, with a predicted one, a red-line
+crossing or a road-edge exit) within the first ``IMMINENT_S`` of the plan. A plan without one beats
+every plan with one, and a tie goes to the earlier candidate: the first candidate is kept unless it
+conflicts within ``IMMINENT_S`` and another conflicts later or not at all.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from lanechange.planner.requests import plan_rows_where
 from lanechange.scene import Scene
 
 CONFLICT_CLEARANCE_M = 0.5  # m: the ego's footprint is checked this much wider on every side
+IMMINENT_S = 1.5  # s: only conflicts this soon count in the choice
 PURSUIT_PREVIEW_S = 1.5  # s: the pursued centreline point lies this far ahead at the current speed...
 PURSUIT_MIN_PREVIEW_M = 10.0  # ...and at least this far (m)
 
@@ -94,10 +96,12 @@ def braking_plan(scene: Scene, deceleration: float, bounds: ControlBounds, like:
 
 
 def latest_conflict(scene: Scene, predictions: torch.Tensor, candidates: Sequence[PlanResult]) -> tuple[PlanResult, torch.Tensor]:
-    """Per row, the candidate whose first conflict comes latest (none: latest of all; ties: the
-    earlier candidate), and (B,) the index of the candidate picked. The candidates' optional
-    fields (lane starts) are the first candidate's."""
+    """Per row, the candidate whose first conflict within ``IMMINENT_S`` comes latest (none: latest of
+    all; ties: the earlier candidate), and (B,) the index of the candidate picked. The candidates'
+    optional fields (lane starts) are the first candidate's."""
+    imminent = round(IMMINENT_S / DT)
     steps = torch.stack([first_conflict_step(scene, c.trajectory, predictions, CONFLICT_CLEARANCE_M) for c in candidates])  # (K, B)
+    steps = steps.clamp(max=imminent)
     # the first maximum along K: the earliest candidate among those that conflict latest
     best = steps.max(0).values
     picked = (steps == best).int().argmax(0)

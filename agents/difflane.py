@@ -30,7 +30,7 @@ Variants (the paper's ablations and baselines share this loop):
     constraints="augmented-lagrangian"  not in the paper (its future work): collision, red light and
                          road edge as hard constraints by augmented Lagrangian instead of soft
                          hinges (lanechange.planner.augmented_lagrangian; registered as ``difflane-al``,
-                         with the fallback below)
+                         with fallback="checked")
     fallback="penalty"   with constraints="augmented-lagrangian": a step whose constrained solve does not
                          converge (no plan met the constraints, or the rounds ran out) is solved again with
                          the penalty hinges and that plan is used (``penalty_fallback_rate``)

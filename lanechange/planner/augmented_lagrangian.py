@@ -40,7 +40,7 @@ braking reach cannot be kept (:mod:`lanechange.plan_checks` counts both, the las
 footprints apart at the ego's heading and the neighbour's predicted one, and the road-edge
 constraint is on the ego's corners, as the checks test them. Where no plan meets the constraints
 the multipliers and the penalty grow round by round and the plan is no compromise between them
-(agents.difflane's ``fallback`` plans such a step with the penalty hinges instead). The reasons and
+(agents.difflane's ``fallback`` plans such a step with the penalty hinges instead, or brakes along the lane). The reasons and
 the measurements: docs/design-notes.md.
 """
 

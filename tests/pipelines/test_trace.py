@@ -179,5 +179,5 @@ def test_an_agent_with_a_fallback_shows_which_steps_executed_which_fallbacks_pla
     for _ in zip(range(3), drive(agent, env, 3), strict=False):
         pass
     assert [r["fallback"] for r in rows["difflane-al"]] == [s.fallback_kind() for s in agent.solves[:2]]
-    assert {r["fallback"] for r in rows["difflane-al"]} <= {"penalty", "none"}
+    assert {r["fallback"] for r in rows["difflane-al"]} <= {"penalty", "braking", "none"}
     assert not any("fallback" in r for r in rows["difflane"])

@@ -216,9 +216,9 @@ class SolveRecord:
     """One closed-loop solve: the ego's lane index, the initial and the executed decision (-1, 0, +1),
     the solver's outcome (converged, decisions compliant, failed and fallen back to braking), the
     decision head's proposal (None for an agent whose lane is given, not decided: dipp), whether the
-    planned controls lie within the solver's control bounds (lanechange.planner.within_bounds), and
-    the plan's own violations (lanechange.plan_checks: a predicted collision, a red-light crossing, a
-    road-edge exit)."""
+    planned controls lie within the solver's control bounds (lanechange.planner.within_bounds), the
+    plan's own violations (lanechange.plan_checks: a predicted collision, a red-light crossing, a
+    road-edge exit), and whether the plan is a fallback's (the penalty solve's, or braking along the lane)."""
 
     lane: int
     alpha_init: int

@@ -228,6 +228,7 @@ class SolveRecord:
     failed: bool
     proposed: int | None = None
     plan_collision: bool = False
+    plan_collision_from_behind: bool = False
     plan_red_light: bool = False
     plan_red_light_out_of_reach: bool = False
     plan_road_edge: bool = False
@@ -523,6 +524,7 @@ class DiffLaneAgent:
                 failed=failed,
                 proposed=step.alpha_head,
                 plan_collision=bool(violations["collision"][0]),
+                plan_collision_from_behind=bool(violations["collision_from_behind"][0]),
                 plan_red_light=bool(violations["red_light"][0]),
                 plan_red_light_out_of_reach=bool(violations["red_light_out_of_reach"][0]),
                 plan_road_edge=bool(violations["road_edge"][0]),
@@ -572,6 +574,7 @@ class DiffLaneAgent:
             "compliance_rate": float(np.mean([r.compliant for r in solves])),
             "solver_failures": float(sum(r.failed for r in solves)),
             "plan_collision_rate": float(np.mean([r.plan_collision for r in solves])),
+            "plan_collision_from_behind_rate": float(np.mean([r.plan_collision_from_behind for r in solves])),
             "plan_red_light_rate": float(np.mean([r.plan_red_light for r in solves])),
             "plan_red_light_out_of_reach_rate": float(np.mean([r.plan_red_light_out_of_reach for r in solves])),
             "plan_road_edge_rate": float(np.mean([r.plan_road_edge for r in solves])),

@@ -73,6 +73,10 @@ AGGREGATE_KEYS: dict[str, tuple[str, str]] = {
     ),
     # violations of the plans themselves (lanechange.plan_checks)
     "plan_collision_rate": ("plan_collision_rate", "share of solves whose plan overlaps a predicted neighbour's footprint"),
+    "plan_collision_from_behind_rate": (
+        "plan_collision_from_behind_rate",
+        "share of solves whose plan overlaps only neighbours predicted to come into it from behind (a part of plan_collision_rate)",
+    ),
     "plan_red_light_rate": ("plan_red_light_rate", "share of solves whose plan crosses a red stop line ahead"),
     "plan_red_light_out_of_reach_rate": (
         "plan_red_light_out_of_reach_rate",
@@ -95,6 +99,7 @@ OPTIMIZER_KEYS = (
     "penalty_fallback_rate",
     "braking_fallback_rate",
     "plan_collision_rate",
+    "plan_collision_from_behind_rate",
     "plan_red_light_rate",
     "plan_red_light_out_of_reach_rate",
     "plan_road_edge_rate",

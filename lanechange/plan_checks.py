@@ -9,6 +9,10 @@ predicted futures (B, N, T, >= 3) in the ego frame and flags, per plan (B,):
 * ``red_light``: the signal is red, the stop line lies ahead of the ego's front bumper now, and at
   some step the planned front bumper (the midpoint of the box's front edge) is past it (for a line
   that holds the current lane only, the end of a lane: past it with the ego's centre in that lane);
+* ``collision_from_behind``: a ``collision`` whose every overlapped neighbour comes from behind: at
+  the first step it overlaps, its predicted centre lies behind the planned ego's rear bumper (along
+  the planned heading). A plan braking in its lane cannot keep clear of a follower predicted to
+  drive on into it;
 * ``red_light_out_of_reach``: a ``red_light`` crossing of a line that no plan within the braking bound
   stops before (the stop from the current speed needs more than ``max_braking`` over the room between
   the front bumper and the line): a violation no planner could avoid;
@@ -104,13 +108,30 @@ def overlap_details(scene: Scene, trajectory: torch.Tensor, predictions: torch.T
 
 
 def plan_violations(scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor, max_braking: float = 6.0) -> dict[str, torch.Tensor]:
-    """Per plan (B,) bool, for each of ``VIOLATIONS`` and ``red_light_out_of_reach`` (the module's
-    docstring says what each is); ``max_braking`` (m/s^2, > 0) is the braking bound the plans were made within."""
+    """Per plan (B,) bool, for each of ``VIOLATIONS``, ``collision_from_behind`` and
+    ``red_light_out_of_reach`` (the module's docstring says what each is); ``max_braking`` (m/s^2, > 0)
+    is the braking bound the plans were made within."""
     out = {name: at_step.any(-1) for name, at_step in step_violations(scene, trajectory, predictions).items()}
+    out["collision_from_behind"] = torch.zeros_like(out["collision"])
+    if bool(out["collision"].any()):
+        out["collision_from_behind"] = _only_from_behind(scene, trajectory, predictions)
     v0 = scene.ego_state[:, 3].clamp_min(0.0)
     room = scene.stop_line[:, 0] - (scene.ego_state[:, 0] + scene.ego_size[:, 0] / 2)
     out["red_light_out_of_reach"] = out["red_light"] & (v0 * v0 > 2 * max_braking * room)
     return out
+
+
+def _only_from_behind(scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor) -> torch.Tensor:
+    """(B,) bool: the plan overlaps some neighbour, and each one it overlaps comes from behind
+    (``collision_from_behind``)."""
+    hit = planned_overlaps(scene, trajectory, predictions)  # (B, N, T)
+    hits = hit.any(-1)
+    first = hit.int().argmax(-1)  # (B, N): the first overlapping step (0 where none)
+    ego = torch.gather(trajectory[:, None].expand(-1, hit.shape[1], -1, -1), 2, first[..., None, None].expand(-1, -1, 1, 4))[:, :, 0]
+    centre = torch.gather(predictions[..., :2], 2, first[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]  # (B, N, 2)
+    along = ((centre - ego[..., :2]) * torch.stack((torch.cos(ego[..., 2]), torch.sin(ego[..., 2])), -1)).sum(-1)
+    behind = along < -scene.ego_size[:, None, 0] / 2
+    return hits.any(-1) & (behind | ~hits).all(-1)
 
 
 def first_conflict_step(scene: Scene, trajectory: torch.Tensor, predictions: torch.Tensor, clearance: float = 0.0) -> torch.Tensor:

@@ -9,13 +9,19 @@ from agents.difflane import DiffLaneAgent, SolveRecord
 from lanechange.metrics import AGGREGATE_KEYS, CORE_KEYS, OPTIMIZER_KEYS
 
 SHIPPED = ROOT / "models" / "difflane-small.pt"
-PLAN_KEYS = ("plan_collision_rate", "plan_red_light_rate", "plan_red_light_out_of_reach_rate", "plan_road_edge_rate")
+PLAN_KEYS = (
+    "plan_collision_rate",
+    "plan_collision_from_behind_rate",
+    "plan_red_light_rate",
+    "plan_red_light_out_of_reach_rate",
+    "plan_road_edge_rate",
+)
 
 
 def test_episode_metrics_count_the_plans_with_each_violation():
     agent = DiffLaneAgent(SHIPPED)
     agent.solves = [
-        SolveRecord(1, 0, 0, True, True, False, plan_collision=True),
+        SolveRecord(1, 0, 0, True, True, False, plan_collision=True, plan_collision_from_behind=True),
         SolveRecord(1, 0, 0, True, True, False, plan_collision=True, plan_road_edge=True),
         SolveRecord(1, 0, 0, True, True, False),
         SolveRecord(1, 0, 0, True, True, False, plan_red_light=True),
@@ -24,6 +30,7 @@ def test_episode_metrics_count_the_plans_with_each_violation():
     m = agent.episode_metrics()
     assert (m["plan_collision_rate"], m["plan_red_light_rate"], m["plan_road_edge_rate"]) == (0.4, 0.4, 0.2)
     assert m["plan_red_light_out_of_reach_rate"] == 0.2
+    assert m["plan_collision_from_behind_rate"] == 0.2
 
 
 def test_the_keys_are_optimizer_keys_not_core_keys():

@@ -124,3 +124,21 @@ def test_the_details_of_an_overlap_name_the_neighbour_its_first_step_and_its_tur
     assert flags(scene, plan, pred)["collision"]
     pred[0, 0, :, 2] = 0.0
     assert overlap_details(scene, plan, pred) == [[]] and not flags(scene, plan, pred)["collision"]
+
+
+def test_an_overlap_only_with_a_follower_driving_into_the_plan_comes_from_behind():
+    # the plan stops at once; a follower 8 m behind at 10 m/s is predicted to drive on into it
+    stop = torch.zeros(1, T, 4)
+    follower = make_straight_scene(10.0, neighbors=[(-8.0, 0.0, 10.0)])
+    got = flags(follower, stop)
+    assert got["collision"] and got["collision_from_behind"]
+    # a car stopped 10 m ahead of a plan that drives on into it: not from behind
+    leader = make_straight_scene(10.0, neighbors=[(10.0, 0.0, 0.0)])
+    drive = straight_plan(40.0)
+    got = flags(leader, drive)
+    assert got["collision"] and not got["collision_from_behind"]
+    # both at once: not only from behind
+    both = make_straight_scene(10.0, neighbors=[(-8.0, 0.0, 10.0), (10.0, 0.0, 0.0)])
+    got = flags(both, straight_plan(12.0))
+    assert got["collision"] and not got["collision_from_behind"]
+    assert not flags(make_straight_scene(10.0), stop)["collision_from_behind"]

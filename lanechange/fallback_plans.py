@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 import torch
 
-from lanechange.dynamics import DT, WHEELBASE, rollout
+from lanechange.dynamics import DT, WHEELBASE, rollout, step
 from lanechange.plan_checks import first_conflict_step
 from lanechange.planner import ControlBounds, PlanResult
 from lanechange.planner.bounds import feasible_controls
@@ -52,7 +52,7 @@ def braking_controls(scene: Scene, deceleration: float, bounds: ControlBounds, s
             delta = torch.maximum(torch.minimum(delta, previous + bounds.steering_rate), previous - bounds.steering_rate)
         control = torch.stack((a.clamp(bounds.acceleration[0], bounds.acceleration[1]), delta), -1)
         controls.append(control)
-        state = rollout(state, control[:, None], dt=dt)[:, 0]
+        state = step(state, control, dt=dt)
         previous = delta
     return feasible_controls(torch.stack(controls, 1), bounds)
 

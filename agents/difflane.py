@@ -34,11 +34,12 @@ Variants (the paper's ablations and baselines share this loop):
     fallback="penalty"   with constraints="augmented-lagrangian": a step whose constrained solve does not
                          converge (no plan met the constraints, or the rounds ran out) is solved again with
                          the penalty hinges and that plan is used (``penalty_fallback_rate``)
-    fallback="checked"   as "penalty", but the penalty plan competes with two plans braking along the
-                         current lane (at the bound and at 3 m/s^2): the penalty plan is used unless it is
-                         predicted to conflict within 1.5 s (lanechange.plan_checks.first_conflict_step)
-                         and a braking plan conflicts later or not at all (lanechange.fallback_plans;
-                         ``braking_fallback_rate``)
+    fallback="checked"   as "penalty", but the penalty plan competes with the unconverged constrained plan
+                         and two plans braking along the current lane (at the bound and at 3 m/s^2): the
+                         penalty plan is used unless it is predicted to conflict within 1.5 s
+                         (lanechange.plan_checks.first_conflict_step) and another conflicts later or not
+                         at all, or the constrained plan's first conflict over the horizon comes later
+                         than its own (lanechange.fallback_plans; ``braking_fallback_rate``)
     replan_every=N       not in the paper: a solve every N policy steps, its planned controls executed one
                          per step in between (1, the default: a solve at every step); a test of how much
                          the re-planning at 10 Hz hides prediction errors (docs/experiments.md)
@@ -445,9 +446,10 @@ class DiffLaneAgent:
         if self.settings.fallback != "none" and not bool(result.converged.all()):
             replaced = ~result.converged
             fallback = yield self.solve_request(on_device, preds, u0, d0, fallback=True)
-            if self.settings.fallback == "checked":
+            if self.settings.fallback == "checked":  # candidates: the penalty plan, two brakings, the constrained plan
                 brakings = [braking_plan(on_device, d, self.bounds, fallback) for d in (-self.bounds.acceleration[0], -FALLBACK_DECEL)]
-                fallback, picked = latest_conflict(on_device, preds, [fallback, *brakings])
+                fallback, picked = latest_conflict(on_device, preds, [fallback, *brakings, result], ranked=(0, 3))
+                replaced = replaced & (picked != 3)
                 braked = replaced & (picked > 0)
             result = plan_rows_where(replaced, fallback, result)
         self.fell_back = replaced.to(home)  # the rows whose plan is the fallback's

@@ -10,7 +10,9 @@ latest: a step flagged by :func:`lanechange.plan_checks.first_conflict_step` (an
 ego's footprint, ``CONFLICT_CLEARANCE_M`` wider on every side, with a predicted one, a red-line
 crossing or a road-edge exit) within the first ``IMMINENT_S`` of the plan. A plan without one beats
 every plan with one, and a tie goes to the earlier candidate: the first candidate is kept unless it
-conflicts within ``IMMINENT_S`` and another conflicts later or not at all.
+conflicts within ``IMMINENT_S`` and another conflicts later or not at all. Candidates named as
+``ranked`` are ranked over the whole horizon too: among the plans without a conflict within
+``IMMINENT_S``, one of them whose first conflict comes later (or never) beats the others.
 """
 
 from __future__ import annotations
@@ -95,16 +97,22 @@ def braking_plan(scene: Scene, deceleration: float, bounds: ControlBounds, like:
     )
 
 
-def latest_conflict(scene: Scene, predictions: torch.Tensor, candidates: Sequence[PlanResult]) -> tuple[PlanResult, torch.Tensor]:
+def latest_conflict(
+    scene: Scene, predictions: torch.Tensor, candidates: Sequence[PlanResult], ranked: Sequence[int] = ()
+) -> tuple[PlanResult, torch.Tensor]:
     """Per row, the candidate whose first conflict within ``IMMINENT_S`` comes latest (none: latest of
-    all; ties: the earlier candidate), and (B,) the index of the candidate picked. The candidates'
-    optional fields (lane starts) are the first candidate's."""
+    all; ties: the earlier candidate), and (B,) the index of the candidate picked. Among those without
+    a conflict within ``IMMINENT_S``, the candidates of the indices ``ranked`` are ranked by their
+    first conflict over the whole horizon: one whose conflict comes later (or never) beats the
+    others. The candidates' optional fields (lane starts) are the first candidate's."""
     imminent = round(IMMINENT_S / DT)
     steps = torch.stack([first_conflict_step(scene, c.trajectory, predictions, CONFLICT_CLEARANCE_M) for c in candidates])  # (K, B)
-    steps = steps.clamp(max=imminent)
-    # the first maximum along K: the earliest candidate among those that conflict latest
-    best = steps.max(0).values
-    picked = (steps == best).int().argmax(0)
+    is_ranked = torch.tensor([k in ranked for k in range(len(candidates))], device=steps.device)[:, None]
+    later = torch.where(is_ranked, steps.clamp(min=imminent), imminent)  # beyond IMMINENT_S: only the ranked ones differ
+    key = steps.clamp(max=imminent) * (candidates[0].trajectory.shape[1] + 1) + later
+    # the first maximum along K: the earliest candidate among those that rank highest
+    best = key.max(0).values
+    picked = (key == best).int().argmax(0)
     result = candidates[0]
     for k in range(1, len(candidates)):
         result = plan_rows_where(picked == k, candidates[k], result)

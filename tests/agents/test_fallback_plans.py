@@ -74,6 +74,25 @@ def test_the_candidate_that_conflicts_latest_is_picked_a_tie_goes_to_the_earlier
     assert int(hard.alpha_star[0]) == 0 and not bool(hard.converged[0]) and math.isnan(float(hard.final_cost[0]))
 
 
+def test_ranked_candidates_without_an_imminent_conflict_are_ranked_by_their_first_conflict_over_the_horizon():
+    # a stopped car 60 m ahead: cruising meets it after 2.7 s (no imminent conflict), braking hard never does
+    far = make_straight_scene(20.0, neighbors=[(60.0, 0.0, 0.0)], lanes_available=(False, True, False))
+    pred = constant_velocity_prediction(far)
+    solved = _agent().plan(far)[0]
+    cruise, hard = (braking_plan(far, d, ControlBounds(), solved) for d in (1e-3, 6.0))
+    assert int(latest_conflict(far, pred, [cruise, hard])[1][0]) == 0  # unranked: no imminent conflict, a tie
+    assert int(latest_conflict(far, pred, [cruise, hard], ranked=(0, 1))[1][0]) == 1  # the later conflict (none) wins
+    assert int(latest_conflict(far, pred, [hard, cruise], ranked=(0, 1))[1][0]) == 0
+    assert int(latest_conflict(far, pred, [cruise, cruise, hard], ranked=(0, 1))[1][0]) == 0  # the third is not ranked
+    # an imminent conflict still decides first: a stopped car 30 m ahead, cruising meets it within IMMINENT_S
+    near = make_straight_scene(20.0, neighbors=[(30.0, 0.0, 0.0)], lanes_available=(False, True, False))
+    near_pred = constant_velocity_prediction(near)
+    near_cruise, near_hard = (braking_plan(near, d, ControlBounds(), solved) for d in (1e-3, 6.0))
+    assert int(latest_conflict(near, near_pred, [near_cruise, near_hard, near_cruise], ranked=(0, 2))[1][0]) == 1
+    # tied imminent conflicts go to the earlier candidate, ranked or not
+    assert int(latest_conflict(near, near_pred, [near_hard, near_hard], ranked=(1,))[1][0]) == 0
+
+
 def test_a_checked_fallback_brakes_where_every_plan_runs_into_a_stopped_car_and_is_counted():
     # one lane, a stopped car 12 m ahead at 20 m/s: no braking within 6 m/s^2 stops short of it (33 m)
     blocked = make_straight_scene(20.0, neighbors=[(12.0, 0.0, 0.0)], lanes_available=(False, True, False))

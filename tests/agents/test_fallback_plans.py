@@ -110,3 +110,23 @@ def test_a_checked_fallback_brakes_where_every_plan_runs_into_a_stopped_car_and_
     penalty = _agent(constraints="augmented-lagrangian", fallback="penalty")
     penalty.solves = records
     assert "braking_fallback_rate" not in penalty.episode_metrics()
+
+
+def test_where_the_choice_picks_the_unconverged_constrained_plan_it_is_executed_and_counted_as_no_fallback(monkeypatch):
+    import lanechange.fallback_plans as fallback_plans
+
+    blocked = make_straight_scene(20.0, neighbors=[(12.0, 0.0, 0.0)], lanes_available=(False, True, False))
+    constrained = _agent(constraints="augmented-lagrangian", fallback="none").plan(blocked)[0]
+    assert not bool(constrained.converged[0])
+    seen = []
+
+    def pick_the_last(scene, predictions, candidates, ranked=()):
+        seen.append((len(candidates), tuple(ranked)))
+        return candidates[-1], torch.full((scene.batch_size,), len(candidates) - 1)
+
+    monkeypatch.setattr(fallback_plans, "latest_conflict", pick_the_last)
+    agent = _agent(constraints="augmented-lagrangian", fallback="checked")
+    plan = agent.plan(blocked)[0]
+    assert seen == [(4, (0, 3))]  # the penalty plan, two brakings and the constrained plan, the first and last ranked
+    assert torch.equal(plan.controls, constrained.controls)
+    assert not bool(agent.fell_back[0]) and not bool(agent.braked[0])

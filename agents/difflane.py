@@ -434,7 +434,9 @@ class DiffLaneAgent:
     def plan_requests(self, scene) -> Asks[tuple[PlanResult, torch.Tensor, torch.Tensor]]:
         """:meth:`plan`, yielding its prediction and its solve (lanechange.batching's requests), and the
         fallback's solve where ``settings.fallback`` asks for it (the rows replaced: ``self.fell_back``;
-        of those, the rows whose plan brakes along the lane: ``self.braked``)."""
+        of those, the rows whose plan brakes along the lane: ``self.braked``; with fallback="checked",
+        per row ``self.candidate_conflicts``: each candidate's first conflicting planned step, 1-based,
+        None where it has none, or None for a row that did not fall back)."""
         from lanechange.fallback_plans import braking_plan, latest_conflict
         from lanechange.planner.requests import plan_rows_where
 
@@ -443,14 +445,22 @@ class DiffLaneAgent:
         preds, u0, d0 = yield from self.predict_requests(on_device)
         result = yield self.solve_request(on_device, preds, u0, d0)
         replaced = braked = torch.zeros_like(result.converged)
+        self.candidate_conflicts = [None] * len(replaced)
         if self.settings.fallback != "none" and not bool(result.converged.all()):
             replaced = ~result.converged
             fallback = yield self.solve_request(on_device, preds, u0, d0, fallback=True)
             if self.settings.fallback == "checked":  # candidates: the penalty plan, two brakings, the constrained plan
-                brakings = [braking_plan(on_device, d, self.bounds, fallback) for d in (-self.bounds.acceleration[0], -FALLBACK_DECEL)]
-                fallback, picked = latest_conflict(on_device, preds, [fallback, *brakings, result], ranked=(0, 3))
+                decels = (-self.bounds.acceleration[0], -FALLBACK_DECEL)
+                brakings = [braking_plan(on_device, d, self.bounds, fallback) for d in decels]
+                fallback, picked, steps = latest_conflict(on_device, preds, [fallback, *brakings, result], ranked=(0, 3))
                 replaced = replaced & (picked != 3)
                 braked = replaced & (picked > 0)
+                names = ("penalty", *(f"braking {d:g}" for d in decels), "constrained")
+                T = result.trajectory.shape[1]
+                self.candidate_conflicts = [
+                    {n: None if int(t) == T else int(t) + 1 for n, t in zip(names, row, strict=True)} if bool(r) else None
+                    for row, r in zip(steps.T.tolist(), ~result.converged, strict=True)
+                ]
             result = plan_rows_where(replaced, fallback, result)
         self.fell_back = replaced.to(home)  # the rows whose plan is the fallback's
         self.braked = braked.to(home)
@@ -549,6 +559,7 @@ class DiffLaneAgent:
                 "cost": float(result.final_cost[0]),
                 **({"starts": lane_start_outcomes(result)} if result.start_costs is not None else {}),
                 **({"overlaps": overlap_details(scene, result.trajectory, preds)[0]} if violations["collision"][0] else {}),
+                **({"candidates": self.candidate_conflicts[0]} if self.candidate_conflicts[0] is not None else {}),
             },
         )
         if failed:  # brake along the current lane

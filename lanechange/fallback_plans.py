@@ -99,12 +99,14 @@ def braking_plan(scene: Scene, deceleration: float, bounds: ControlBounds, like:
 
 def latest_conflict(
     scene: Scene, predictions: torch.Tensor, candidates: Sequence[PlanResult], ranked: Sequence[int] = ()
-) -> tuple[PlanResult, torch.Tensor]:
+) -> tuple[PlanResult, torch.Tensor, torch.Tensor]:
     """Per row, the candidate whose first conflict within ``IMMINENT_S`` comes latest (none: latest of
-    all; ties: the earlier candidate), and (B,) the index of the candidate picked. Among those without
-    a conflict within ``IMMINENT_S``, the candidates of the indices ``ranked`` are ranked by their
-    first conflict over the whole horizon: one whose conflict comes later (or never) beats the
-    others. The candidates' optional fields (lane starts) are the first candidate's."""
+    all; ties: the earlier candidate), (B,) the index of the candidate picked and (K, B) each
+    candidate's first conflict step (:func:`lanechange.plan_checks.first_conflict_step` with
+    ``CONFLICT_CLEARANCE_M``; T where none). Among those without a conflict within ``IMMINENT_S``,
+    the candidates of the indices ``ranked`` are ranked by their first conflict over the whole
+    horizon: one whose conflict comes later (or never) beats the others. The candidates' optional
+    fields (lane starts) are the first candidate's."""
     imminent = round(IMMINENT_S / DT)
     steps = torch.stack([first_conflict_step(scene, c.trajectory, predictions, CONFLICT_CLEARANCE_M) for c in candidates])  # (K, B)
     is_ranked = torch.tensor([k in ranked for k in range(len(candidates))], device=steps.device)[:, None]
@@ -116,4 +118,4 @@ def latest_conflict(
     result = candidates[0]
     for k in range(1, len(candidates)):
         result = plan_rows_where(picked == k, candidates[k], result)
-    return result, picked
+    return result, picked, steps

@@ -7,7 +7,10 @@ decision head's proposal (its argmax), the decision the solve started from (the 
 variant replaced it: lane keeping, a held lane change) with its probability, and the executed
 decision (-1 left, 0 keep, +1 right), whether the solve converged and in how many iterations (the
 executed plan's solve), for an agent with a fallback (difflane-al) which fallback's plan was executed
-("penalty", "braking" or "none"), and whether the ego crashed; for an agent with one start per lane (difflane), each lane start's final
+("penalty", "braking" or "none") and, on a step of the checked fallback, the first conflicting planned
+step of each candidate it chose from ("candidates": "penalty: 12; braking 6: 40; braking 3: 31;
+constrained: -", the braking ones by their deceleration in m/s^2, '-' for no conflict; the choice:
+lanechange.fallback_plans), and whether the ego crashed; for an agent with one start per lane (difflane), each lane start's final
 cost and the decision it ended with ("starts": "-1: 455.6 > 0" is the left lane's start, which
 ended keeping the lane; the cheapest start wins); and where the plan overlaps a neighbour's predicted
 footprint (lanechange.plan_checks), each such neighbour ("n2 at 26: -0.2, -2.4 m, turned +0.24" is slot 2,
@@ -45,6 +48,7 @@ COLUMNS = (
     "alpha",
     "converged",
     "fallback",
+    "candidates",
     "iterations",
     "starts",
     "flags",
@@ -84,7 +88,7 @@ def step_row(
             converged=solver.get("converged"),
             iterations=solver.get("iterations"),
         )
-        for key in ("starts", "overlaps"):
+        for key in ("starts", "overlaps", "candidates"):
             if key in solver:
                 row[key] = solver[key]
         if flags is not None:
@@ -107,6 +111,8 @@ def _cell(value: Any) -> str:
         return "; ".join(
             f"n{o['slot']} at {o['step']}: {o['offset'][0]:+.1f}, {o['offset'][1]:+.1f} m, turned {o['turned']:+.2f}" for o in value
         )
+    if isinstance(value, dict) and all(v is None or isinstance(v, int) for v in value.values()):  # the fallback's candidates
+        return "; ".join(f"{name}: {'-' if step is None else step}" for name, step in value.items())
     if isinstance(value, dict):  # the lane starts: lane -> {"cost", "alpha"}
         cells = (f"{lane:+d}: {'failed' if o['cost'] is None else format(o['cost'], '.1f')} > {o['alpha']}" for lane, o in value.items())
         return "; ".join(cells)

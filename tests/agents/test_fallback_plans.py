@@ -62,7 +62,8 @@ def test_the_candidate_that_conflicts_latest_is_picked_a_tie_goes_to_the_earlier
     solved = _agent().plan(scene)[0]
     cruise = braking_plan(scene, 1e-3, ControlBounds(), solved)  # barely braking: runs into the stopped car
     hard = braking_plan(scene, 6.0, ControlBounds(), solved)
-    picked_plan, picked = latest_conflict(scene, pred, [cruise, hard])
+    picked_plan, picked, steps = latest_conflict(scene, pred, [cruise, hard])
+    assert steps[:, 0].tolist() == [int(first_conflict_step(scene, c.trajectory, pred, 0.5)[0]) for c in (cruise, hard)]
     assert int(picked[0]) == 1 and torch.equal(picked_plan.controls, hard.controls)
     assert int(latest_conflict(scene, pred, [hard, hard])[1][0]) == 0
     # a stopped car 60 m ahead: cruising meets it after 2.7 s, later than IMMINENT_S, so the first candidate is kept
@@ -101,8 +102,11 @@ def test_a_checked_fallback_brakes_where_every_plan_runs_into_a_stopped_car_and_
     plan = agent.plan(blocked)[0]
     assert bool(agent.fell_back[0]) and bool(agent.braked[0])
     assert float(plan.controls[0, 0, 0]) == pytest.approx(-6.0)  # the hardest braking meets the car latest
+    conflicts = agent.candidate_conflicts[0]  # each candidate's first conflicting planned step, 1-based
+    assert list(conflicts) == ["penalty", "braking 6", "braking 3", "constrained"]
+    assert conflicts["braking 6"] == max(conflicts.values()) > conflicts["penalty"] >= 1
     agent.plan(free)
-    assert not bool(agent.fell_back[0]) and not bool(agent.braked[0])
+    assert not bool(agent.fell_back[0]) and not bool(agent.braked[0]) and agent.candidate_conflicts == [None]
     records = [SolveRecord(1, 0, 0, False, True, False, braking_fallback=True), SolveRecord(1, 0, 0, True, True, False)]
     agent.solves = records
     assert agent.episode_metrics()["braking_fallback_rate"] == 0.5
@@ -122,7 +126,8 @@ def test_where_the_choice_picks_the_unconverged_constrained_plan_it_is_executed_
 
     def pick_the_last(scene, predictions, candidates, ranked=()):
         seen.append((len(candidates), tuple(ranked)))
-        return candidates[-1], torch.full((scene.batch_size,), len(candidates) - 1)
+        B, T = scene.batch_size, candidates[0].trajectory.shape[1]
+        return candidates[-1], torch.full((B,), len(candidates) - 1), torch.full((len(candidates), B), T)
 
     monkeypatch.setattr(fallback_plans, "latest_conflict", pick_the_last)
     agent = _agent(constraints="augmented-lagrangian", fallback="checked")
@@ -130,3 +135,4 @@ def test_where_the_choice_picks_the_unconverged_constrained_plan_it_is_executed_
     assert seen == [(4, (0, 3))]  # the penalty plan, two brakings and the constrained plan, the first and last ranked
     assert torch.equal(plan.controls, constrained.controls)
     assert not bool(agent.fell_back[0]) and not bool(agent.braked[0])
+    assert agent.candidate_conflicts == [{"penalty": None, "braking 6": None, "braking 3": None, "constrained": None}]

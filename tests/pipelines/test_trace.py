@@ -169,6 +169,11 @@ def test_an_agent_with_a_fallback_shows_which_steps_executed_which_fallbacks_pla
     plan = PlanInfo(decision_init=np.array([0.0, 1.0, 0.0]), alpha=0, solver={"converged": False, "iterations": 10})
     assert trace.step_row(4, {"lane_index": 0}, plan, proposed=0, fallback="braking")["fallback"] == "braking"
     assert "fallback" not in trace.step_row(4, {"lane_index": 0}, plan, proposed=0)
+    candidates = {"penalty": 12, "braking 6": None, "braking 3": 31, "constrained": None}
+    checked = PlanInfo(decision_init=np.array([0.0, 1.0, 0.0]), alpha=0, solver={"converged": False, "candidates": candidates})
+    row = trace.step_row(4, {"lane_index": 0}, checked, proposed=0, fallback="braking")
+    assert row["candidates"] == candidates and "candidates" not in trace.step_row(4, {"lane_index": 0}, plan, proposed=0)
+    assert trace._cell(row["candidates"]) == "penalty: 12; braking 6: -; braking 3: 31; constrained: -"
     rows = {}
     for name in ("difflane-al", "difflane"):
         out = io.StringIO()
@@ -181,3 +186,6 @@ def test_an_agent_with_a_fallback_shows_which_steps_executed_which_fallbacks_pla
     assert [r["fallback"] for r in rows["difflane-al"]] == [s.fallback_kind() for s in agent.solves[:2]]
     assert {r["fallback"] for r in rows["difflane-al"]} <= {"penalty", "braking", "none"}
     assert not any("fallback" in r for r in rows["difflane"])
+    # the candidates' conflicts are shown exactly on the steps whose constrained solve did not converge
+    fell_back = [s.penalty_fallback or s.braking_fallback or not s.converged for s in agent.solves[:2]]
+    assert [("candidates" in r) for r in rows["difflane-al"]] == fell_back

@@ -45,7 +45,8 @@ def test_profile_breaks_the_solve_down_and_restores_the_solver():
     # the solve's calls as if each cost a bare call, and how many bare calls fit in the 5 ms target
     bare, calls = out["us_per_bare_call"], out["torch_calls_per_solve"]  # bare: rounded to 0.01 us
     assert bare > 0 and out["calls_as_bare_ms"] == pytest.approx(calls * bare / 1e3, abs=0.01 + calls * 0.005e-3)
-    assert out["bare_calls_in_target"] == pytest.approx(5000 / bare, rel=0.005 / bare, abs=1)
+    # the count is int(5000 / b) of the unrounded b, which lies within 0.005 us of ``bare``
+    assert int(5000 / (bare + 0.0051)) <= out["bare_calls_in_target"] <= int(5000 / (bare - 0.0051))
     assert all(getattr(solver, name) is fn for name, fn in originals.items())
     assert objective.StepTerms.J is J
 

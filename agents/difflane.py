@@ -588,6 +588,7 @@ class DiffLaneAgent:
             "solver_failures": float(sum(r.failed for r in solves)),
             "plan_collision_rate": float(np.mean([r.plan_collision for r in solves])),
             "plan_collision_from_behind_rate": float(np.mean([r.plan_collision_from_behind for r in solves])),
+            "plan_collision_not_from_behind_rate": float(np.mean([r.plan_collision and not r.plan_collision_from_behind for r in solves])),
             "plan_red_light_rate": float(np.mean([r.plan_red_light for r in solves])),
             "plan_red_light_out_of_reach_rate": float(np.mean([r.plan_red_light_out_of_reach for r in solves])),
             "plan_road_edge_rate": float(np.mean([r.plan_road_edge for r in solves])),

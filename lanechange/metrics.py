@@ -77,6 +77,10 @@ AGGREGATE_KEYS: dict[str, tuple[str, str]] = {
         "plan_collision_from_behind_rate",
         "share of solves whose plan overlaps only neighbours predicted to come into it from behind (a part of plan_collision_rate)",
     ),
+    "plan_collision_not_from_behind_rate": (
+        "plan_collision_not_from_behind_rate",
+        "share of solves whose plan overlaps a neighbour ahead of or beside it (plan_collision_rate less plan_collision_from_behind_rate)",
+    ),
     "plan_red_light_rate": ("plan_red_light_rate", "share of solves whose plan crosses a red stop line ahead"),
     "plan_red_light_out_of_reach_rate": (
         "plan_red_light_out_of_reach_rate",
@@ -100,6 +104,7 @@ OPTIMIZER_KEYS = (
     "braking_fallback_rate",
     "plan_collision_rate",
     "plan_collision_from_behind_rate",
+    "plan_collision_not_from_behind_rate",
     "plan_red_light_rate",
     "plan_red_light_out_of_reach_rate",
     "plan_road_edge_rate",

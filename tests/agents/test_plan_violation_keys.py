@@ -12,6 +12,7 @@ SHIPPED = ROOT / "models" / "difflane-small.pt"
 PLAN_KEYS = (
     "plan_collision_rate",
     "plan_collision_from_behind_rate",
+    "plan_collision_not_from_behind_rate",
     "plan_red_light_rate",
     "plan_red_light_out_of_reach_rate",
     "plan_road_edge_rate",
@@ -31,6 +32,7 @@ def test_episode_metrics_count_the_plans_with_each_violation():
     assert (m["plan_collision_rate"], m["plan_red_light_rate"], m["plan_road_edge_rate"]) == (0.4, 0.4, 0.2)
     assert m["plan_red_light_out_of_reach_rate"] == 0.2
     assert m["plan_collision_from_behind_rate"] == 0.2
+    assert m["plan_collision_not_from_behind_rate"] == 0.2  # the overlap of the second plan, not from behind
 
 
 def test_the_keys_are_optimizer_keys_not_core_keys():

@@ -33,6 +33,7 @@ OLD_SOLVER_KEYS = {
     "olc_rate",
     "plan_collision_rate",
     "plan_collision_from_behind_rate",
+    "plan_collision_not_from_behind_rate",
     "plan_red_light_rate",
     "plan_red_light_out_of_reach_rate",
     "plan_road_edge_rate",

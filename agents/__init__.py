@@ -119,8 +119,8 @@ AGENTS: dict[str, Callable[..., Agent]] = {
     # not in the paper: the collision margin grows with the ego's speed (HEADWAY_S)
     "difflane-headway": _difflane(headway_s=HEADWAY_S, name="difflane-headway"),
     # not in the paper (its future work): collision, red light and road edge as hard constraints (augmented
-    # Lagrangian); a step whose constrained solve does not converge is solved again with the penalty hinges,
-    # and that plan is replaced by braking along the lane where it is predicted to conflict sooner
+    # Lagrangian); a step whose constrained solve does not converge executes the penalty hinges' plan, the
+    # unconverged plan or braking along the lane, whichever is predicted to conflict latest (fallback_plans)
     "difflane-al": _difflane(constraints="augmented-lagrangian", fallback="checked", name="difflane-al"),
     # not in the paper: a lane start stops once another has converged at a lower cost (faster, not exact)
     "difflane-stop-beaten": _difflane(stop_beaten_starts=True, name="difflane-stop-beaten"),

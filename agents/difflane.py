@@ -449,11 +449,12 @@ class DiffLaneAgent:
         if self.settings.fallback != "none" and not bool(result.converged.all()):
             replaced = ~result.converged
             fallback = yield self.solve_request(on_device, preds, u0, d0, fallback=True)
-            if self.settings.fallback == "checked":  # candidates: the penalty plan, two brakings, the constrained plan
+            if self.settings.fallback == "checked":
                 decels = (-self.bounds.acceleration[0], -FALLBACK_DECEL)
-                brakings = [braking_plan(on_device, d, self.bounds, fallback) for d in decels]
-                fallback, picked, steps = latest_conflict(on_device, preds, [fallback, *brakings, result], ranked=(0, 3))
-                replaced = replaced & (picked != 3)
+                candidates = [fallback, *(braking_plan(on_device, d, self.bounds, fallback) for d in decels), result]
+                constrained = len(candidates) - 1  # the penalty plan and the constrained one are ranked over the horizon
+                fallback, picked, steps = latest_conflict(on_device, preds, candidates, ranked=(0, constrained))
+                replaced = replaced & (picked != constrained)
                 braked = replaced & (picked > 0)
                 names = ("penalty", *(f"braking {d:g}" for d in decels), "constrained")
                 T = result.trajectory.shape[1]

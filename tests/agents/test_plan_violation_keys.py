@@ -48,7 +48,7 @@ def test_difflane_al_solves_with_hard_constraints():
     assert agent.name == "difflane-al"
     assert agent.settings.solver().constraints == "augmented-lagrangian"
     assert agent.settings.record()["solver"]["constraints"] == "augmented-lagrangian"
-    assert agent.settings.fallback == "checked"  # the penalty plan, or braking where that conflicts sooner
+    assert agent.settings.fallback == "checked"  # the penalty plan, the unconverged one or braking: the latest to conflict
     assert make_agent("difflane", checkpoint=SHIPPED).settings.solver().constraints == "penalty"
 
 
